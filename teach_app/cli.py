@@ -1,0 +1,61 @@
+"""The ``teach-app`` command line.
+
+``teach-app`` alone is ``teach-app serve``: the teaching server on http://127.0.0.1:8080.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from teach_app import SESSIONS_DIR
+
+
+def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
+    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port moves to the next free one)")
+    parser.add_argument("--robot", choices=("wam", "hoap3"), default=None, help="robot to open (default: the session's)")
+    parser.add_argument("--session", default=None, help="session file (.h5) to open")
+    parser.add_argument("--new", action="store_true", help="start with an empty session instead of the example")
+    parser.add_argument("--sessions-dir", default=str(SESSIONS_DIR), help=f"folder for saved sessions (default {SESSIONS_DIR})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="teach-app", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command")
+    serve = sub.add_parser("serve", help="run the teaching server (the default)")
+    _add_serve_arguments(serve)
+    bench = sub.add_parser("bench", help="run a benchmark and print a table and JSON")
+    bench.add_argument("name", help="benchmark name (model, lasa, ik, session, server, learning)")
+    bench.add_argument("args", nargs=argparse.REMAINDER, help="the benchmark's own options")
+    experiment = sub.add_parser("experiment", help="run one of the paper's experiments")
+    experiment.add_argument("name", choices=("strokes", "feeding"))
+    experiment.add_argument("args", nargs=argparse.REMAINDER, help="the experiment's own options")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
+        argv = ["serve", *argv]
+    args = parser.parse_args(argv)
+    if args.command == "bench":
+        from teach_app import bench
+
+        return bench.run(args.name, args.args)
+    if args.command == "experiment":
+        from teach_app import experiments
+
+        return experiments.run(args.name, args.args)
+    if args.command == "serve":
+        from teach_app.server import serve
+
+        return int(serve(args) or 0)
+    parser.print_help()
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
