@@ -1,0 +1,444 @@
+"""The HDF5 layout of session files (schema 2), its integrity seal, and older-schema readers.
+
+Only bytes <-> :class:`Session`; where files go (atomic save, journal) is
+:mod:`teach_app.session_file`. The layout is documented in the README ("Session files").
+
+Integrity: every file written here starts with a 512-byte HDF5 *user block* (ignored by
+h5py) holding a magic line and ``crc32=<hex> size=<bytes> save=<id>``; the CRC covers
+everything after the block. A file that fails the seal is rejected before libhdf5 parses it,
+so truncation and flipped bytes always give a clear :class:`SessionError`. Files without the
+magic but with the HDF5 signature at offset 0 (written by other tools) are accepted unsealed.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import zlib
+from collections.abc import Callable
+from typing import Any
+
+import h5py
+import numpy as np
+
+import teach_app
+from teach_app.session_checks import MAX_CHANNELS, MAX_DEMONSTRATIONS, SessionError, check_key
+from teach_app.session_model import (
+    Demonstration, ModelRecord, Reproduction, Session, checked_demonstration,
+)
+
+SCHEMA_VERSION = 2
+FORMAT = "teach_app session"
+USERBLOCK = 512
+MAGIC = b"\x89teach_app session\r\n\x1a\n"
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_SEAL_RE = re.compile(rb"crc32=([0-9a-f]{8}) size=([0-9]{1,15}) save=([0-9a-f]{32})\n")
+POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+STR = h5py.string_dtype()
+
+
+# --------------------------------------------------------------------------------------------
+# Seal
+
+def seal(buf: bytearray | memoryview, save_id: str) -> None:
+    """Write the integrity header into the user block of an HDF5 image ``buf`` (in place)."""
+    head = MAGIC + b"crc32=%08x size=%d save=%s\n" % (zlib.crc32(buf[USERBLOCK:]), len(buf),
+                                                     save_id.encode())
+    buf[:USERBLOCK] = head.ljust(USERBLOCK, b"\0")
+
+
+def seal_file(path: Any, save_id: str | None = None) -> None:
+    """Recompute the seal of a session file edited with plain h5py (keeps its save id)."""
+    with open(path, "r+b") as fh:
+        data = bytearray(fh.read())
+        if save_id is None:
+            m = _SEAL_RE.match(bytes(data[len(MAGIC):USERBLOCK]))
+            save_id = m.group(3).decode() if m and data.startswith(MAGIC) else "0" * 32
+        seal(data, save_id)
+        fh.seek(0)
+        fh.write(data[:USERBLOCK])
+
+
+def check_seal(data: bytes | memoryview, where: str) -> str | None:
+    """Verify the seal of a whole file image; returns its save id (None for an unsealed file)."""
+    head = bytes(data[:USERBLOCK])
+    if head.startswith(HDF5_SIGNATURE):
+        return None
+    if not head.startswith(MAGIC):
+        raise SessionError(f"{where} is not a teach_app session file (it starts with neither the "
+                           "session header nor the HDF5 signature).")
+    m = _SEAL_RE.match(head, len(MAGIC))
+    if not m or head[m.end():].strip(b"\0"):
+        raise SessionError(f"{where} has a damaged header; restore it from its .bak file.")
+    size = int(m.group(2))
+    if size != len(data):
+        raise SessionError(f"{where} is {len(data)} bytes long but was written with {size} bytes: "
+                           "it is truncated or was appended to; restore it from its .bak file.")
+    if zlib.crc32(data[USERBLOCK:]) != int(m.group(1), 16):
+        raise SessionError(f"{where} fails its checksum: its content was damaged after it was "
+                           "written; restore it from its .bak file.")
+    return m.group(3).decode()
+
+
+def header_save_id(path: Any) -> str | None:
+    """The save id in a file's header without reading the rest (None if absent/unsealed)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(USERBLOCK)
+    except OSError:
+        return None
+    m = _SEAL_RE.match(head, len(MAGIC)) if head.startswith(MAGIC) else None
+    return m.group(3).decode() if m else None
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+def _columns(demo: Demonstration) -> list[str]:
+    cols = ["t"]
+    for e in demo.poses:
+        cols += [f"effector/{e}/{c}" for c in POSE_FIELDS]
+    return cols + [f"joint/{j}" for j in demo.joints]
+
+
+def _write_demo(group: h5py.Group, key: str, demo: Demonstration) -> None:
+    n = demo.t.shape[0]
+    block = np.empty((n, 1 + 7 * len(demo.poses) + len(demo.joints)))
+    block[:, 0] = demo.t
+    for i, pose in enumerate(demo.poses.values()):
+        block[:, 1 + 7 * i:8 + 7 * i] = pose
+    if demo.joints:
+        block[:, 1 + 7 * len(demo.poses):] = np.stack(list(demo.joints.values()), axis=1)
+    ds = group.create_dataset(key, data=block)
+    ds.attrs["columns"] = json.dumps(_columns(demo))
+    ds.attrs["name"] = demo.name
+    ds.attrs["source"] = demo.source
+    ds.attrs["enabled"] = np.uint8(demo.enabled)
+    ds.attrs["uid"] = demo.uid
+    ds.attrs["landmark_names"] = json.dumps(list(demo.landmarks))
+    ds.attrs["landmark_poses"] = (np.stack(list(demo.landmarks.values())) if demo.landmarks
+                                  else np.zeros((0, 7)))
+
+
+def _write_text(group: h5py.Group, key: str, text: str) -> None:
+    group.create_dataset(key, data=text, dtype=STR)
+
+
+def write_sections(f: h5py.File, session: Session, sections: set[str]) -> None:
+    """Write the small sections ("meta", "models", "reproductions") of a validated session."""
+    if "meta" in sections:
+        f.attrs["robot"] = session.robot
+        f.attrs["created"] = session.created
+        _write_text(f, "notes", session.notes)
+        lm = f.create_group("landmarks", track_order=True)
+        for name, pose in session.landmarks.items():
+            lm.create_dataset(name, data=pose)
+    if "models" in sections:
+        mg = f.create_group("models", track_order=True)
+        for frame, model in session.models.items():
+            g = mg.create_group(frame)
+            for key in ("priors", "trans", "means", "covs"):
+                g.create_dataset(key, data=getattr(model, key))
+            _write_text(g, "settings", json.dumps(model.settings))
+    if "reproductions" in sections:
+        rg = f.create_group("reproductions")
+        for i, rep in enumerate(session.reproductions):
+            g = rg.create_group(f"{i:04d}")
+            g.attrs["name"] = rep.name
+            g.create_dataset("t", data=rep.t)
+            g.create_dataset("x", data=rep.x)
+            g.create_dataset("joints", data=np.stack(list(rep.joints.values()), axis=1)
+                             if rep.joints else np.zeros((rep.t.shape[0], 0)))
+            g["joints"].attrs["joint_names"] = json.dumps(list(rep.joints))
+            if rep.start is not None:
+                g.create_dataset("start", data=rep.start)
+            _write_text(g, "settings", json.dumps(rep.settings))
+
+
+def to_image(session: Session, save_id: str, *, kind: str = "session",
+             demos: list[Demonstration] | None = None, sections: set[str] | None = None,
+             journal: dict[str, Any] | None = None) -> memoryview:
+    """The sealed HDF5 image of a *validated* session (or of one journal entry)."""
+    bio = io.BytesIO()
+    with h5py.File(bio, "w", userblock_size=USERBLOCK, track_order=True) as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["kind"] = kind
+        f.attrs["save_id"] = save_id
+        f.attrs["robot"] = session.robot
+        f.attrs["modified"] = session.modified
+        f.attrs["app_version"] = teach_app.__version__
+        write_sections(f, session, {"meta", "models", "reproductions"} if sections is None else sections)
+        dg = f.create_group("demos")
+        for i, demo in enumerate(session.demonstrations if demos is None else demos):
+            _write_demo(dg, f"{i:04d}", demo)
+        if journal is not None:
+            f.attrs["base_id"] = journal["base_id"]
+            f.attrs["seq"] = journal["seq"]
+            f.attrs["sections"] = json.dumps(sorted(sections or ()))
+            _write_text(f, "manifest", json.dumps(journal["manifest"]))
+    buf = bio.getbuffer()
+    seal(buf, save_id)
+    return buf
+
+
+# --------------------------------------------------------------------------------------------
+# Reading (schema 2). Shapes and dtypes are checked before any data is read.
+
+class Budget:
+    """Caps the bytes a file may make us allocate (declared sizes vs. the real file size)."""
+
+    def __init__(self, file_size: int):
+        self.left = 8 * file_size + 2**20
+
+    def take(self, ds: h5py.Dataset, where: str) -> None:
+        nbytes = int(np.prod(ds.shape, dtype=np.float64)) * ds.dtype.itemsize
+        if nbytes > self.left:
+            raise SessionError(f"{where} declares {nbytes} bytes of data, more than the file "
+                               "can hold: the file is damaged.")
+        self.left -= nbytes
+
+
+def get(group: h5py.Group, key: str, where: str, kind: type = h5py.Dataset) -> Any:
+    obj = group.get(key)
+    if obj is None:
+        raise SessionError(f"{where} is missing.")
+    if not isinstance(obj, kind):
+        raise SessionError(f"{where} is a {type(obj).__name__}, expected a {kind.__name__}.")
+    return obj
+
+
+def attr(obj: Any, key: str, where: str, kind: type | tuple = str) -> Any:
+    if key not in obj.attrs:
+        raise SessionError(f"{where} attribute {key!r} is missing.")
+    value = obj.attrs[key]
+    if isinstance(value, bytes):
+        value = value.decode("utf-8")
+    if isinstance(value, np.generic):
+        value = value.item()
+    if kind is int and isinstance(value, bool) or not isinstance(value, kind):
+        raise SessionError(f"{where} attribute {key!r} is {type(value).__name__}, not "
+                           f"{getattr(kind, '__name__', kind)}.")
+    return value
+
+
+def json_attr(obj: Any, key: str, where: str, kind: type) -> Any:
+    return _json(attr(obj, key, where), f"{where} attribute {key!r}", kind)
+
+
+def _json(text: str, where: str, kind: type) -> Any:
+    try:
+        value = json.loads(text)
+    except ValueError:
+        raise SessionError(f"{where} is not valid JSON.") from None
+    if not isinstance(value, kind):
+        raise SessionError(f"{where} holds {type(value).__name__}, expected {kind.__name__}.")
+    return value
+
+
+def text(group: h5py.Group, key: str, where: str, budget: Budget) -> str:
+    ds = get(group, key, where)
+    if ds.shape != () or ds.dtype.kind not in "OS":
+        raise SessionError(f"{where} must be a scalar text dataset, not {ds.dtype}{ds.shape}.")
+    value = ds[()]
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def array(group: h5py.Group, key: str, where: str, budget: Budget, ndim: int) -> np.ndarray:
+    ds = get(group, key, where)
+    if ds.dtype.kind != "f" or ds.dtype.itemsize != 8:
+        raise SessionError(f"{where} has dtype {ds.dtype}; session arrays are float64.")
+    if ds.ndim != ndim:
+        raise SessionError(f"{where} has shape {ds.shape}; expected {ndim} dimensions.")
+    budget.take(ds, where)
+    return np.asarray(ds[()], dtype=np.float64)
+
+
+def _split_columns(columns: list, width: int, where: str) -> tuple[list[str], list[str]]:
+    if len(columns) != width or not all(isinstance(c, str) for c in columns) or columns[:1] != ["t"]:
+        raise SessionError(f"{where} attribute 'columns' must list {width} names starting "
+                           "with 't'.")
+    effectors, joints, i = [], [], 1
+    while i < width and columns[i].startswith("effector/"):
+        name = columns[i][len("effector/"):].rsplit("/", 1)[0]
+        if columns[i:i + 7] != [f"effector/{name}/{c}" for c in POSE_FIELDS]:
+            raise SessionError(f"{where} columns for effector {name!r} must be "
+                               f"{', '.join(POSE_FIELDS)} in that order.")
+        effectors.append(name)
+        i += 7
+    for c in columns[i:]:
+        if not c.startswith("joint/"):
+            raise SessionError(f"{where} column {c!r} is neither 'effector/...' nor 'joint/...'.")
+        joints.append(c[len("joint/"):])
+    return effectors, joints
+
+
+def read_demo(ds: Any, where: str, robot: str, budget: Budget) -> Demonstration:
+    if not isinstance(ds, h5py.Dataset):
+        raise SessionError(f"{where} is a {type(ds).__name__}, expected a dataset.")
+    if ds.dtype.kind != "f" or ds.dtype.itemsize != 8 or ds.ndim != 2:
+        raise SessionError(f"{where} is {ds.dtype}{ds.shape}; expected a float64 (T, columns) array.")
+    if ds.shape[1] > 1 + 8 * MAX_CHANNELS:
+        raise SessionError(f"{where} has {ds.shape[1]} columns; the limit is {1 + 8 * MAX_CHANNELS}.")
+    effectors, joints = _split_columns(json_attr(ds, "columns", where, list), ds.shape[1], where)
+    names = json_attr(ds, "landmark_names", where, list)
+    lm = np.asarray(ds.attrs.get("landmark_poses", np.zeros((0, 7))))
+    if lm.dtype.kind != "f" or lm.shape != (len(names), 7):
+        raise SessionError(f"{where} attribute 'landmark_poses' is {lm.dtype}{lm.shape}; expected "
+                           f"float64 ({len(names)}, 7) for landmark_names {names}.")
+    if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+        raise SessionError(f"{where} attribute 'landmark_names' must be distinct names.")
+    if len(set(effectors)) != len(effectors) or len(set(joints)) != len(joints):
+        raise SessionError(f"{where} attribute 'columns' repeats an effector or joint.")
+    enabled = ds.attrs.get("enabled")
+    if not isinstance(enabled, (np.integer, np.bool_, bool, int)) or int(enabled) not in (0, 1):
+        raise SessionError(f"{where} attribute 'enabled' must be 0 or 1.")
+    budget.take(ds, where)
+    block = ds[()]
+    return checked_demonstration(
+        block[:, 0],
+        {e: block[:, 1 + 7 * i:8 + 7 * i] for i, e in enumerate(effectors)},
+        {j: block[:, 1 + 7 * len(effectors) + i] for i, j in enumerate(joints)},
+        dict(zip(names, lm)),
+        name=attr(ds, "name", where), source=attr(ds, "source", where), enabled=bool(enabled),
+        uid=attr(ds, "uid", where), robot=robot, where=where)
+
+
+def _keys(group: h5py.Group, where: str, limit: int) -> list[str]:
+    if len(group) > limit:
+        raise SessionError(f"{where} holds {len(group)} entries; the limit is {limit}.")
+    return list(group.keys())
+
+
+def read_demos(f: h5py.File, robot: str, budget: Budget) -> list[Demonstration]:
+    dg = get(f, "demos", "group 'demos'", h5py.Group)
+    keys = _keys(dg, "group 'demos'", MAX_DEMONSTRATIONS)
+    if keys != [f"{i:04d}" for i in range(len(keys))]:
+        raise SessionError("group 'demos' must hold datasets named 0000, 0001, ... in order.")
+    return [read_demo(dg[k], f"demonstration {int(k)}", robot, budget) for k in keys]
+
+
+def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Budget) -> None:
+    """Read the small sections into ``session`` (validated)."""
+    if "meta" in sections:
+        session.notes = text(f, "notes", "dataset 'notes'", budget)
+        session.created = attr(f, "created", "file")
+        lg = get(f, "landmarks", "group 'landmarks'", h5py.Group)
+        session.landmarks = {}
+        for name in _keys(lg, "group 'landmarks'", MAX_CHANNELS):
+            pose = array(lg, name, f"landmark {name!r}", budget, 1)
+            session.set_landmark(check_key(name, "landmark"), pose)
+    if "models" in sections:
+        mg = get(f, "models", "group 'models'", h5py.Group)
+        session.models = {}
+        for frame in _keys(mg, "group 'models'", MAX_CHANNELS):
+            where = f"model {frame!r}"
+            g = get(mg, frame, where, h5py.Group)
+            arrays = {key: array(g, key, f"{where} '{key}'", budget, nd)
+                      for key, nd in (("priors", 1), ("trans", 2), ("means", 2), ("covs", 3))}
+            settings = _json(text(g, "settings", f"{where} 'settings'", budget), f"{where} 'settings'", dict)
+            session.set_model(check_key(frame, "model frame"), ModelRecord(**arrays, settings=settings))
+    if "reproductions" in sections:
+        rg = get(f, "reproductions", "group 'reproductions'", h5py.Group)
+        keys = _keys(rg, "group 'reproductions'", MAX_DEMONSTRATIONS)
+        if keys != [f"{i:04d}" for i in range(len(keys))]:
+            raise SessionError("group 'reproductions' must hold groups named 0000, 0001, ... in order.")
+        session.reproductions = []
+        for k in keys:
+            where = f"reproduction {int(k)}"
+            g = get(rg, k, where, h5py.Group)
+            jds = get(g, "joints", f"{where} 'joints'")
+            names = json_attr(jds, "joint_names", f"{where} 'joints'", list)
+            joints = array(g, "joints", f"{where} 'joints'", budget, 2)
+            if joints.shape[1] != len(names) or not all(isinstance(n, str) for n in names):
+                raise SessionError(f"{where} 'joints' has {joints.shape[1]} columns for "
+                                   f"{len(names)} joint_names.")
+            start = array(g, "start", f"{where} 'start'", budget, 1) if "start" in g else None
+            settings = _json(text(g, "settings", f"{where} 'settings'", budget), f"{where} 'settings'", dict)
+            session.add_reproduction(Reproduction(
+                attr(g, "name", where), array(g, "t", f"{where} 't'", budget, 1),
+                array(g, "x", f"{where} 'x'", budget, 2),
+                {n: joints[:, i] for i, n in enumerate(names)}, start, settings))
+
+
+def _read_v2(f: h5py.File, budget: Budget) -> Session:
+    session = Session.new(attr(f, "robot", "file"))
+    session.modified = attr(f, "modified", "file")
+    session.app_version = attr(f, "app_version", "file")
+    read_sections(f, session, {"meta", "models", "reproductions"}, budget)
+    session.demonstrations = read_demos(f, session.robot, budget)
+    return session
+
+
+def _read_v1(f: h5py.File, budget: Budget) -> Session:
+    """Schema 1 (the prototype layout): a group per demonstration, quaternions (x, y, z, w).
+
+    ``demos/<NNNN>/t (T,)``, ``demos/<NNNN>/poses/<effector> (T, 7)`` as x, y, z, qx, qy, qz, qw,
+    ``demos/<NNNN>/joints/<name> (T,)``; group attributes name, source, enabled and
+    ``landmarks`` (JSON name -> 7 numbers, same order); root attributes robot, created, notes,
+    ``landmarks`` (JSON). No models or reproductions. Migrated: quaternions reordered to
+    (w, x, y, z), fresh demonstration ids.
+    """
+    def wxyz(p: np.ndarray) -> np.ndarray:
+        return np.concatenate([p[..., :3], p[..., 6:7], p[..., 3:6]], axis=-1)
+
+    session = Session.new(attr(f, "robot", "file"))
+    session.created = attr(f, "created", "file")
+    session.modified = session.created
+    session.notes = attr(f, "notes", "file")
+    for name, pose in json_attr(f, "landmarks", "file", dict).items():
+        session.set_landmark(check_key(name, "landmark"), wxyz(np.asarray(pose, dtype=float)))
+    dg = get(f, "demos", "group 'demos'", h5py.Group)
+    for i, k in enumerate(sorted(_keys(dg, "group 'demos'", MAX_DEMONSTRATIONS))):
+        where = f"demonstration {i}"
+        g = get(dg, k, where, h5py.Group)
+        pg = get(g, "poses", f"{where} 'poses'", h5py.Group)
+        jg = get(g, "joints", f"{where} 'joints'", h5py.Group)
+        poses = {e: wxyz(array(pg, e, f"{where} 'poses' {e!r}", budget, 2)) for e in _keys(pg, where, MAX_CHANNELS)}
+        joints = {j: array(jg, j, f"{where} 'joints' {j!r}", budget, 1) for j in _keys(jg, where, MAX_CHANNELS)}
+        landmarks = {n: wxyz(np.asarray(p, dtype=float))
+                     for n, p in json_attr(g, "landmarks", where, dict).items()}
+        session.add_demonstration(array(g, "t", f"{where} 't'", budget, 1), poses, joints, landmarks,
+                                  name=attr(g, "name", where), source=attr(g, "source", where),
+                                  enabled=bool(attr(g, "enabled", where, (int, np.bool_, bool))))
+    return session
+
+
+#: Readers per schema version; older versions are migrated to the current data model.
+READERS: dict[int, Callable[[h5py.File, Budget], Session]] = {1: _read_v1, 2: _read_v2}
+
+
+def open_image(data: bytes | memoryview) -> h5py.File:
+    return h5py.File(io.BytesIO(data), "r")
+
+
+def schema_of(f: h5py.File) -> int:
+    if attr(f, "format", "file") != FORMAT:
+        raise SessionError(f"file attribute 'format' is not {FORMAT!r}: not a teach_app session.")
+    version = attr(f, "schema_version", "file", int)
+    if version > SCHEMA_VERSION:
+        raise SessionError(f"file has schema_version {version}, written by a newer teach_app; this "
+                           f"version reads up to {SCHEMA_VERSION}: upgrade teach_app.")
+    if version not in READERS:
+        raise SessionError(f"file attribute 'schema_version' is {version}; known versions are "
+                           f"{', '.join(map(str, READERS))}.")
+    return version
+
+
+def parse_session(data: bytes | memoryview, where: str) -> tuple[Session, str | None]:
+    """A validated session from a whole file image, and its save id. Only SessionError escapes."""
+    save_id = check_seal(data, where)
+    try:
+        with open_image(data) as f:
+            kind = attr(f, "kind", "file") if "kind" in f.attrs else "session"
+            if kind != "session":
+                raise SessionError(f"file attribute 'kind' is {kind!r}: this is an autosave entry, "
+                                   "not a session; open the session file beside its journal.")
+            session = READERS[schema_of(f)](f, Budget(len(data)))
+        return session, save_id
+    except SessionError as exc:
+        raise SessionError(f"{where}: {exc}") from None
+    except Exception as exc:  # libhdf5 reports damage as OSError/KeyError/ValueError/...
+        raise SessionError(f"{where}: could not be read as a session file ({type(exc).__name__}: "
+                           f"{exc}); it is damaged or not a session.") from None
