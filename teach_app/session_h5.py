@@ -132,10 +132,12 @@ def write_sections(f: h5py.File, session: Session, sections: set[str]) -> None:
         f.attrs["created"] = session.created
         _write_text(f, "notes", session.notes)
         lm = f.create_group("landmarks", track_order=True)
+        lm.attrs["names"] = json.dumps(list(session.landmarks))
         for name, pose in session.landmarks.items():
             lm.create_dataset(name, data=pose)
     if "models" in sections:
         mg = f.create_group("models", track_order=True)
+        mg.attrs["frames"] = json.dumps(list(session.models))
         for frame, model in session.models.items():
             g = mg.create_group(frame)
             for key in ("priors", "trans", "means", "covs"):
@@ -143,6 +145,7 @@ def write_sections(f: h5py.File, session: Session, sections: set[str]) -> None:
             _write_text(g, "settings", json.dumps(model.settings))
     if "reproductions" in sections:
         rg = f.create_group("reproductions")
+        rg.attrs["count"] = len(session.reproductions)
         for i, rep in enumerate(session.reproductions):
             g = rg.create_group(f"{i:04d}")
             g.attrs["name"] = rep.name
@@ -151,8 +154,7 @@ def write_sections(f: h5py.File, session: Session, sections: set[str]) -> None:
             g.create_dataset("joints", data=np.stack(list(rep.joints.values()), axis=1)
                              if rep.joints else np.zeros((rep.t.shape[0], 0)))
             g["joints"].attrs["joint_names"] = json.dumps(list(rep.joints))
-            if rep.start is not None:
-                g.create_dataset("start", data=rep.start)
+            g.create_dataset("start", data=np.zeros(0) if rep.start is None else rep.start)
             _write_text(g, "settings", json.dumps(rep.settings))
 
 
@@ -165,13 +167,14 @@ def to_image(session: Session, save_id: str, *, kind: str = "session",
         f.attrs["format"] = FORMAT
         f.attrs["schema_version"] = SCHEMA_VERSION
         f.attrs["kind"] = kind
-        f.attrs["save_id"] = save_id
         f.attrs["robot"] = session.robot
         f.attrs["modified"] = session.modified
         f.attrs["app_version"] = teach_app.__version__
         write_sections(f, session, {"meta", "models", "reproductions"} if sections is None else sections)
         dg = f.create_group("demos")
-        for i, demo in enumerate(session.demonstrations if demos is None else demos):
+        demos = session.demonstrations if demos is None else demos
+        dg.attrs["count"] = len(demos)
+        for i, demo in enumerate(demos):
             _write_demo(dg, f"{i:04d}", demo)
         if journal is not None:
             f.attrs["base_id"] = journal["base_id"]
@@ -283,7 +286,9 @@ def read_demo(ds: Any, where: str, robot: str, budget: Budget) -> Demonstration:
         raise SessionError(f"{where} has {ds.shape[1]} columns; the limit is {1 + 8 * MAX_CHANNELS}.")
     effectors, joints = _split_columns(json_attr(ds, "columns", where, list), ds.shape[1], where)
     names = json_attr(ds, "landmark_names", where, list)
-    lm = np.asarray(ds.attrs.get("landmark_poses", np.zeros((0, 7))))
+    if "landmark_poses" not in ds.attrs:
+        raise SessionError(f"{where} attribute 'landmark_poses' is missing.")
+    lm = np.asarray(ds.attrs["landmark_poses"])
     if lm.dtype.kind != "f" or lm.shape != (len(names), 7):
         raise SessionError(f"{where} attribute 'landmark_poses' is {lm.dtype}{lm.shape}; expected "
                            f"float64 ({len(names)}, 7) for landmark_names {names}.")
@@ -311,11 +316,28 @@ def _keys(group: h5py.Group, where: str, limit: int) -> list[str]:
     return list(group.keys())
 
 
+def _numbered(group: h5py.Group, where: str) -> list[str]:
+    """Keys 0000, 0001, ... matching the group's 'count' attribute (so a deletion is noticed)."""
+    keys = _keys(group, where, MAX_DEMONSTRATIONS)
+    count = attr(group, "count", where, int)
+    if keys != [f"{i:04d}" for i in range(count)]:
+        raise SessionError(f"{where} must hold {count} entries named 0000, 0001, ... in order; it "
+                           f"holds {len(keys)}.")
+    return keys
+
+
+def _named(group: h5py.Group, key: str, where: str) -> list[str]:
+    """Keys in the order of the group's JSON list attribute ``key`` (so a deletion is noticed)."""
+    names = json_attr(group, key, where, list)
+    keys = _keys(group, where, MAX_CHANNELS)
+    if sorted(keys) != sorted(names) or len(set(names)) != len(names):
+        raise SessionError(f"{where} holds {sorted(keys)} but its attribute {key!r} lists {names}.")
+    return names
+
+
 def read_demos(f: h5py.File, robot: str, budget: Budget) -> list[Demonstration]:
     dg = get(f, "demos", "group 'demos'", h5py.Group)
-    keys = _keys(dg, "group 'demos'", MAX_DEMONSTRATIONS)
-    if keys != [f"{i:04d}" for i in range(len(keys))]:
-        raise SessionError("group 'demos' must hold datasets named 0000, 0001, ... in order.")
+    keys = _numbered(dg, "group 'demos'")
     return [read_demo(dg[k], f"demonstration {int(k)}", robot, budget) for k in keys]
 
 
@@ -326,13 +348,13 @@ def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Bu
         session.created = attr(f, "created", "file")
         lg = get(f, "landmarks", "group 'landmarks'", h5py.Group)
         session.landmarks = {}
-        for name in _keys(lg, "group 'landmarks'", MAX_CHANNELS):
+        for name in _named(lg, "names", "group 'landmarks'"):
             pose = array(lg, name, f"landmark {name!r}", budget, 1)
             session.set_landmark(check_key(name, "landmark"), pose)
     if "models" in sections:
         mg = get(f, "models", "group 'models'", h5py.Group)
         session.models = {}
-        for frame in _keys(mg, "group 'models'", MAX_CHANNELS):
+        for frame in _named(mg, "frames", "group 'models'"):
             where = f"model {frame!r}"
             g = get(mg, frame, where, h5py.Group)
             arrays = {key: array(g, key, f"{where} '{key}'", budget, nd)
@@ -341,9 +363,7 @@ def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Bu
             session.set_model(check_key(frame, "model frame"), ModelRecord(**arrays, settings=settings))
     if "reproductions" in sections:
         rg = get(f, "reproductions", "group 'reproductions'", h5py.Group)
-        keys = _keys(rg, "group 'reproductions'", MAX_DEMONSTRATIONS)
-        if keys != [f"{i:04d}" for i in range(len(keys))]:
-            raise SessionError("group 'reproductions' must hold groups named 0000, 0001, ... in order.")
+        keys = _numbered(rg, "group 'reproductions'")
         session.reproductions = []
         for k in keys:
             where = f"reproduction {int(k)}"
@@ -354,12 +374,12 @@ def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Bu
             if joints.shape[1] != len(names) or not all(isinstance(n, str) for n in names):
                 raise SessionError(f"{where} 'joints' has {joints.shape[1]} columns for "
                                    f"{len(names)} joint_names.")
-            start = array(g, "start", f"{where} 'start'", budget, 1) if "start" in g else None
+            start = array(g, "start", f"{where} 'start'", budget, 1)
             settings = _json(text(g, "settings", f"{where} 'settings'", budget), f"{where} 'settings'", dict)
             session.add_reproduction(Reproduction(
                 attr(g, "name", where), array(g, "t", f"{where} 't'", budget, 1),
                 array(g, "x", f"{where} 'x'", budget, 2),
-                {n: joints[:, i] for i, n in enumerate(names)}, start, settings))
+                {n: joints[:, i] for i, n in enumerate(names)}, start if start.size else None, settings))
 
 
 def _read_v2(f: h5py.File, budget: Budget) -> Session:
@@ -431,11 +451,12 @@ def parse_session(data: bytes | memoryview, where: str) -> tuple[Session, str | 
     save_id = check_seal(data, where)
     try:
         with open_image(data) as f:
-            kind = attr(f, "kind", "file") if "kind" in f.attrs else "session"
+            version = schema_of(f)
+            kind = attr(f, "kind", "file") if version >= 2 else "session"
             if kind != "session":
                 raise SessionError(f"file attribute 'kind' is {kind!r}: this is an autosave entry, "
                                    "not a session; open the session file beside its journal.")
-            session = READERS[schema_of(f)](f, Budget(len(data)))
+            session = READERS[version](f, Budget(len(data)))
         return session, save_id
     except SessionError as exc:
         raise SessionError(f"{where}: {exc}") from None

@@ -162,8 +162,8 @@ class Reproduction:
         joints = check_series_map(self.joints or {}, f"{where} 'joints'", t.shape[0],
                                   robot_joint_names(robot), robot)
         start = None if self.start is None else as_float_array(self.start, f"{where} 'start'", (None,))
-        if start is not None and start.shape[0] > MAX_CHANNELS:
-            raise SessionError(f"{where} 'start' has {start.shape[0]} values; the limit is {MAX_CHANNELS}.")
+        if start is not None and start.shape != (x.shape[1],):
+            raise SessionError(f"{where} 'start' has {start.shape[0]} values; 'x' has {x.shape[1]} columns.")
         return Reproduction(self.name, t, x, joints, start, check_settings(self.settings, f"{where} 'settings'"))
 
 
