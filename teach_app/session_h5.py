@@ -320,7 +320,7 @@ def _numbered(group: h5py.Group, where: str) -> list[str]:
     """Keys 0000, 0001, ... matching the group's 'count' attribute (so a deletion is noticed)."""
     keys = _keys(group, where, MAX_DEMONSTRATIONS)
     count = attr(group, "count", where, int)
-    if keys != [f"{i:04d}" for i in range(count)]:
+    if len(keys) != count or keys != [f"{i:04d}" for i in range(count)]:
         raise SessionError(f"{where} must hold {count} entries named 0000, 0001, ... in order; it "
                            f"holds {len(keys)}.")
     return keys
@@ -337,8 +337,12 @@ def _named(group: h5py.Group, key: str, where: str) -> list[str]:
 
 def read_demos(f: h5py.File, robot: str, budget: Budget) -> list[Demonstration]:
     dg = get(f, "demos", "group 'demos'", h5py.Group)
-    keys = _numbered(dg, "group 'demos'")
-    return [read_demo(dg[k], f"demonstration {int(k)}", robot, budget) for k in keys]
+    demos = [read_demo(dg[k], f"demonstration {int(k)}", robot, budget)
+             for k in _numbered(dg, "group 'demos'")]
+    uids = [d.uid for d in demos]
+    if len(set(uids)) != len(uids):
+        raise SessionError("group 'demos' holds two demonstrations with the same 'uid'.")
+    return demos
 
 
 def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Budget) -> None:
