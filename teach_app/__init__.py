@@ -13,7 +13,14 @@ Layers, bottom to top (a lower layer never imports a higher one)::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# The model's work is many small matrix products; a multi-threaded BLAS spends more time
+# synchronising its threads on those than computing (measured: Baum-Welch 4x slower on 2
+# cores). Takes effect when teach_app is imported before numpy; set the variable to override.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 __version__ = "0.1.0"
 

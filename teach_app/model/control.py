@@ -1,0 +1,264 @@
+"""Reproduction: GMR weighted by the HMM forward variable inside an acceleration controller.
+
+Everything a control step needs is precomputed once per model (and per landmark layout):
+the precision factors of the position blocks, and the per-state regressions stacked into one
+matrix, so that a step is a handful of small matmuls on a ``(B, ...)`` batch of start points.
+No factorisation happens inside a step, except the P x P solve of the product of Gaussians
+when several landmark frames are fused.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from teach_app.model.frames import TaskFrame
+from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
+from teach_app.model.hmm import HMM
+
+#: Added to the predicted state distribution so that a start point far from every state's
+#: successors still gets finite, normalisable weights (it then falls back to plain GMR).
+_PRED_FLOOR = 1e-300
+
+
+@dataclass
+class Rollout:
+    """A reproduction: ``x (n+1, P)`` positions, ``dx (n+1, P)`` velocities, ``h (n+1, K)`` the
+    forward variable of the first model, ``kp (n+1,)`` the position gain used at each step.
+    With several start points every array has a leading batch axis ``B``."""
+
+    x: np.ndarray
+    dx: np.ndarray
+    h: np.ndarray
+    kp: np.ndarray
+
+
+@dataclass
+class _StateBank:
+    """One model's states in world coordinates, arranged for a control step."""
+
+    priors: np.ndarray        # (K,)
+    trans: np.ndarray         # (K, K)
+    log_norm: np.ndarray      # (K,) log of the position densities' normalisers
+    w_x: np.ndarray           # (P, K * 2P): per state [precision factor | velocity regression^T]
+    c_x: np.ndarray           # (K * 2P,)
+    w_dx: np.ndarray          # (P, K * P): position-given-velocity regression^T
+    c_dx: np.ndarray          # (K * P,)
+    mu_x: np.ndarray          # (K, P)
+    cov_dx: np.ndarray        # (K, P, P) Cov[dx | x] per state
+    cov_x: np.ndarray         # (K, P, P) Cov[x | dx] per state
+    l_max: float              # best log-density the model can give a position
+    l_min: float              # worst over the workspace
+    inv_range: float          # 1 / (l_max - l_min)
+
+    @classmethod
+    def build(cls, model: HMM, pos: list[int], vel: list[int], l_range: tuple[float, float]) -> _StateBank:
+        k, p = len(model.means), len(pos)
+        mu_x = model.means[:, pos]
+        prec, log_det = precision_cholesky(model.covs[:, pos][:, :, pos])
+        a_v, b_v, cov_dx = regression(model.means, model.covs, pos, vel)
+        a_x, b_x, cov_x = regression(model.means, model.covs, vel, pos)
+        w_x = np.concatenate([prec, np.swapaxes(a_v, 1, 2)], axis=2)           # (K, P, 2P)
+        c_x = np.concatenate([-np.einsum("kp,kpq->kq", mu_x, prec), b_v], axis=1)  # (K, 2P)
+        return cls(
+            priors=model.priors.copy(), trans=model.trans.copy(),
+            log_norm=log_det - 0.5 * p * LOG_2PI,
+            w_x=np.ascontiguousarray(w_x.transpose(1, 0, 2).reshape(p, k * 2 * p)), c_x=c_x.reshape(-1),
+            w_dx=np.ascontiguousarray(np.swapaxes(a_x, 1, 2).transpose(1, 0, 2).reshape(p, k * p)),
+            c_dx=b_x.reshape(-1), mu_x=mu_x, cov_dx=cov_dx, cov_x=cov_x,
+            l_max=l_range[1], l_min=l_range[0], inv_range=1.0 / max(l_range[1] - l_range[0], 1e-12))
+
+    def weights(self, x: np.ndarray, h_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Forward variable ``h (B, K)``, per-state velocity estimates ``(B, K, P)`` and the
+        log-likelihood ``L(x) = max_k log N(x; mu_k^x, Sigma_k^x)`` ``(B,)`` at positions ``x (B, P)``."""
+        b, p = x.shape
+        s = x @ self.w_x
+        s += self.c_x
+        s = s.reshape(b, -1, 2, p)
+        z = s[:, :, 0]
+        log_n = np.einsum("bkp,bkp->bk", z, z)
+        log_n *= -0.5
+        log_n += self.log_norm
+        top = log_n.max(1)
+        log_n -= top[:, None]
+        like = np.exp(log_n, out=log_n)
+        h = np.repeat(self.priors[None], b, 0) if h_prev is None else h_prev @ self.trans
+        h += _PRED_FLOOR
+        h *= like
+        h /= h.sum(1)[:, None]
+        return h, s[:, :, 1], top
+
+
+def _log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarray, np.ndarray] | None,
+                          n_samples: int = 4096) -> tuple[float, float]:
+    """``(L_min, L_max)`` of L(x) = max_k log N(x; mu_k^x, Sigma_k^x): L_max at the best state's
+    centre, L_min over the workspace box (corners plus a seeded uniform sample)."""
+    mu = model.means[:, pos]
+    cov = model.covs[:, pos][:, :, pos]
+    prec, log_det = precision_cholesky(cov)
+    log_norm = log_det - 0.5 * len(pos) * LOG_2PI
+    if workspace is None:
+        # The demonstrations' box, approximated by the states' 2-sigma boxes, enlarged by half
+        # its size per axis (METHOD.md section 3).
+        sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+        lo, hi = (mu - 2 * sd).min(0), (mu + 2 * sd).max(0)
+        lo, hi = lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
+    else:
+        lo, hi = (np.asarray(w, dtype=np.float64) for w in workspace)
+    p = len(pos)
+    corners = lo + (hi - lo) * ((np.arange(2 ** p)[:, None] >> np.arange(p)) & 1)
+    inside = lo + (hi - lo) * np.random.default_rng(0).random((n_samples, p))
+    pts = np.concatenate([corners, inside])
+    z = np.einsum("nkp,kpq->nkq", pts[:, None, :] - mu[None], prec)
+    like = (log_norm[None] - 0.5 * np.einsum("nkq,nkq->nk", z, z)).max(1)
+    return float(like.min()), float(log_norm.max())
+
+
+class Reproducer:
+    """Reproductions of a learned motion from any start point.
+
+    Parameters
+    ----------
+    model : an :class:`HMM` over ``[position, velocity]``, or ``{frame_name: HMM}`` with
+        ``frames={frame_name: TaskFrame}`` giving each landmark's pose *for this reproduction*
+        (each model is learned on data expressed in its frame).
+    pos_dims, vel_dims : which model dimensions are the position and the velocity (P each).
+    dt : control period in seconds.
+    controller : "extended" (the paper's eq. 3-5, default) or "basic" (Euler on GMR velocity).
+    kp_max : largest position gain (1/s^2); default: half the largest gain for which every
+        state's discretised closed loop is stable.
+    kv : velocity gain (1/s); default ``1/dt`` as in the paper.
+    position_target : "conditional" (the paper: x_hat = E[x | dx]) or "mean" (sum_i h_i mu_i^x).
+    workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
+    """
+
+    def __init__(self, model: HMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
+                 controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
+                 kv: float | None = None, position_target: str = "conditional",
+                 workspace: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        if controller not in ("extended", "basic"):
+            raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
+        if position_target not in ("conditional", "mean"):
+            raise ValueError(f"position_target must be 'conditional' or 'mean', got {position_target!r}")
+        if not dt > 0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        self.pos_dims, self.vel_dims = [int(i) for i in pos_dims], [int(i) for i in vel_dims]
+        if len(self.pos_dims) != len(self.vel_dims):
+            raise ValueError("pos_dims and vel_dims must have the same length")
+        self.dt, self.controller, self.position_target = float(dt), controller, position_target
+        self.kv = 1.0 / self.dt if kv is None else float(kv)
+        if isinstance(model, HMM):
+            models, frames = {"world": model}, {"world": TaskFrame.identity(len(self.pos_dims))}
+        else:
+            models = dict(model)
+            if frames is None or set(frames) != set(models):
+                raise ValueError("with several models, frames must give a TaskFrame for each model's name: "
+                                 f"models {sorted(models)}, frames {sorted(frames or {})}")
+        self.models = models
+        self.frames = dict(frames)
+        self.kp_max = self._default_kp_max() if kp_max is None else float(kp_max)
+        self._banks = [
+            _StateBank.build(self.frames[name].model_to_world(m, self.pos_dims, self.vel_dims),
+                             self.pos_dims, self.vel_dims,
+                             _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None))
+            for name, m in models.items()]
+
+    def _default_kp_max(self) -> float:
+        from teach_app.model.analysis import max_stable_kp
+
+        bounds = [max_stable_kp(m.means, m.covs, self.pos_dims, self.vel_dims, kv=self.kv, dt=self.dt)
+                  for m in self.models.values()]
+        return 0.5 * float(min(bounds))
+
+    # -- rollouts ----------------------------------------------------------------------------
+    def rollout(self, x0: np.ndarray, n_steps: int, *, dx0: np.ndarray | None = None,
+                perturb: Mapping[int, np.ndarray] | None = None) -> Rollout:
+        """Reproduce from ``x0 (P,)`` (or ``(B, P)`` start points at once) for ``n_steps`` steps.
+
+        ``dx0`` defaults to zero. ``perturb`` maps a step index to a displacement ``(P,)`` or
+        ``(B, P)`` added to the position at that step, before that step's command.
+        """
+        x0 = np.asarray(x0, dtype=np.float64)
+        single = x0.ndim == 1
+        x = np.atleast_2d(x0).copy()
+        b, p = x.shape
+        if p != len(self.pos_dims):
+            raise ValueError(f"start points have {p} coordinates; the model has P = {len(self.pos_dims)}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("start point contains NaN or inf")
+        dx = np.zeros_like(x) if dx0 is None else np.broadcast_to(np.asarray(dx0, dtype=np.float64), x.shape).copy()
+        perturb = {int(k): np.asarray(v, dtype=np.float64) for k, v in (perturb or {}).items()}
+        xs, dxs = np.empty((n_steps + 1, b, p)), np.empty((n_steps + 1, b, p))
+        hs_out = np.empty((n_steps + 1, b, len(self._banks[0].priors)))
+        kps = np.zeros((n_steps + 1, b))
+        step = self._single_step if len(self._banks) == 1 else self._fused_step
+        hs: list[np.ndarray | None] = [None] * len(self._banks)
+        extended = self.controller == "extended"
+        dt, kv, kp_max = self.dt, self.kv, self.kp_max
+        for t in range(n_steps + 1):
+            if t in perturb:
+                x = x + perturb[t]
+            vel, pos, fraction, hs = step(x, dx, hs)
+            if not extended:
+                dx = vel
+            xs[t], dxs[t], hs_out[t] = x, dx, hs[0]
+            if t == n_steps:
+                break
+            if extended:
+                kp = kp_max * fraction
+                kps[t] = kp
+                # Semi-implicit Euler: with kv = 1/dt and kp = 0 this is exactly the basic one.
+                dx = dx + dt * ((vel - dx) * kv + (pos - x) * kp[:, None])
+            x = x + dt * dx
+        if extended:
+            kps[n_steps] = kp_max * fraction
+        out = Rollout(xs.transpose(1, 0, 2), dxs.transpose(1, 0, 2), hs_out.transpose(1, 0, 2), kps.T)
+        if single:
+            out = Rollout(out.x[0], out.dx[0], out.h[0], out.kp[0])
+        return out
+
+    def _single_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None]):
+        bank = self._banks[0]
+        h, state_vel, like = bank.weights(x, hs[0])
+        vel = np.matmul(h[:, None, :], state_vel)[:, 0]
+        pos = np.matmul(h[:, None, :], self._state_positions(bank, dx))[:, 0]
+        return vel, pos, _gain_fraction(bank, like), [h]
+
+    def _state_positions(self, bank: _StateBank, dx: np.ndarray) -> np.ndarray:
+        if self.position_target == "conditional":
+            return (dx @ bank.w_dx + bank.c_dx).reshape(len(dx), -1, dx.shape[1])
+        return np.broadcast_to(bank.mu_x, (len(dx),) + bank.mu_x.shape)
+
+    def _fused_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None]):
+        """Every frame's GMR as a Gaussian in the world, fused by a product of Gaussians. The gain
+        follows the frame that explains the position best (the smallest fraction)."""
+        vel_means, vel_covs, pos_means, pos_covs, fractions, new_h = [], [], [], [], [], []
+        for bank, h_prev in zip(self._banks, hs):
+            h, state_vel, like = bank.weights(x, h_prev)
+            state_pos = self._state_positions(bank, dx)
+            vel = np.einsum("bk,bkp->bp", h, state_vel)
+            pos = np.einsum("bk,bkp->bp", h, state_pos)
+            vel_means.append(vel)
+            pos_means.append(pos)
+            vel_covs.append(_mixture_cov(h, state_vel, vel, bank.cov_dx))
+            pos_covs.append(_mixture_cov(h, state_pos, pos, bank.cov_x))
+            fractions.append(_gain_fraction(bank, like))
+            new_h.append(h)
+        vel, _ = product(np.stack(vel_means, 1), np.stack(vel_covs, 1))
+        pos, _ = product(np.stack(pos_means, 1), np.stack(pos_covs, 1))
+        return vel, pos, np.min(fractions, axis=0), new_h
+
+
+def _gain_fraction(bank: _StateBank, like: np.ndarray) -> np.ndarray:
+    """(L_max - L(x)) / (L_max - L_min) clipped to [0, 1]: 0 on a state's centre, 1 far away."""
+    fraction = (bank.l_max - like) * bank.inv_range
+    return np.minimum(np.maximum(fraction, 0.0, out=fraction), 1.0, out=fraction)
+
+
+def _mixture_cov(h: np.ndarray, state_means: np.ndarray, mean: np.ndarray, state_covs: np.ndarray) -> np.ndarray:
+    """Moment-matched covariance ``(B, P, P)`` of a mixture with weights ``h (B, K)``."""
+    second = np.einsum("bk,kpq->bpq", h, state_covs) + np.einsum("bk,bkp,bkq->bpq", h, state_means, state_means)
+    cov = second - np.einsum("bp,bq->bpq", mean, mean)
+    return 0.5 * (cov + np.swapaxes(cov, 1, 2))

@@ -1,0 +1,102 @@
+"""Demonstrations packed once for Baum-Welch: checked, centred, with their quadratic features.
+
+With ``x0 = x - centre`` and the ``D(D+1)/2`` products ``x0_a x0_b`` (a <= b) kept per sample,
+both the E-step's Mahalanobis distances and the M-step's second moments become one BLAS
+matmul over all samples and states, instead of a pass per state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from teach_app.model.forward_backward import Batch
+
+
+def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> list[np.ndarray]:
+    """Demonstrations as float64 ``(T_m, D)`` arrays; a ``ValueError`` says what is wrong."""
+    if isinstance(demos, np.ndarray) and demos.ndim == 2:
+        demos = [demos]
+    out = [np.asarray(d, dtype=np.float64) for d in demos]
+    if not out:
+        raise ValueError("no demonstrations given: pass a list of (T, D) arrays")
+    for i, d in enumerate(out):
+        if d.ndim != 2 or d.shape[0] < 1 or d.shape[1] < 1:
+            raise ValueError(f"demonstration {i} has shape {d.shape}; expected (T, D) with T >= 1")
+        if not np.all(np.isfinite(d)):
+            raise ValueError(f"demonstration {i} contains NaN or inf: remove or interpolate those samples")
+    dims = {d.shape[1] for d in out}
+    if len(dims) != 1:
+        raise ValueError(f"demonstrations have different dimensions {sorted(dims)}; all must share D")
+    if n_features is not None and out[0].shape[1] != n_features:
+        raise ValueError(f"demonstrations have D = {out[0].shape[1]} but the model has D = {n_features}")
+    return out
+
+
+def variances(x: np.ndarray) -> np.ndarray:
+    """Per-dimension variance of the data ``(D,)``, a constant coordinate floored relative to the
+    others so that regularisation never leaves a zero on the diagonal."""
+    var = x.var(0)
+    top = var.max()
+    if top <= 0:
+        raise ValueError("every coordinate of the demonstrations is constant: nothing to learn")
+    return np.maximum(var, 1e-9 * top)
+
+
+@dataclass
+class DemoSet:
+    """``x (N, D)`` all samples in order, ``x0 = x - centre``, ``quad (N, D(D+1)/2)`` the
+    products ``x0_a x0_b`` for ``a <= b`` (indices ``upper``), and the sequences' ``batch``."""
+
+    x: np.ndarray
+    centre: np.ndarray
+    x0: np.ndarray
+    quad: np.ndarray
+    upper: tuple[np.ndarray, np.ndarray]
+    batch: Batch
+
+    @classmethod
+    def pack(cls, demos: Sequence[np.ndarray], n_features: int | None = None) -> DemoSet:
+        demos = check_demos(demos, n_features)
+        x = np.concatenate(demos)
+        centre = x.mean(0)
+        x0 = x - centre
+        upper = np.triu_indices(x.shape[1])
+        return cls(x, centre, x0, x0[:, upper[0]] * x0[:, upper[1]], upper,
+                   Batch.from_lengths(np.array([len(d) for d in demos])))
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.x)
+
+    def split(self, rows: np.ndarray) -> list[np.ndarray]:
+        """Rows in sample order -> one array per demonstration."""
+        return np.split(rows, np.cumsum(self.batch.lengths)[:-1])
+
+    def log_density(self, means: np.ndarray, prec: np.ndarray, log_det: np.ndarray) -> np.ndarray:
+        """``log N(x_n; mu_k, Sigma_k)`` ``(N, K)`` from precision factors ``prec (K, D, D)``
+        (``prec prec^T = Sigma^-1``) and their log-determinants ``(K,)``."""
+        d = self.x.shape[1]
+        precision = prec @ np.swapaxes(prec, 1, 2)
+        m0 = means - self.centre
+        pm = np.einsum("kde,ke->kd", precision, m0)
+        # x0' P x0 over the upper triangle: off-diagonal products count twice.
+        weights = np.where(self.upper[0] == self.upper[1], 1.0, 2.0)
+        quad = self.quad @ (precision[:, self.upper[0], self.upper[1]] * weights).T
+        maha = quad - 2.0 * (self.x0 @ pm.T) + np.einsum("kd,kd->k", pm, m0)[None]
+        return -0.5 * np.maximum(maha, 0.0) + log_det[None] - 0.5 * d * np.log(2.0 * np.pi)
+
+    def moments(self, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Weights ``(K,)``, means ``(K, D)`` and covariances ``(K, D, D)`` of the samples under
+        responsibilities ``gamma (N, K)`` (states with no weight get zeros)."""
+        weight = gamma.sum(0)
+        safe = np.where(weight > 0, weight, 1.0)
+        m0 = (gamma.T @ self.x0) / safe[:, None]
+        upper = (gamma.T @ self.quad) / safe[:, None]
+        k, d = m0.shape
+        second = np.zeros((k, d, d))
+        second[:, self.upper[0], self.upper[1]] = upper
+        second[:, self.upper[1], self.upper[0]] = upper
+        return weight, m0 + self.centre, second - np.einsum("kd,ke->kde", m0, m0)

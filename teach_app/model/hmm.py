@@ -1,0 +1,216 @@
+"""A continuous HMM with full-covariance Gaussian states, learned by Baum-Welch.
+
+Demonstrations are a sequence of ``(T_m, D)`` arrays of different lengths; they are never
+concatenated without their boundaries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from scipy.cluster.vq import kmeans2
+
+from teach_app.model.demos import DemoSet, check_demos, variances
+from teach_app.model.forward_backward import Posteriors, forward, forward_backward
+from teach_app.model.gaussian import log_density_prec, precision_cholesky
+
+#: Probability added to every transition and prior at initialisation: a hard zero stays zero
+#: under Baum-Welch, and then a second chain (a motion alternative) could never be learned.
+TRANS_FLOOR = 1e-3
+
+
+class HMM:
+    """Hidden Markov Model with ``n_states`` full-covariance Gaussian states.
+
+    Parameters
+    ----------
+    n_states : number of states K.
+    max_iter : maximum number of Baum-Welch iterations.
+    tol : stop when the log-likelihood gain *per sample* falls below this (unit-free).
+    reg : ``reg * diag(var(data))`` is added to every covariance at every M-step; 0 allows none.
+    init : "kbins" (cut every demonstration in K equal time segments), "kmeans", or
+        "params" (continue from the current parameters, e.g. those of :meth:`from_params`).
+    left_to_right : keep hard zeros below the diagonal and beyond the next state
+        (no motion alternatives then); the default starts left-to-right but ergodic.
+    random_state : seed for k-means and for re-seeding empty states.
+
+    Learned attributes: ``priors (K,)``, ``trans (K, K)`` (rows sum to one), ``means (K, D)``,
+    ``covs (K, D, D)``, ``log_likelihoods_`` (one per iteration), ``n_iter_``, ``converged_``.
+    """
+
+    def __init__(self, n_states: int, *, max_iter: int = 100, tol: float = 1e-5, reg: float = 1e-3,
+                 init: str = "kbins", left_to_right: bool = False, random_state: int = 0) -> None:
+        if int(n_states) < 1:
+            raise ValueError(f"n_states must be at least 1, got {n_states}")
+        if init not in ("kbins", "kmeans", "params"):
+            raise ValueError(f"init must be 'kbins', 'kmeans' or 'params', got {init!r}")
+        if reg < 0:
+            raise ValueError(f"reg must be >= 0, got {reg}")
+        self.n_states = int(n_states)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.reg = float(reg)
+        self.init = init
+        self.left_to_right = bool(left_to_right)
+        self.random_state = random_state
+        self.log_likelihoods_: list[float] = []
+        self.n_iter_ = 0
+        self.converged_ = False
+
+    # -- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_params(cls, priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                    **hmm_kwargs) -> HMM:
+        """An HMM with the given parameters (``priors (K,)``, ``trans (K, K)``, ``means (K, D)``,
+        ``covs (K, D, D)``), ready to score, reproduce, or refine with :meth:`em_step`."""
+        means = np.atleast_2d(np.asarray(means, dtype=np.float64))
+        k, d = means.shape
+        model = cls(k, **hmm_kwargs)
+        model.priors = np.asarray(priors, dtype=np.float64).reshape(k).copy()
+        model.trans = np.asarray(trans, dtype=np.float64).reshape(k, k).copy()
+        model.means = means.copy()
+        model.covs = np.asarray(covs, dtype=np.float64).reshape(k, d, d).copy()
+        for name in ("priors", "trans", "means", "covs"):
+            if not np.all(np.isfinite(getattr(model, name))):
+                raise ValueError(f"{name} contains NaN or inf")
+        if np.any(model.priors < 0) or not np.isclose(model.priors.sum(), 1.0):
+            raise ValueError("priors must be non-negative and sum to 1")
+        if np.any(model.trans < 0) or not np.allclose(model.trans.sum(1), 1.0):
+            raise ValueError("every row of trans must be non-negative and sum to 1")
+        precision_cholesky(model.covs)  # raises if a covariance is not positive definite
+        return model
+
+    @property
+    def n_features(self) -> int:
+        return self.means.shape[1]
+
+    @property
+    def n_parameters(self) -> int:
+        """Free parameters: K-1 priors, K(K-1) transitions, K D means, K D(D+1)/2 covariances."""
+        k, d = self.n_states, self.n_features
+        return (k - 1) + k * (k - 1) + k * d + k * d * (d + 1) // 2
+
+    # -- the E-step -----------------------------------------------------------------------
+    def _pack(self, demos: Sequence[np.ndarray]) -> DemoSet:
+        return DemoSet.pack(demos, self.means.shape[1] if hasattr(self, "means") else None)
+
+    def _emissions(self, data: DemoSet) -> np.ndarray:
+        return data.log_density(self.means, *precision_cholesky(self.covs))
+
+    def _expect(self, data: DemoSet) -> Posteriors:
+        return forward_backward(self._emissions(data), self.priors, self.trans, data.batch)
+
+    def score(self, demos: Sequence[np.ndarray]) -> float:
+        """Total log-likelihood of the demonstrations."""
+        data = self._pack(demos)
+        return float(forward(self._emissions(data), self.priors, self.trans, data.batch)[1].sum())
+
+    def posteriors(self, demos: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """State posteriors ``gamma`` of every demonstration, a list of ``(T_m, K)``."""
+        data = self._pack(demos)
+        return data.split(self._expect(data).gamma)
+
+    def bic(self, demos: Sequence[np.ndarray]) -> float:
+        """``-2 log L + n_params log N`` with N the number of samples."""
+        data = self._pack(demos)
+        log_lik = forward(self._emissions(data), self.priors, self.trans, data.batch)[1].sum()
+        return float(-2.0 * log_lik + self.n_parameters * np.log(data.n_samples))
+
+    # -- learning -------------------------------------------------------------------------
+    def em_step(self, demos: Sequence[np.ndarray]) -> float:
+        """One Baum-Welch iteration in place; returns the log-likelihood *before* it."""
+        data = self._pack(demos)
+        return self._em_step(data, self.reg * variances(data.x))
+
+    def _em_step(self, data: DemoSet, reg_diag: np.ndarray) -> float:
+        post = self._expect(data)
+        weight, means, covs = data.moments(post.gamma)
+        covs = 0.5 * (covs + np.swapaxes(covs, 1, 2)) + np.diag(reg_diag)[None]
+        empty = weight < 1e-10 * data.n_samples
+        if np.any(empty):
+            means, covs = self._reseed(data.x, means, covs, empty, reg_diag)
+        rows = post.xi_sum.sum(1, keepdims=True)
+        self.trans = np.where(rows > 0, post.xi_sum / np.where(rows > 0, rows, 1.0), self.trans)
+        self.priors = post.first.sum(0) / post.first.sum()
+        self.means, self.covs = means, covs
+        return float(post.log_likelihood.sum())
+
+    def _reseed(self, x: np.ndarray, means: np.ndarray, covs: np.ndarray, empty: np.ndarray,
+                reg_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # An empty state moves to the samples the model explains worst, with the data's spread.
+        full = ~empty
+        worst = np.argsort(log_density_prec(x, means[full], *precision_cholesky(covs[full])).max(1))
+        spread = np.atleast_2d(np.cov(x.T)) + np.diag(reg_diag + 1e-12 * variances(x))
+        for rank, k in enumerate(np.flatnonzero(empty)):
+            means[k] = x[worst[rank % len(worst)]]
+            covs[k] = spread / self.n_states
+        return means, covs
+
+    def fit(self, demos: Sequence[np.ndarray], *, callback: Callable[[int, float], None] | None = None) -> HMM:
+        """Initialise (unless ``init="params"``), then run Baum-Welch until the per-sample
+        log-likelihood gain is below ``tol`` or ``max_iter`` iterations are done.
+
+        ``callback(iteration, log_likelihood)`` is called after every iteration (progress bars).
+        """
+        data = self._pack(demos) if self.init == "params" else DemoSet.pack(demos)
+        distinct = len(np.unique(data.x, axis=0))
+        if self.n_states > distinct:
+            raise ValueError(f"n_states={self.n_states} exceeds the {distinct} distinct samples of the "
+                             "demonstrations: use fewer states or more demonstrations")
+        reg_diag = self.reg * variances(data.x)
+        if self.init != "params":
+            self._initialise(data, reg_diag)
+        elif not hasattr(self, "means"):
+            raise ValueError('init="params" continues from given parameters: build the model with '
+                             "HMM.from_params(...) or fit it once first")
+        self.log_likelihoods_, self.converged_ = [], False
+        for self.n_iter_ in range(1, self.max_iter + 1):
+            ll = self._em_step(data, reg_diag)
+            self.log_likelihoods_.append(ll)
+            if callback is not None:
+                callback(self.n_iter_, ll)
+            if len(self.log_likelihoods_) > 1 and (ll - self.log_likelihoods_[-2]) / data.n_samples < self.tol:
+                self.converged_ = True
+                break
+        if not all(np.all(np.isfinite(getattr(self, a))) for a in ("priors", "trans", "means", "covs")):
+            raise ValueError("Baum-Welch diverged to non-finite parameters: increase `reg` or use fewer states")
+        return self
+
+    def _initialise(self, data: DemoSet, reg_diag: np.ndarray) -> None:
+        k, x = self.n_states, data.x
+        lengths = data.batch.lengths
+        if self.init == "kbins":
+            labels = np.concatenate([np.minimum((np.arange(n) * k) // n, k - 1) for n in lengths])
+        else:
+            _, labels = kmeans2(x / np.sqrt(variances(x)), k, minit="++", seed=self.random_state)
+        floor = 1e-3 * variances(x)  # init only: keeps a rank-deficient segment usable
+        d = x.shape[1]
+        means, covs = np.empty((k, d)), np.empty((k, d, d))
+        for i in range(k):
+            members = x[labels == i]
+            if len(members) == 0:
+                members = x
+            means[i] = members.mean(0)
+            centred = members - means[i]
+            covs[i] = centred.T @ centred / len(members) + np.diag(np.maximum(reg_diag, floor))
+        self.means, self.covs = means, covs
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self.priors, self.trans = self._initial_chain(labels, starts)
+
+    def _initial_chain(self, labels: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = self.n_states
+        ends = np.zeros(len(labels), dtype=bool)
+        ends[starts[1:] - 1] = True
+        ends[-1] = True
+        counts = np.zeros((k, k))
+        np.add.at(counts, (labels[:-1][~ends[:-1]], labels[1:][~ends[:-1]]), 1.0)
+        first = np.bincount(labels[starts], minlength=k).astype(float)
+        if self.left_to_right:
+            allowed = np.eye(k) + np.eye(k, k=1)
+            counts = (counts + TRANS_FLOOR) * allowed
+            first = np.eye(k)[0]
+        else:
+            counts += TRANS_FLOOR * np.maximum(counts.sum(1, keepdims=True), 1.0)
+            first = first + TRANS_FLOOR * first.sum()
+        return first / first.sum(), counts / counts.sum(1, keepdims=True)
