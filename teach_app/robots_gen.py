@@ -258,19 +258,20 @@ def hoap3_urdf() -> str:
     w.link("base_link")
     w.link("pelvis", [box((0.08, 0.13, 0.06), "hoap_blue", (-0.035, 0, -0.04))], mass=0.417, radius=0.05)
     w.joint("base_to_pelvis", "base_link", "pelvis", HOAP3_TORSO)
-    w.link("torso", [box((0.1, 0.18, 0.14), "hoap_white", (-0.035, 0, 0.075)),
+    w.link("torso", [box((0.1, 0.18, 0.15), "hoap_white", (-0.035, 0, 0.08)),
                      box((0.03, 0.12, 0.08), "hoap_blue", (0.022, 0, 0.07)),
-                     box((0.07, 0.2, 0.03), "hoap_dark", (-0.035, 0, 0.13)),
+                     box((0.07, 0.2, 0.03), "hoap_dark", (-0.035, 0, 0.14)),
                      cylinder(0.03, 0.03, "hoap_dark", (-0.035, 0, 0.0))], mass=3.26, com=(-0.035, 0, 0.07), radius=0.08)
     w.joint("waist_pitch", "pelvis", "torso")
-    w.link("neck_yaw_link", [cylinder(0.015, 0.05, "hoap_dark", (0, 0, -0.02))])
+    w.link("neck_yaw_link", [cylinder(0.02, 0.08, "hoap_dark", (0, 0, -0.035))])
     w.joint("head_torsion", "torso", "neck_yaw_link", HOAP3_NECK)
     w.link("neck_pitch_link", [along_y(0.014, 0.03, "hoap_dark")])
     w.joint("head_pitch", "neck_yaw_link", "neck_pitch_link")
-    w.link("head", [box((0.085, 0.1, 0.08), "hoap_white", (0.005, 0, 0.05)),
-                    box((0.02, 0.09, 0.035), "hoap_eye", (0.045, 0, 0.055)),
-                    sphere(0.01, "steel", (0.055, 0.022, 0.055)), sphere(0.01, "steel", (0.055, -0.022, 0.055))],
-           mass=0.3, com=(0, 0, 0.05), radius=0.05)
+    # About 0.60 m tall in all: the head's top at 0.60 m when standing.
+    w.link("head", [box((0.085, 0.1, 0.08), "hoap_white", (0.005, 0, 0.03)),
+                    box((0.02, 0.09, 0.035), "hoap_eye", (0.045, 0, 0.035)),
+                    sphere(0.01, "steel", (0.055, 0.022, 0.035)), sphere(0.01, "steel", (0.055, -0.022, 0.035))],
+           mass=0.3, com=(0, 0, 0.03), radius=0.05)
     w.joint("head_roll", "neck_pitch_link", "head")
     for side, sign in (("right", -1), ("left", 1)):
         _hoap3_arm(w, side, sign)

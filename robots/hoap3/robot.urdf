@@ -27,9 +27,9 @@
       <mass value="3.26"/>
       <inertia ixx="0.0083456" ixy="0" ixz="0" iyy="0.0083456" iyz="0" izz="0.0083456"/>
     </inertial>
-    <visual><origin xyz="-0.035 0 0.075" rpy="0 0 0"/><geometry><box size="0.1 0.18 0.14"/></geometry><material name="hoap_white"/></visual>
+    <visual><origin xyz="-0.035 0 0.08" rpy="0 0 0"/><geometry><box size="0.1 0.18 0.15"/></geometry><material name="hoap_white"/></visual>
     <visual><origin xyz="0.022 0 0.07" rpy="0 0 0"/><geometry><box size="0.03 0.12 0.08"/></geometry><material name="hoap_blue"/></visual>
-    <visual><origin xyz="-0.035 0 0.13" rpy="0 0 0"/><geometry><box size="0.07 0.2 0.03"/></geometry><material name="hoap_dark"/></visual>
+    <visual><origin xyz="-0.035 0 0.14" rpy="0 0 0"/><geometry><box size="0.07 0.2 0.03"/></geometry><material name="hoap_dark"/></visual>
     <visual><origin xyz="-0.035 0 0" rpy="0 0 0"/><geometry><cylinder radius="0.03" length="0.03"/></geometry><material name="hoap_dark"/></visual>
   </link>
   <joint name="waist_pitch" type="fixed">
@@ -38,7 +38,7 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
   </joint>
   <link name="neck_yaw_link">
-    <visual><origin xyz="0 0 -0.02" rpy="0 0 0"/><geometry><cylinder radius="0.015" length="0.05"/></geometry><material name="hoap_dark"/></visual>
+    <visual><origin xyz="0 0 -0.035" rpy="0 0 0"/><geometry><cylinder radius="0.02" length="0.08"/></geometry><material name="hoap_dark"/></visual>
   </link>
   <joint name="head_torsion" type="fixed">
     <parent link="torso"/>
@@ -55,14 +55,14 @@
   </joint>
   <link name="head">
     <inertial>
-      <origin xyz="0 0 0.05" rpy="0 0 0"/>
+      <origin xyz="0 0 0.03" rpy="0 0 0"/>
       <mass value="0.3"/>
       <inertia ixx="0.0003" ixy="0" ixz="0" iyy="0.0003" iyz="0" izz="0.0003"/>
     </inertial>
-    <visual><origin xyz="0.005 0 0.05" rpy="0 0 0"/><geometry><box size="0.085 0.1 0.08"/></geometry><material name="hoap_white"/></visual>
-    <visual><origin xyz="0.045 0 0.055" rpy="0 0 0"/><geometry><box size="0.02 0.09 0.035"/></geometry><material name="hoap_eye"/></visual>
-    <visual><origin xyz="0.055 0.022 0.055" rpy="0 0 0"/><geometry><sphere radius="0.01"/></geometry><material name="steel"/></visual>
-    <visual><origin xyz="0.055 -0.022 0.055" rpy="0 0 0"/><geometry><sphere radius="0.01"/></geometry><material name="steel"/></visual>
+    <visual><origin xyz="0.005 0 0.03" rpy="0 0 0"/><geometry><box size="0.085 0.1 0.08"/></geometry><material name="hoap_white"/></visual>
+    <visual><origin xyz="0.045 0 0.035" rpy="0 0 0"/><geometry><box size="0.02 0.09 0.035"/></geometry><material name="hoap_eye"/></visual>
+    <visual><origin xyz="0.055 0.022 0.035" rpy="0 0 0"/><geometry><sphere radius="0.01"/></geometry><material name="steel"/></visual>
+    <visual><origin xyz="0.055 -0.022 0.035" rpy="0 0 0"/><geometry><sphere radius="0.01"/></geometry><material name="steel"/></visual>
   </link>
   <joint name="head_roll" type="fixed">
     <parent link="neck_pitch_link"/>
