@@ -15,6 +15,7 @@ order differs from yourdfpy's); ``joint_names`` is the order sessions store.
 from __future__ import annotations
 
 import copy
+import math
 import threading
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -349,9 +350,10 @@ class Rig:
                 elif m == "pose":
                     tasks["orientation"].R_world_frame = target[:3, :3]
             done = self._iterate(checked, modes, n_iter) if checked else 0
-            best_q, best_cost = self._clipped_q(), self._cost(checked, modes)
+            best_q = self._clipped_q()
+            best = self._measure(checked, modes)
             attempts: list[np.ndarray] = []
-            if best_cost > RESTART_TOLERANCE:
+            if best[0] > RESTART_TOLERANCE:
                 # A miss may be a trap, not the reach: HOAP-3's elbow stops at +1 deg, just past
                 # straight, where the gradient to re-bend vanishes. Retry once from halfway to
                 # the ready pose; then, on request, from fixed seeds (far jumps from a cold start).
@@ -359,16 +361,16 @@ class Rig:
             for seed in attempts:
                 robot.state.q[self._ik_idx] = seed
                 done += self._iterate(checked, modes, n_iter)
-                cost = self._cost(checked, modes)
+                q, measured = self._clipped_q(), self._measure(checked, modes)
                 # Only a clear gain (1 mm) is worth leaving the current branch for.
-                if cost < best_cost - ESCAPE_GAIN:
-                    best_q, best_cost = self._clipped_q(), cost
-                if best_cost <= RESTART_TOLERANCE:
+                if measured[0] < best[0] - ESCAPE_GAIN:
+                    best_q, best = q, measured
+                if best[0] <= RESTART_TOLERANCE:
                     break
-            robot.state.q[self._ik_idx] = best_q
-            robot.update_kinematics()
-            poses = {name: robot.get_T_world_frame(frame) for name, frame in self._frames.items()}
-        errors, angle_errors = self._errors(checked, modes, poses)
+            if attempts:
+                robot.state.q[self._ik_idx] = best_q
+                robot.update_kinematics()
+        _, poses, errors, angle_errors = best
         return IKResult(self.q_dict(best_q), errors, angle_errors, poses, done)
 
     def _clipped_q(self) -> np.ndarray:
@@ -381,9 +383,14 @@ class Rig:
         return q
 
     def _cost(self, goals: dict[str, np.ndarray], modes: dict[str, str]) -> float:
-        poses = {name: self._ik_robot.get_T_world_frame(self._frames[name]) for name in goals}
+        return self._measure(goals, modes)[0]
+
+    def _measure(self, goals: dict[str, np.ndarray], modes: dict[str, str]
+                 ) -> tuple[float, dict[str, np.ndarray], dict[str, float], dict[str, float]]:
+        """(cost, every effector's pose, position errors, angle errors) of the IK state."""
+        poses = {name: self._ik_robot.get_T_world_frame(frame) for name, frame in self._frames.items()}
         errors, angles = self._errors(goals, modes, poses)
-        return sum(errors.values()) + NORMAL_WEIGHT * sum(angles.values())
+        return sum(errors.values()) + NORMAL_WEIGHT * sum(angles.values()), poses, errors, angles
 
     def _errors(self, goals: dict[str, np.ndarray], modes: dict[str, str],
                 poses: dict[str, np.ndarray]) -> tuple[dict[str, float], dict[str, float]]:
@@ -391,18 +398,17 @@ class Rig:
         errors, angle_errors = {}, {}
         for name, target in goals.items():
             reached = poses[name]
-            if target.shape == (3,):
-                errors[name], angle_errors[name] = float(np.linalg.norm(reached[:3, 3] - target)), 0.0
-                continue
-            errors[name] = float(np.linalg.norm(reached[:3, 3] - target[:3, 3]))
-            if modes[name] == "normal":
+            d = reached[:3, 3] - (target if target.shape == (3,) else target[:3, 3])
+            errors[name] = math.sqrt(float(d @ d))
+            mode = "position" if target.shape == (3,) else modes[name]
+            if mode == "normal":
                 n = self.effector_specs[name].normal
-                cos = np.dot(reached[:3, :3] @ n, target[:3, :3] @ n)
-            elif modes[name] == "pose":
-                cos = (np.trace(target[:3, :3].T @ reached[:3, :3]) - 1.0) / 2.0
+                cos = float((reached[:3, :3] @ n) @ (target[:3, :3] @ n))
+            elif mode == "pose":
+                cos = (float(np.sum(target[:3, :3] * reached[:3, :3])) - 1.0) / 2.0
             else:
                 cos = 1.0
-            angle_errors[name] = float(np.arccos(np.clip(cos, -1.0, 1.0)))
+            angle_errors[name] = math.acos(min(1.0, max(-1.0, cos)))
         return errors, angle_errors
 
 
