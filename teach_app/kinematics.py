@@ -1,10 +1,10 @@
-"""IK rigs and FK of the robots in ``robots/<name>/`` (placo), in the rig's world frame.
+"""IK rigs and FK of the robots in ``robots/<name>/`` (placo), in the rig's world frame::
 
-    >>> rig = load_rig("wam")
-    >>> poses = rig.fk(rig.ready_q)                      # {"racket": (4, 4)}
-    >>> target = poses["racket"].copy(); target[2, 3] += 0.05
-    >>> result = rig.solve({"racket": target})           # warm-starts from the last solution
-    >>> result.q["j4"], result.errors["racket"]          # rad, metres
+    rig = load_rig("wam")
+    poses = rig.fk(rig.ready_q)                      # {"racket": (4, 4)}
+    target = poses["racket"].copy(); target[2, 3] += 0.05
+    result = rig.solve({"racket": target})           # warm-starts from the last solution
+    result.q["j4"], result.errors["racket"]          # rad, metres
 
 The world frame is the scene's floor (see the robot's rig.toml): the WAM's base_link sits on
 its pedestal at z = 0.75 m, HOAP-3's base_link is the floor below its hips. ``fk``, ``solve``,
