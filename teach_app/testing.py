@@ -22,10 +22,11 @@ after its first ``ViewerCameraMessage``; ``ReplayDoneMessage`` ends the initial 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import uuid as uuid_module
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import msgspec.msgpack
@@ -383,3 +384,17 @@ class HeadlessClient:
             doomed |= extra
         for u in doomed:
             self._gui.pop(u, None)
+
+
+@contextlib.contextmanager
+def running_app(**options: Any) -> Iterator[Any]:
+    """A :class:`~teach_app.server.app.TeachingServer` on an ephemeral port for a script or a
+    test; closed (autosaved, stopped) on exit. ``options`` go to the server, e.g.
+    ``robot="wam", new=True, sessions_dir=tmp``."""
+    from teach_app.server.app import TeachingServer
+
+    app = TeachingServer(port=0, **options)
+    try:
+        yield app
+    finally:
+        app.close()

@@ -1,0 +1,115 @@
+"""Where the server's sessions live: the sessions folder, examples, saves and autosaves.
+
+A session opened from a shipped example is a template: saving or autosaving never writes
+into the example; the first autosave of a session without a file of its own creates
+``<robot>-<date>-<time>.h5`` in the sessions folder.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from teach_app import SESSIONS_DIR
+from teach_app.session import (
+    Session, SessionError, autosave, load_session, resolve_session_path, save_session,
+    session_from_bytes, session_to_bytes,
+)
+
+#: Example session shipped per robot (by the experiments), looked up in the sessions folders.
+SHIPPED_EXAMPLES = {"wam": "wam_strokes.h5", "hoap3": "hoap3_feeding.h5"}
+
+
+class SessionStore:
+    """Session files of one server.
+
+    Args:
+        sessions_dir: folder for saves, autosaves and the generated example sessions.
+    """
+
+    def __init__(self, sessions_dir: str | Path = SESSIONS_DIR) -> None:
+        self.sessions_dir = Path(sessions_dir).expanduser().resolve()
+        self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self._files: dict[int, Path] = {}  # id(session) -> the file it saves/autosaves to
+        self._templates: set[int] = set()
+
+    def file_of(self, session: Session) -> Path | None:
+        """The file ``session`` saves and autosaves to (None until it has one)."""
+        return self._files.get(id(session))
+
+    def _adopt(self, session: Session, path: Path | None, *, template: bool = False) -> Session:
+        if path is not None and not template:
+            self._files[id(session)] = path
+        return session
+
+    def new(self, robot: str) -> Session:
+        return Session.new(robot)
+
+    def initial(self, robot: str, *, new: bool = False) -> Session:
+        """What the app opens on: an empty session (``new``), else the robot's example."""
+        if new:
+            return self.new(robot)
+        from teach_app.server.example import example_session_path
+
+        for folder in (self.sessions_dir, SESSIONS_DIR):
+            shipped = folder / SHIPPED_EXAMPLES.get(robot, "")
+            if shipped.is_file():
+                try:
+                    return self._adopt(load_session(shipped), shipped, template=True)
+                except SessionError as exc:
+                    print(f"teach-app: ignoring the example {shipped}: {exc}")
+        path = example_session_path(robot, self.sessions_dir)
+        return self._adopt(load_session(path), path, template=True)
+
+    def load(self, name_or_path: str | Path) -> Session:
+        """Load a session file: a path, or a name in the sessions folder. Raises SessionError."""
+        path = Path(name_or_path).expanduser()
+        if not path.is_file():
+            path = resolve_session_path(self.sessions_dir, str(name_or_path))
+        if not path.is_file():
+            raise SessionError(f"there is no session file {path}; choose one of {self.list()}.")
+        session = load_session(path)
+        template = path.name in SHIPPED_EXAMPLES.values() or path.name.startswith("example_")
+        return self._adopt(session, path.resolve(), template=template)
+
+    def save(self, session: Session, name: str | None = None) -> Path:
+        """Save atomically to ``sessions_dir/<name>.h5`` (default: the session's own file)."""
+        if name:
+            path = resolve_session_path(self.sessions_dir, name)
+        else:
+            path = self.file_of(session) or self._untitled(session)
+        save_session(session, path)
+        self._files[id(session)] = path
+        return path
+
+    def autosave(self, session: Session) -> Path:
+        """Cheap journal entry into the session's file (creating it on first use)."""
+        path = self.file_of(session) or self._untitled(session)
+        autosave(session, path)
+        self._files[id(session)] = path
+        return path
+
+    def _untitled(self, session: Session) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        path = self.sessions_dir / f"{session.robot}-{stamp}.h5"
+        n = 2
+        while path.exists():
+            path = self.sessions_dir / f"{session.robot}-{stamp}-{n}.h5"
+            n += 1
+        return path
+
+    def to_bytes(self, session: Session) -> bytes:
+        return session_to_bytes(session)
+
+    def from_bytes(self, data: bytes) -> Session:
+        return session_from_bytes(data)
+
+    def download_name(self, session: Session) -> str:
+        path = self.file_of(session)
+        return path.name if path is not None else f"{session.robot}-session.h5"
+
+    def list(self) -> list[str]:
+        """Names (without .h5) of the session files in the sessions folder, newest first."""
+        files = [p for p in self.sessions_dir.glob("*.h5") if p.is_file() and not p.name.startswith(".")]
+        files.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+        return [p.stem for p in files]

@@ -1,0 +1,178 @@
+"""The teaching server with the WAM, driven headless through viser's websocket protocol."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from teach_app.kinematics import load_rig
+from teach_app.poses import matrix_to_pose
+from teach_app.session import load_session, session_to_bytes
+from teach_app.testing import HeadlessClient, running_app
+
+GIZMO = "/gizmos/wam/racket"
+
+
+@pytest.fixture()
+def app(tmp_path):
+    with running_app(robot="wam", new=True, sessions_dir=tmp_path) as server:
+        yield server
+
+
+def _path(client: HeadlessClient, name: str, offset, n: int = 21) -> np.ndarray:
+    """``n`` positions from the gizmo's current position to ``+ offset`` (n=21: 1 s of drag)."""
+    start = client.nodes[name]["position"]
+    return start + np.linspace(0.0, 1.0, n)[:, None] * np.asarray(offset)
+
+
+def _notified(client: HeadlessClient, text: str) -> bool:
+    return any(text in n["body"] for n in client.notifications)
+
+
+def test_drag_moves_the_robot_and_records_a_uniform_demonstration(app):
+    with HeadlessClient(app.url) as client:
+        nodes = client.nodes
+        links = [n for n, p in nodes.items() if n.startswith("/robot/") and p["type"] == "FrameMessage"]
+        shapes = [n for n, p in nodes.items() if n.startswith("/robot/") and p["type"] in ("MeshMessage", "GlbMessage")]
+        assert len(links) >= 8 and len(shapes) >= 8  # the WAM's joint frames and its geometry
+        assert nodes[GIZMO]["type"] == "TransformControlsMessage"
+        assert "/landmarks/ball" in nodes and "/ground" in nodes
+        before = {n: client.world_transform(n) for n in links}
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.15, 0.10]))
+        client.wait_for(lambda c: "/demos/0" in c.nodes and _notified(c, "Recorded"), 10.0)
+        moved = [n for n in links if not np.allclose(before[n], client.world_transform(n), atol=1e-6)]
+        assert len(moved) >= 5
+
+        assert len(app.session.demonstrations) == 1
+        demo = app.session.demonstrations[0]
+        assert 90 <= demo.n_samples <= 110
+        assert np.allclose(np.diff(demo.t), 0.01, atol=1e-9)
+        rig = load_rig("wam")
+        fk = np.array([matrix_to_pose(rig.fk({j: demo.joints[j][k] for j in rig.joint_names})["racket"])
+                       for k in range(demo.n_samples)])
+        assert np.max(np.linalg.norm(fk[:, :3] - demo.poses["racket"][:, :3], axis=1)) < 1e-3
+        assert np.ptp(demo.poses["racket"][:, 1]) > 0.1  # it really went along the path
+        assert np.allclose(demo.landmarks["ball"][:3], rig.landmarks["ball"].pose[:3, 3])
+        # The gizmo snapped back to the reached pose; the client saw the demo line.
+        reached = rig.fk(app.q)["racket"][:3, 3]
+        assert np.linalg.norm(reached - demo.poses["racket"][-1, :3]) < 0.01
+        client.wait_for(lambda c: np.allclose(c.nodes[GIZMO]["position"], reached, atol=1e-6), 5.0)
+        assert client.nodes["/demos/0"]["points"].size == (demo.n_samples - 1) * 6
+
+
+def test_save_session_writes_a_file_load_session_reads(app, tmp_path):
+    with HeadlessClient(app.url) as client:
+        client.drag(GIZMO, _path(client, GIZMO, [0.05, -0.15, 0.0]))
+        client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+        client.set("Session name", "my strokes")
+        client.click("Save session")
+        client.wait_for(lambda c: _notified(c, "Saved my strokes.h5"), 10.0)
+    loaded = load_session(tmp_path / "my strokes.h5")
+    assert loaded.robot == "wam" and len(loaded.demonstrations) == 1
+    assert np.array_equal(loaded.demonstrations[0].poses["racket"], app.session.demonstrations[0].poses["racket"])
+    assert not app.session.dirty
+
+
+def test_corrupted_upload_leaves_the_session_unchanged_and_shows_the_error(app):
+    with HeadlessClient(app.url) as client:
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.12, 0.05]))
+        client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+        session, uids = app.session, [d.uid for d in app.session.demonstrations]
+        data = bytearray(session_to_bytes(session))
+        data[len(data) // 2:len(data) // 2 + 100] = b"\xff" * 100
+        client.upload("Load session", "broken.h5", bytes(data))
+        client.wait_for(lambda c: "Could not load broken.h5" in c.gui_value("Status"), 10.0)
+        client.wait_for(lambda c: any(n["title"] == "Error" and "broken.h5" in n["body"]
+                                      for n in c.notifications), 5.0)
+        client.upload("Load session", "text.h5", b"not a session at all")
+        client.wait_for(lambda c: "Could not load text.h5" in c.gui_value("Status"), 10.0)
+        assert app.session is session and [d.uid for d in app.session.demonstrations] == uids
+        assert "/demos/0" in client.nodes
+        # A good upload replaces the session.
+        other = load_session(app.store.file_of(session))
+        other.remove_demonstration(0)
+        client.upload("Load session", "empty.h5", session_to_bytes(other))
+        client.wait_for(lambda c: "/demos/0" not in c.nodes, 10.0)
+        assert app.session is not session and not app.session.demonstrations
+
+
+def test_short_still_and_unrecorded_drags(app):
+    with HeadlessClient(app.url) as client:
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.0001, 0.0], n=10))
+        client.wait_for(lambda c: _notified(c, "moved only"), 10.0)
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.05, 0.0], n=3))
+        client.wait_for(lambda c: _notified(c, "lasted"), 10.0)
+        client.set("Record drags", False)
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.1, 0.0], n=11))
+        app.wait_idle()
+        assert not app.session.demonstrations and not app.record_drags
+        assert not np.allclose(app.q["j1"], app.rig.ready_q["j1"])  # the robot still followed
+
+
+def test_start_stop_demonstration_joins_drags_and_trims_the_pause(app):
+    with HeadlessClient(app.url) as client:
+        client.click("Start demonstration")
+        client.wait_for(lambda c: not c.find_gui("Stop demonstration")["disabled"], 5.0)
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.1, 0.0], n=11))
+        threading.Event().wait(0.8)  # the person pauses between drags
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.0, 0.1], n=11))
+        client.click("Stop demonstration")
+        client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+    assert len(app.session.demonstrations) == 1
+    demo = app.session.demonstrations[0]
+    assert 0.9 < demo.t[-1] < 1.3  # two 0.5 s drags, the 0.8 s pause cut to one update interval
+    assert np.ptp(demo.poses["racket"][:, 2]) > 0.07 and np.ptp(demo.poses["racket"][:, 1]) > 0.07
+
+
+def test_two_tabs_one_recording_at_a_time(app):
+    with HeadlessClient(app.url) as a, HeadlessClient(app.url) as b:
+        path_a = _path(a, GIZMO, [0.0, 0.15, 0.0])
+        drag_a = threading.Thread(target=a.drag, args=(GIZMO, path_a))
+        drag_a.start()
+        threading.Event().wait(0.3)
+        b.drag(GIZMO, _path(b, GIZMO, [0.0, -0.2, -0.1], n=6))
+        drag_a.join()
+        a.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+        b.wait_for(lambda c: _notified(c, "Another tab is dragging"), 5.0)
+        assert not _notified(a, "Another tab")
+    assert len(app.session.demonstrations) == 1
+    y = app.session.demonstrations[0].poses["racket"][:, 1]
+    assert np.all(np.diff(y) > -1e-3)  # only tab A's monotone path, none of B's moves
+
+
+def test_demonstrations_panel_rename_disable_delete_replay(app):
+    with HeadlessClient(app.url) as client:
+        for offset in ([0.0, 0.12, 0.0], [0.0, -0.12, 0.05]):
+            client.drag(GIZMO, _path(client, GIZMO, offset, n=11))
+        client.wait_for(lambda c: "/demos/1" in c.nodes, 10.0)
+        client.wait_for(lambda c: c.find_gui("Name", within="2. demo 2") is not None, 5.0)
+        client.set("Name", "backhand", within="2. demo 2")
+        client.wait_for(lambda c: c.find_gui("Enabled", within="2. backhand") is not None, 5.0)
+        assert app.session.demonstrations[1].name == "backhand"  # and the panel shows the new name
+        client.set("Enabled", False, within="1. demo 1")
+        client.wait_for(lambda c: not app.session.demonstrations[0].enabled, 5.0)
+        assert not app.session.demonstrations[0].enabled and app.session.dirty
+        first = app.session.demonstrations[0]
+        app.replay_demonstration(0, wait=True, speed=4.0)
+        assert np.allclose([app.q[j] for j in app.rig.joint_names],
+                           [first.joints[j][-1] for j in app.rig.joint_names])
+        client.click("Delete", within="1. demo 1")
+        client.wait_for(lambda c: "/demos/1" not in c.nodes, 5.0)
+    assert [d.name for d in app.session.demonstrations] == ["backhand"]
+
+
+def test_switching_robot_with_unsaved_changes_asks_first(app):
+    with HeadlessClient(app.url) as client:
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.12, 0.0], n=11))
+        client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+        app.rename_demonstration(0, "kept")  # not autosaved: unsaved change
+        client.set("Robot", "hoap3")
+        client.wait_for(lambda c: any(g["type"] == "GuiModalMessage" for g in c.gui.values()), 5.0)
+        assert app.robot == "wam"
+        client.click("Discard changes and switch")
+        client.wait_for(lambda c: "/gizmos/hoap3/spoon" in c.nodes and GIZMO not in c.nodes, 10.0)
+        client.wait_for(lambda c: c.gui_value("Robot") == "hoap3", 5.0)
+        assert app.robot == "hoap3"
+        assert not app.session.demonstrations
