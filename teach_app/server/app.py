@@ -297,7 +297,9 @@ class TeachingServer:
         T = pose_to_matrix(np.concatenate([ev.position, quat_normalise(ev.wxyz)]))
         result = self.rig.solve({effector: T})
         self.q, self.reached = result.q, result.poses
-        self.scene.robot.update(result.q)
+        with self.server.atomic():  # All joint frames reach the browser in one message.
+            self.scene.robot.update(result.q)
+        self.server.flush()  # Send the new joint poses now, not at the next 60 Hz window.
         if self._recording_drag and self._recorder is not None:
             self._recorder.add(ev.t, self._reached_poses(), result.q)
 

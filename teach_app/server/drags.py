@@ -53,6 +53,8 @@ class EventWorker:
         self._busy = False
         self.handled = 0
         self.coalesced = 0
+        #: Seconds the handler took for each of the last gizmo events (benchmarks read it).
+        self.durations: collections.deque[float] = collections.deque(maxlen=10_000)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -107,7 +109,9 @@ class EventWorker:
         while (item := self._next()) is not None:
             try:
                 if isinstance(item, GizmoEvent):
+                    start = time.perf_counter()
                     self._handler(item)
+                    self.durations.append(time.perf_counter() - start)
                     self.handled += 1
                 else:
                     item()
