@@ -102,7 +102,7 @@ def read_demonstration_csv(source: Source, robot: str, *, name: str | None = Non
         lines = [ln for ln in data.decode("utf-8").splitlines() if ln.strip() and not ln.startswith("#")]
     except UnicodeDecodeError:
         raise SessionError(f"{label} is not UTF-8 text.") from None
-    if len(lines) < 2:
+    if len(lines) < 3:
         raise SessionError(f"{label} needs a header row and at least two rows of samples.")
     columns = [c.strip() for c in lines[0].split(",")]
     if len(set(columns)) != len(columns):
