@@ -9,7 +9,8 @@ The public names of ``teach_app.session`` (see ARCHITECTURE.md)::
     session = load_session("sessions/tennis.h5")     # validated; folds the journal in
 
 Split by concern: :mod:`teach_app.session_checks` (validation, ``SessionError``),
-:mod:`teach_app.session_model` (dataclasses), :mod:`teach_app.session_h5` (the HDF5 layout),
+:mod:`teach_app.session_model` (dataclasses), :mod:`teach_app.session_h5` (the HDF5 layout)
+and :mod:`teach_app.session_h5_read` (validating reader, migration),
 :mod:`teach_app.session_file` (atomic save, journal, load), :mod:`teach_app.session_io`
 (CSV/NPZ import/export, path confinement). Every error is a :class:`SessionError` (a
 ``ValueError``) whose message names the field and the problem.

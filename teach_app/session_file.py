@@ -23,9 +23,10 @@ from typing import Any
 import h5py
 
 from teach_app.session_checks import SOURCES, SessionError, check_text, new_uid, now_iso
-from teach_app.session_h5 import (
-    Budget, attr, check_seal, header_save_id, json_attr, open_image, parse_session, read_demos,
-    read_sections, schema_of, text, to_image, _json,
+from teach_app.session_h5 import check_seal, header_save_id, to_image
+from teach_app.session_h5_read import (
+    Budget, attr, json_attr, load_json, open_image, parse_session, read_demos, read_sections,
+    schema_of, text,
 )
 from teach_app.session_model import Demonstration, Session, StoreState
 
@@ -241,7 +242,7 @@ def _apply_entry(session: Session, pool: dict[str, Demonstration], f: h5py.File,
     scratch = Session(robot=session.robot)
     read_sections(f, scratch, sections, budget)
     demos = read_demos(f, session.robot, budget)
-    manifest = _json(text(f, "manifest", "entry 'manifest'", budget), "entry 'manifest'", list)
+    manifest = load_json(text(f, "manifest", "entry 'manifest'", budget), "entry 'manifest'", list)
     known = pool | {d.uid: d for d in demos}
     order = []
     for item in manifest:

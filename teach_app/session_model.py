@@ -24,7 +24,7 @@ from teach_app.poses import pose_relative, quat_continuous
 from teach_app.session_checks import (
     MAX_CHANNELS, MAX_DEMONSTRATIONS, MAX_STATES, MAX_TEXT, PROB_TOL, SOURCES, SessionError,
     as_float_array, check_key, check_pose_map, check_robot_known, check_series_map,
-    check_settings, check_text, check_time, check_unit_quaternions, digest, new_uid, now_iso,
+    check_settings, check_text, check_time, digest, new_uid, now_iso,
     robot_joint_names,
 )
 

@@ -292,3 +292,32 @@ def test_newer_schema_says_upgrade(tmp_path, session):
         load_session(path)
     with pytest.raises(SessionError, match="there is no session file"):
         load_session(tmp_path / "missing.h5")
+
+
+def test_a_file_written_with_plain_h5py_from_the_documented_layout_loads(tmp_path):
+    """Another tool can write a session: no seal needed (no user block), layout as in the README."""
+    t = np.arange(30) * 0.02
+    racket = np.zeros((30, 7))
+    racket[:, 0] = np.linspace(0.3, 0.6, 30)
+    racket[:, 3] = 1.0
+    q = np.sin(t)
+    path = tmp_path / "external.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs.update(format="teach_app session", schema_version=2, kind="session", robot="wam",
+                       created="2026-01-01T00:00:00+00:00", modified="2026-01-01T00:00:00+00:00",
+                       app_version="other tool")
+        f.create_dataset("notes", data="from a real robot", dtype=h5py.string_dtype())
+        f.create_group("landmarks").attrs["names"] = "[]"
+        f.create_group("models").attrs["frames"] = "[]"
+        f.create_group("reproductions").attrs["count"] = 0
+        demos = f.create_group("demos")
+        demos.attrs["count"] = 1
+        ds = demos.create_dataset("0000", data=np.column_stack([t, racket, q]))
+        ds.attrs.update(columns=json.dumps(["t"] + [f"effector/racket/{c}" for c in
+                                                    ("x", "y", "z", "qw", "qx", "qy", "qz")]
+                                           + [f"joint/{WAM_JOINTS[1]}"]),
+                        name="real", source="import", enabled=1, uid="0123456789abcdef" * 2,
+                        landmark_names="[]", landmark_poses=np.zeros((0, 7)))
+    s = load_session(path)
+    assert s.notes == "from a real robot" and s.demonstrations[0].name == "real"
+    np.testing.assert_array_equal(s.demonstrations[0].joints[WAM_JOINTS[1]], q)
