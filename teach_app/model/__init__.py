@@ -1,13 +1,24 @@
 """The paper's mathematics: numpy + scipy only (no files, threads or viser).
 
-Public names: :class:`HMM`, :func:`select_n_states`, :func:`gmr`, :class:`TaskFrame`,
-:class:`Reproducer` (and its :class:`Rollout`).
+Encoding: :class:`HMM`, :func:`select_n_states`. Regression: :func:`gmr`. Reproduction:
+:class:`Reproducer` (with :class:`TaskFrame` for landmarks). Analysis: per-state poles and
+equilibria. Baseline: :class:`DMP`. Fidelity: the metrics of METHOD.md section 7.
 """
 
+from teach_app.model.analysis import (StatePoles, basic_poles, discrete_extended_poles, equilibria,
+                                      extended_poles, max_stable_kp, pole_table)
 from teach_app.model.control import Reproducer, Rollout
+from teach_app.model.dmp import DMP, DMPRollout
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gmr import gmr
 from teach_app.model.hmm import HMM
+from teach_app.model.metrics import (direction_error, dtw_distance, final_error, resample, rmse,
+                                     swept_error_area, velocity_rmse)
 from teach_app.model.selection import select_n_states
 
-__all__ = ["HMM", "Reproducer", "Rollout", "TaskFrame", "gmr", "select_n_states"]
+__all__ = [
+    "DMP", "DMPRollout", "HMM", "Reproducer", "Rollout", "StatePoles", "TaskFrame", "basic_poles",
+    "direction_error", "discrete_extended_poles", "dtw_distance", "equilibria", "extended_poles",
+    "final_error", "gmr", "max_stable_kp", "pole_table", "resample", "rmse", "select_n_states",
+    "swept_error_area", "velocity_rmse",
+]

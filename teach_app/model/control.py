@@ -52,13 +52,19 @@ class _StateBank:
     l_max: float              # best log-density the model can give a position
     l_min: float              # worst over the workspace
     inv_range: float          # 1 / (l_max - l_min)
+    emission_weight: float = 1.0  # exponent on the position densities in the forward variable
 
     @classmethod
-    def build(cls, model: HMM, pos: list[int], vel: list[int], l_range: tuple[float, float]) -> _StateBank:
+    def build(cls, model: HMM, pos: list[int], vel: list[int], l_range: tuple[float, float],
+              emission_weight: float = 1.0, attractor_dt: float | None = None) -> _StateBank:
         k, p = len(model.means), len(pos)
         mu_x = model.means[:, pos]
         prec, log_det = precision_cholesky(model.covs[:, pos][:, :, pos])
         a_v, b_v, cov_dx = regression(model.means, model.covs, pos, vel)
+        finals = getattr(model, "finals", None)
+        if attractor_dt is not None and finals is not None:
+            a_v, b_v, cov_dx = _goal_attractor(a_v, b_v, cov_dx, mu_x, model.covs[:, pos][:, :, pos], finals,
+                                               np.diag(model.trans), attractor_dt)
         a_x, b_x, cov_x = regression(model.means, model.covs, vel, pos)
         w_x = np.concatenate([prec, np.swapaxes(a_v, 1, 2)], axis=2)           # (K, P, 2P)
         c_x = np.concatenate([-np.einsum("kp,kpq->kq", mu_x, prec), b_v], axis=1)  # (K, 2P)
@@ -68,7 +74,8 @@ class _StateBank:
             w_x=np.ascontiguousarray(w_x.transpose(1, 0, 2).reshape(p, k * 2 * p)), c_x=c_x.reshape(-1),
             w_dx=np.ascontiguousarray(np.swapaxes(a_x, 1, 2).transpose(1, 0, 2).reshape(p, k * p)),
             c_dx=b_x.reshape(-1), mu_x=mu_x, cov_dx=cov_dx, cov_x=cov_x,
-            l_max=l_range[1], l_min=l_range[0], inv_range=1.0 / max(l_range[1] - l_range[0], 1e-12))
+            l_max=l_range[1], l_min=l_range[0], inv_range=1.0 / max(l_range[1] - l_range[0], 1e-12),
+            emission_weight=emission_weight)
 
     def weights(self, x: np.ndarray, h_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Forward variable ``h (B, K)``, per-state velocity estimates ``(B, K, P)`` and the
@@ -83,6 +90,8 @@ class _StateBank:
         log_n += self.log_norm
         top = log_n.max(1)
         log_n -= top[:, None]
+        if self.emission_weight != 1.0:
+            log_n *= self.emission_weight
         like = np.exp(log_n, out=log_n)
         h = np.repeat(self.priors[None], b, 0) if h_prev is None else h_prev @ self.trans
         h += _PRED_FLOOR
@@ -131,12 +140,18 @@ class Reproducer:
         state's discretised closed loop is stable.
     kv : velocity gain (1/s); default ``1/dt`` as in the paper.
     position_target : "conditional" (the paper: x_hat = E[x | dx]) or "mean" (sum_i h_i mu_i^x).
+    emission_weight : exponent beta on the position densities in the forward variable,
+        ``h_t ~ (h_{t-1} A) N(x_t)^beta``; 1 is the paper's HMM. Below 1 the transitions carry
+        more weight, which lets a reproduction that starts at rest leave its first state.
+    goal_attractor : make the states where the demonstrations end (``HMM.finals``) stable
+        attractors at their centre (METHOD.md section 3's "last state as an attractor").
     workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
     """
 
     def __init__(self, model: HMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
                  controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
                  kv: float | None = None, position_target: str = "conditional",
+                 emission_weight: float = 1.0, goal_attractor: bool = False,
                  workspace: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if controller not in ("extended", "basic"):
             raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
@@ -158,11 +173,15 @@ class Reproducer:
                                  f"models {sorted(models)}, frames {sorted(frames or {})}")
         self.models = models
         self.frames = dict(frames)
+        if not 0.0 < emission_weight <= 1.0:
+            raise ValueError(f"emission_weight must be in (0, 1], got {emission_weight}")
+        self.emission_weight = float(emission_weight)
         self.kp_max = self._default_kp_max() if kp_max is None else float(kp_max)
         self._banks = [
             _StateBank.build(self.frames[name].model_to_world(m, self.pos_dims, self.vel_dims),
                              self.pos_dims, self.vel_dims,
-                             _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None))
+                             _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
+                             self.emission_weight, self.dt if goal_attractor else None)
             for name, m in models.items()]
 
     def _default_kp_max(self) -> float:
@@ -249,6 +268,27 @@ class Reproducer:
         vel, _ = product(np.stack(vel_means, 1), np.stack(vel_covs, 1))
         pos, _ = product(np.stack(pos_means, 1), np.stack(pos_covs, 1))
         return vel, pos, np.min(fractions, axis=0), new_h
+
+
+def _goal_attractor(a: np.ndarray, b: np.ndarray, cov: np.ndarray, mu_x: np.ndarray, cov_x: np.ndarray,
+                    finals: np.ndarray, stay: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Make the states where the demonstrations end attract to their centre.
+
+    HMM-GMR has no convergence guarantee: a final state's regression may leave the goal, or
+    settle beside it. Its linear system is blended, by how often the demonstrations end there,
+    into ``dx = (mu - x) / tau`` with ``tau`` half the state's expected duration, so a
+    reproduction that reaches the last state stops on the goal. The pull is only as certain
+    as the goal: its velocity covariance is ``Sigma_x / tau^2``, so when landmark frames are
+    fused, the frame in which the demonstrations ended consistently decides where to stop.
+    """
+    weight = finals / max(finals.max(), 1e-12)
+    tau = np.maximum(0.5 * dt / np.maximum(1.0 - stay, 1e-6), 2.0 * dt)
+    p = a.shape[1]
+    pull = -np.eye(p)[None] / tau[:, None, None]
+    a = (1 - weight)[:, None, None] * a + weight[:, None, None] * pull
+    b = (1 - weight)[:, None] * b + weight[:, None] * mu_x / tau[:, None]
+    cov = (1 - weight)[:, None, None] * cov + weight[:, None, None] * cov_x / tau[:, None, None] ** 2
+    return a, b, cov
 
 
 def _gain_fraction(bank: _StateBank, like: np.ndarray) -> np.ndarray:

@@ -11,8 +11,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.cluster.hierarchy import fcluster, linkage
 
 from teach_app.model.forward_backward import Batch
+
+#: Demonstrations form separate groups (motion alternatives) when the last merge of their
+#: clustering is this many times higher than the one before it.
+GROUP_GAP = 3.0
 
 
 def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> list[np.ndarray]:
@@ -43,6 +48,48 @@ def variances(x: np.ndarray) -> np.ndarray:
     if top <= 0:
         raise ValueError("every coordinate of the demonstrations is constant: nothing to learn")
     return np.maximum(var, 1e-9 * top)
+
+
+def motion_groups(demos: Sequence[np.ndarray], max_groups: int) -> np.ndarray:
+    """Group label ``(M,)`` of every demonstration: demonstrations of different motion
+    alternatives (different shapes, e.g. from different start regions) fall in different groups.
+
+    Each demonstration is resampled to 16 points and standardised; Ward clustering is cut where
+    the merge height jumps by more than :data:`GROUP_GAP`. One motion gives a single group.
+    """
+    if len(demos) < 2 or max_groups < 2:
+        return np.zeros(len(demos), dtype=int)
+    scale = np.sqrt(variances(np.concatenate(demos)))
+    feats = np.stack([d[np.linspace(0, len(d) - 1, 16).round().astype(int)].ravel() for d in demos])
+    feats /= np.tile(scale, 16)
+    tree = linkage(feats, method="ward")
+    heights = tree[:, 2]
+    # Cutting off the last g - 1 merges leaves g groups; that cut is worth it when the merge
+    # it removes is much higher than the one below it.
+    candidates = range(2, min(max_groups, len(demos) - 1) + 1)
+    jumps = {g: heights[-(g - 1)] / max(heights[-g], 1e-12) for g in candidates}
+    best = max(jumps, key=jumps.get, default=None)
+    if best is None or jumps[best] <= GROUP_GAP:
+        return np.zeros(len(demos), dtype=int)
+    return fcluster(tree, best, criterion="maxclust") - 1
+
+
+def kbins_labels(demos: Sequence[np.ndarray], k: int) -> np.ndarray:
+    """k-bins state labels of all samples: each group of demonstrations (see
+    :func:`motion_groups`) gets its own chain of states, and every demonstration is cut into
+    equal time segments along its group's chain. One motion gives the classic k-bins."""
+    groups = motion_groups(demos, max_groups=k)
+    n_groups = groups.max() + 1
+    # States shared out between the groups in proportion to their samples, at least one each.
+    sizes = np.array([sum(len(d) for d, g in zip(demos, groups) if g == i) for i in range(n_groups)], float)
+    per_group = np.maximum(1, np.floor(k * sizes / sizes.sum()).astype(int))
+    while per_group.sum() > k:
+        per_group[np.argmax(per_group)] -= 1
+    while per_group.sum() < k:
+        per_group[np.argmax(sizes / per_group)] += 1
+    offsets = np.concatenate([[0], np.cumsum(per_group)[:-1]])
+    return np.concatenate([offsets[g] + np.minimum((np.arange(len(d)) * per_group[g]) // len(d), per_group[g] - 1)
+                           for d, g in zip(demos, groups)])
 
 
 @dataclass

@@ -92,11 +92,13 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int) -> np
 @dataclass
 class Posteriors:
     """E-step results over concatenated samples: ``gamma (N, K)``, ``xi_sum (K, K)``,
-    ``first (M, K)`` (gamma at t = 0 of each sequence) and ``log_likelihood (M,)``."""
+    ``first (M, K)`` and ``last (M, K)`` (gamma at the first and last sample of each
+    sequence) and ``log_likelihood (M,)``."""
 
     gamma: np.ndarray
     xi_sum: np.ndarray
     first: np.ndarray
+    last: np.ndarray
     log_likelihood: np.ndarray
 
 
@@ -168,4 +170,5 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     gamma *= scale[..., None]
     xi_sum = trans * ((alpha[:, :-1] * scale[:, 1:, None]).reshape(-1, k).T @ u[:, 1:].reshape(-1, k))
     log_lik = _log_likelihood(predicted, b, offset, batch)
-    return Posteriors(gamma[batch.valid], xi_sum, gamma[:, 0], log_lik)
+    last = gamma[np.arange(m), batch.lengths - 1]
+    return Posteriors(gamma[batch.valid], xi_sum, gamma[:, 0], last, log_lik)

@@ -72,5 +72,6 @@ class TaskFrame:
         transform[np.ix_(vel, vel)] = self.rotation
         offset[pos] = self.origin
         means, covs = affine(model.means, model.covs, transform, offset)
-        world = HMM.from_params(model.priors, model.trans, means, 0.5 * (covs + np.swapaxes(covs, 1, 2)))
+        world = HMM.from_params(model.priors, model.trans, means, 0.5 * (covs + np.swapaxes(covs, 1, 2)),
+                                finals=getattr(model, "finals", None))
         return world

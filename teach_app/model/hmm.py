@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.cluster.vq import kmeans2
 
-from teach_app.model.demos import DemoSet, check_demos, variances
+from teach_app.model.demos import DemoSet, check_demos, kbins_labels, variances
 from teach_app.model.forward_backward import Posteriors, forward, forward_backward
 from teach_app.model.gaussian import log_density_prec, precision_cholesky
 
@@ -36,7 +36,8 @@ class HMM:
     random_state : seed for k-means and for re-seeding empty states.
 
     Learned attributes: ``priors (K,)``, ``trans (K, K)`` (rows sum to one), ``means (K, D)``,
-    ``covs (K, D, D)``, ``log_likelihoods_`` (one per iteration), ``n_iter_``, ``converged_``.
+    ``covs (K, D, D)``, ``finals (K,)`` (where the demonstrations end, averaged over them),
+    ``log_likelihoods_`` (one per iteration), ``n_iter_``, ``converged_``.
     """
 
     def __init__(self, n_states: int, *, max_iter: int = 100, tol: float = 1e-5, reg: float = 1e-3,
@@ -61,9 +62,10 @@ class HMM:
     # -- construction ---------------------------------------------------------------------
     @classmethod
     def from_params(cls, priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                    **hmm_kwargs) -> HMM:
+                    *, finals: np.ndarray | None = None, **hmm_kwargs) -> HMM:
         """An HMM with the given parameters (``priors (K,)``, ``trans (K, K)``, ``means (K, D)``,
-        ``covs (K, D, D)``), ready to score, reproduce, or refine with :meth:`em_step`."""
+        ``covs (K, D, D)``, optionally ``finals (K,)``), ready to score, reproduce, or refine
+        with :meth:`em_step`."""
         means = np.atleast_2d(np.asarray(means, dtype=np.float64))
         k, d = means.shape
         model = cls(k, **hmm_kwargs)
@@ -71,6 +73,7 @@ class HMM:
         model.trans = np.asarray(trans, dtype=np.float64).reshape(k, k).copy()
         model.means = means.copy()
         model.covs = np.asarray(covs, dtype=np.float64).reshape(k, d, d).copy()
+        model.finals = None if finals is None else np.asarray(finals, dtype=np.float64).reshape(k).copy()
         for name in ("priors", "trans", "means", "covs"):
             if not np.all(np.isfinite(getattr(model, name))):
                 raise ValueError(f"{name} contains NaN or inf")
@@ -133,6 +136,7 @@ class HMM:
         rows = post.xi_sum.sum(1, keepdims=True)
         self.trans = np.where(rows > 0, post.xi_sum / np.where(rows > 0, rows, 1.0), self.trans)
         self.priors = post.first.sum(0) / post.first.sum()
+        self.finals = post.last.sum(0) / post.last.sum()
         self.means, self.covs = means, covs
         return float(post.log_likelihood.sum())
 
@@ -181,7 +185,7 @@ class HMM:
         k, x = self.n_states, data.x
         lengths = data.batch.lengths
         if self.init == "kbins":
-            labels = np.concatenate([np.minimum((np.arange(n) * k) // n, k - 1) for n in lengths])
+            labels = kbins_labels(data.split(x), k)
         else:
             _, labels = kmeans2(x / np.sqrt(variances(x)), k, minit="++", seed=self.random_state)
         floor = 1e-3 * variances(x)  # init only: keeps a rank-deficient segment usable

@@ -1,0 +1,141 @@
+"""The HMM against hmmlearn, its invariance to units, and its behaviour on bad data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teach_app.bench._synthetic import reaching
+from teach_app.model import HMM, select_n_states
+
+hmmlearn = pytest.importorskip("hmmlearn.hmm", reason="hmmlearn (test extra) is the reference")
+
+
+def random_walks(seed: int = 1, k: int = 5, d: int = 6, m: int = 5) -> tuple[list[np.ndarray], HMM]:
+    rng = np.random.default_rng(seed)
+    demos = [np.cumsum(rng.normal(size=(120 + int(rng.integers(-30, 30)), d)), 0) * 0.1 for _ in range(m)]
+    return demos, HMM(k).fit(demos)
+
+
+def reference(model: HMM, n_iter: int = 1):
+    ref = hmmlearn.GaussianHMM(
+        model.n_states, covariance_type="full", n_iter=n_iter, tol=-np.inf, init_params="", params="stmc",
+        covars_prior=0, covars_weight=0, means_weight=0, startprob_prior=1, transmat_prior=1,
+        implementation="log")
+    ref.startprob_, ref.transmat_ = model.priors.copy(), model.trans.copy()
+    ref.means_, ref.covars_ = model.means.copy(), model.covs.copy()
+    return ref
+
+
+def test_score_and_posteriors_equal_hmmlearn():
+    demos, fitted = random_walks()
+    ref = reference(fitted)
+    x, lengths = np.concatenate(demos), [len(d) for d in demos]
+    ours = HMM.from_params(fitted.priors, fitted.trans, fitted.means, fitted.covs, reg=0)
+    expected = ref.score(x, lengths)
+    assert abs(ours.score(demos) - expected) <= 1e-8 * abs(expected)
+    np.testing.assert_allclose(np.concatenate(ours.posteriors(demos)), ref.predict_proba(x, lengths), atol=1e-8, rtol=0)
+
+
+def test_em_step_equals_one_hmmlearn_iteration():
+    demos, fitted = random_walks(seed=2)
+    # Start from a perturbed model so that the step changes every parameter.
+    rng = np.random.default_rng(0)
+    trans = fitted.trans + 0.05
+    trans /= trans.sum(1, keepdims=True)
+    start = HMM.from_params(np.full(fitted.n_states, 1 / fitted.n_states), trans,
+                            fitted.means + rng.normal(0, 0.05, fitted.means.shape), fitted.covs * 1.3, reg=0)
+    ref = reference(start)
+    x, lengths = np.concatenate(demos), [len(d) for d in demos]
+    before = ref.score(x, lengths)
+    ref.fit(x, lengths)
+    log_lik = start.em_step(demos)
+    assert abs(log_lik - before) <= 1e-8 * abs(before)
+    for ours, theirs in [(start.priors, ref.startprob_), (start.trans, ref.transmat_),
+                         (start.means, ref.means_), (start.covs, ref.covars_)]:
+        np.testing.assert_allclose(ours, theirs, rtol=1e-8, atol=1e-10)
+
+
+def test_model_fitted_in_millimetres_is_the_metre_model_scaled():
+    demos = reaching(4, seed=3)
+    metres = HMM(5).fit(demos)
+    millimetres = HMM(5).fit([d * 1000.0 for d in demos])
+    assert millimetres.n_iter_ == metres.n_iter_
+    np.testing.assert_allclose(millimetres.means, metres.means * 1000.0, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(millimetres.covs, metres.covs * 1e6, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(millimetres.trans, metres.trans, atol=1e-8)
+
+
+def test_fit_improves_likelihood_monotonically_and_converges():
+    demos = reaching(4, seed=4)
+    # Plain EM (reg=0) never decreases the likelihood; regularisation added after the M-step
+    # may cost a little at the end, which is why the stopping rule looks at the gain.
+    model = HMM(6, reg=0.0, max_iter=30).fit(demos)
+    ll = np.array(model.log_likelihoods_)
+    assert len(ll) >= 2
+    assert np.all(np.diff(ll) > -1e-9 * np.abs(ll[1:]))
+    model = HMM(6).fit(demos)
+    assert model.converged_
+    np.testing.assert_allclose(model.trans.sum(1), 1.0)
+    assert model.priors.shape == (6,) and model.means.shape == (6, 4) and model.covs.shape == (6, 4, 4)
+
+
+def test_kmeans_init_and_left_to_right_keep_structure():
+    demos = reaching(3, seed=5)
+    ltr = HMM(4, left_to_right=True).fit(demos)
+    assert np.all(np.tril(ltr.trans, -1) == 0) and np.all(np.triu(ltr.trans, 2) == 0)
+    km = HMM(4, init="kmeans").fit(demos)
+    assert np.all(np.isfinite(km.means)) and km.score(demos) > -np.inf
+
+
+def test_bic_sweep_returns_every_candidate_and_the_minimum():
+    demos = reaching(4, seed=6)
+    best, scores = select_n_states(demos, range(1, 7))
+    assert sorted(scores) == [1, 2, 3, 4, 5, 6]
+    assert best.n_states == min(scores, key=scores.get)
+    assert scores[best.n_states] == pytest.approx(best.bic(demos))
+
+
+@pytest.mark.parametrize("case", ["duplicated", "constant", "too_many_states", "three_samples"])
+def test_degenerate_data_fits_or_says_what_to_change(case):
+    demos = reaching(3, seed=7)
+    k = 4
+    if case == "duplicated":
+        demos = [demos[0]] * 4
+    elif case == "constant":
+        demos = [np.hstack([d, np.full((len(d), 1), 0.25)]) for d in demos]
+    elif case == "too_many_states":
+        demos, k = [demos[0][:5]], 8
+    else:
+        demos, k = [demos[0][:3]], 1
+    try:
+        model = HMM(k).fit(demos)
+    except ValueError as exc:
+        assert any(word in str(exc) for word in ("states", "reg", "demonstrations")), str(exc)
+        return
+    for name in ("priors", "trans", "means", "covs"):
+        assert np.all(np.isfinite(getattr(model, name))), name
+    assert np.isfinite(model.score(demos))
+
+
+def test_too_many_states_is_rejected_with_advice():
+    with pytest.raises(ValueError, match="fewer states"):
+        HMM(8).fit([reaching(1)[0][:5]])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_nan_and_inf_are_rejected(bad):
+    demos = reaching(2, seed=8)
+    demos[1][10, 2] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        HMM(3).fit(demos)
+
+
+def test_reg_zero_is_accepted_and_far_samples_keep_finite_posteriors():
+    demos = reaching(4, seed=9)
+    model = HMM(4, reg=0.0).fit(demos)
+    far = demos[0].copy()
+    far[50] += 100.0 * np.sqrt(np.diagonal(model.covs, axis1=1, axis2=2)).max(0)
+    gamma = model.posteriors([far])[0]
+    assert np.all(np.isfinite(gamma))
+    np.testing.assert_allclose(gamma.sum(1), 1.0)

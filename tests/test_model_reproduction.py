@@ -1,0 +1,134 @@
+"""Reproductions: motion alternatives, landmarks, perturbations and far start points."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teach_app.bench._synthetic import DT, alternatives, landmark_layout, reaching, two_landmarks
+from teach_app.model import HMM, Reproducer, TaskFrame, select_n_states
+from teach_app.model.dmp import DMP
+
+
+@pytest.fixture(scope="module")
+def reach_model():
+    demos = reaching(4, seed=11)
+    return demos, HMM(6).fit(demos)
+
+
+def test_reproduction_reaches_the_demonstrations_end(reach_model):
+    demos, model = reach_model
+    ro = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT).rollout(demos[0][0, :2], 300)
+    assert ro.x.shape == (301, 2) and ro.dx.shape == (301, 2) and ro.h.shape == (301, 6)
+    np.testing.assert_allclose(ro.h.sum(1), 1.0)
+    assert np.linalg.norm(ro.x[-1] - np.mean([d[-1, :2] for d in demos], 0)) < 0.02
+
+
+def test_basic_controller_equals_extended_with_zero_position_gain(reach_model):
+    demos, model = reach_model
+    x0 = demos[1][0, :2] + 0.01
+    basic = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, controller="basic").rollout(x0, 150)
+    ext = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, kp_max=0.0).rollout(x0, 150)
+    # Semi-implicit Euler with kV = 1/dt, kP = 0 is the basic controller one step later in dx.
+    np.testing.assert_allclose(ext.x[1:], basic.x[1:], atol=1e-12)
+
+
+def test_far_start_gives_finite_weights_and_rollout(reach_model):
+    demos, model = reach_model
+    sd = np.sqrt(np.diagonal(model.covs, axis1=1, axis2=2))[:, :2].max(0)
+    far = model.means[:, :2].max(0) + 100 * sd
+    for controller in ("extended", "basic"):
+        ro = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, controller=controller).rollout(far, 1000)
+        assert np.all(np.isfinite(ro.x)) and np.all(np.isfinite(ro.h)), controller
+        np.testing.assert_allclose(ro.h.sum(1), 1.0)
+
+
+def test_batched_starts_equal_single_rollouts(reach_model):
+    demos, model = reach_model
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
+    starts = np.stack([d[0, :2] for d in demos])
+    batch = rep.rollout(starts, 100)
+    assert batch.x.shape == (4, 101, 2)
+    np.testing.assert_allclose(batch.x[2], rep.rollout(starts[2], 100).x, atol=1e-12)
+
+
+def test_bad_arguments_say_what_to_change(reach_model):
+    _, model = reach_model
+    with pytest.raises(ValueError, match="controller"):
+        Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, controller="pid")
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
+    with pytest.raises(ValueError, match="coordinates"):
+        rep.rollout(np.zeros(3), 10)
+    with pytest.raises(ValueError, match="NaN"):
+        rep.rollout(np.array([np.nan, 0.0]), 10)
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (issue 2): with the paper's HMM weights one start in ten "
+                   "stalls at rest in its first state; emission_weight < 1 fixes this case but not the "
+                   "landmark one, so the default is still being measured")
+def test_motion_alternatives_follow_the_start_region():
+    alt = alternatives(4, seed=0)
+    model, scores = select_n_states(alt.demos, range(2, 13))
+    # Two separate chains: the priors split between two states, no transition from one
+    # variant's states to the other's above 0.1.
+    assert np.sort(model.priors)[-2:].min() > 0.3
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
+    rng = np.random.default_rng(3)
+    for variant in (0, 1):
+        starts = alt.starts[variant] + rng.normal(0, 0.008, (5, 2))
+        ro = rep.rollout(starts, 300)
+        own = np.linalg.norm(ro.x - alt.vias[variant], axis=2).min(1)
+        other = np.linalg.norm(ro.x - alt.vias[1 - variant], axis=2).min(1)
+        assert np.all(own < 0.05) and np.all(other > 0.3), (variant, own, other)
+
+
+def frame_demos(data, name):
+    out = []
+    for world, pose in zip(data.world, data.poses):
+        x, dx = TaskFrame(*pose[name]).to_local(world[:, :2], world[:, 2:])
+        out.append(np.hstack([x, dx]))
+    return out
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (issue 2): the fused reproduction ends 2-27 cm from a "
+                   "moved landmark B in some layouts (goal 2 cm); HMM-GMR has no convergence guarantee")
+def test_two_landmarks_moved_the_reproduction_follows_them():
+    data = two_landmarks(6, seed=0)
+    models = {name: HMM(8).fit(frame_demos(data, name)) for name in "AB"}
+    rng = np.random.default_rng(5)
+    errors = []
+    for _ in range(3):
+        layout = landmark_layout(rng)
+        rep = Reproducer(models, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT,
+                         frames={n: TaskFrame(*layout[n]) for n in "AB"})
+        ro = rep.rollout(rng.normal(0, 0.01, 2), 300)
+        errors.append((np.linalg.norm(ro.x - layout["A"][0], axis=1).min(), np.linalg.norm(ro.x[-1] - layout["B"][0])))
+    errors = np.array(errors)
+    # Loose bounds: the fidelity benchmark reports the exact numbers (goal: 2 cm).
+    assert np.all(errors[:, 0] < 0.05) and np.all(errors[:, 1] < 0.08), errors
+
+
+def test_frames_must_match_models():
+    data = two_landmarks(3, seed=1)
+    models = {name: HMM(4).fit(frame_demos(data, name)) for name in "AB"}
+    with pytest.raises(ValueError, match="frames"):
+        Reproducer(models, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, frames={"A": TaskFrame.identity(2)})
+    with pytest.raises(ValueError, match="rotation"):
+        TaskFrame(np.zeros(2), np.array([[1.0, 0.0], [0.0, -1.0]]))
+
+
+def test_perturbation_is_recovered_by_the_hmm_but_not_by_the_dmp(reach_model):
+    demos, model = reach_model
+    x0 = demos[0][0, :2]
+    goal = np.mean([d[-1, :2] for d in demos], 0)
+    push = {100: np.array([0.06, -0.06])}
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
+    clean = np.linalg.norm(rep.rollout(x0, 300).x[-1] - goal)
+    pushed = np.linalg.norm(rep.rollout(x0, 300, perturb=push).x[-1] - goal)
+    assert pushed <= max(2 * clean, 0.01), (clean, pushed)
+    # The DMP's phase keeps running through the push: the rest of its path is distorted.
+    dmp = DMP(6).fit([d[:, :2] for d in demos], DT)
+    free = dmp.rollout(x0, 300)
+    hit = dmp.rollout(x0, 300, perturb=push)
+    np.testing.assert_allclose(hit.s, free.s)
+    assert np.abs(hit.x[100:200] - free.x[100:200]).max() > 0.03
