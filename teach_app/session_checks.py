@@ -162,12 +162,19 @@ def check_time(t: np.ndarray, where: str, uniform: bool = True) -> None:
                            f"{dt.max():.6g} s); resample the demonstration to one time step.")
 
 
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays as plain Python (JSON) values."""
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
 def check_settings(settings: Any, where: str) -> dict:
     """A JSON-serialisable dict (stored as JSON text)."""
     if not isinstance(settings, dict):
         raise SessionError(f"{where} must be a dict, not {type(settings).__name__}.")
     try:
-        text = json.dumps(settings, allow_nan=False, sort_keys=True)
+        text = json.dumps(settings, allow_nan=False, sort_keys=True, default=_plain)
     except (TypeError, ValueError) as exc:
         raise SessionError(f"{where} cannot be stored as JSON: {exc}.") from None
     if len(text) > MAX_TEXT:

@@ -225,6 +225,11 @@ def autosave(session: Session, path: str | os.PathLike) -> str:
             folder.mkdir()
             _fsync_dir(path.parent)
         clean_temporary_files(path)
+        # Entries numbered after ours belong to a history that a damaged entry cut off: they
+        # must never be applied after this one.
+        for name in os.listdir(folder):
+            if re.fullmatch(r"\d{6}\.h5", name) and int(name[:6]) >= seq:
+                (folder / name).unlink(missing_ok=True)
         _replace_into(folder, folder / f"{seq:06d}.h5", image)
         st.seq, st.token, st.sections = seq, token, digests
         st.uids |= {d.uid for d in new}

@@ -105,6 +105,12 @@ class ModelRecord:
     covs: np.ndarray
     settings: dict = field(default_factory=dict)
 
+    @classmethod
+    def from_model(cls, model: Any, **settings: Any) -> "ModelRecord":
+        """The record of a fitted model with ``priors``/``trans``/``means``/``covs`` (e.g. an HMM)."""
+        return cls(np.array(model.priors, dtype=float), np.array(model.trans, dtype=float),
+                   np.array(model.means, dtype=float), np.array(model.covs, dtype=float), settings)
+
     def checked(self, where: str = "model") -> "ModelRecord":
         """A validated float64 copy (raises SessionError)."""
         priors = as_float_array(self.priors, f"{where} 'priors'", (None,))

@@ -125,7 +125,12 @@ def test_models_and_reproductions_are_validated(session):
         Session.new("wam").set_model("ball", ModelRecord(m.priors, m.trans, m.means, covs))
     with pytest.raises(SessionError, match="settings' cannot be stored as JSON"):
         Session.new("wam").set_model("ball", ModelRecord(m.priors, m.trans, m.means, m.covs, {"f": object()}))
+    stored = Session.new("wam").set_model("ball", ModelRecord.from_model(m, n_states=np.int64(6), bic={6: np.float64(-1.5)}))
+    assert stored.settings == {"n_states": 6, "bic": {"6": -1.5}} and type(stored.settings["n_states"]) is int
+    np.testing.assert_array_equal(stored.covs, m.covs)
     r = session.reproductions[0]
+    with pytest.raises(SessionError, match="'start' has 2 values; 'x' has 3 columns"):
+        Session.new("wam").add_reproduction(Reproduction("r", r.t, r.x, {}, np.zeros(2)))
     with pytest.raises(SessionError, match="names joint 'elbow9'"):
         Session.new("wam").add_reproduction(Reproduction("r", r.t, r.x, {"elbow9": r.t}))
 
@@ -206,27 +211,31 @@ def test_stale_and_damaged_journal_entries(tmp_path, session):
     path = tmp_path / "s.h5"
     s = synthetic_session("wam", n_demos=2, n_samples=50, seed=4)
     save_session(s, path)
-    for seed in (1, 2):
+    for seed in (1, 2, 3):
         s.add_demonstration(**new_demo(seed=seed, n=50))
         autosave(s, path)
-    # Damage entry 2: entry 1 is still recovered, the loss is reported.
+    # Damage entry 2: entry 1 is still recovered, the loss is reported, entry 3 is not applied.
     e2 = journal_dir(path) / "000002.h5"
     data = bytearray(e2.read_bytes())
     data[len(data) // 2] ^= 0xFF
     e2.write_bytes(bytes(data))
     loaded = load_session(path)
-    assert len(loaded.demonstrations) == 3
+    assert len(loaded.demonstrations) == 3 and loaded.recovered_from_autosave
     assert any("000002.h5 could not be used" in m and "checksum" in m for m in loaded.recovered)
-    # An entry left by a save that replaced the file but died before removing the journal.
+    # The next autosave continues after entry 1 and drops the cut-off history (entry 3).
+    loaded.add_demonstration(**new_demo(seed=9, n=50))
+    assert autosave(loaded, path) == "journal"
+    assert sorted(os.listdir(journal_dir(path))) == ["000001.h5", "000002.h5"]
+    again = load_session(path)
+    assert session_differences(loaded, again) == [] and len(again.recovered) == 1
+    # Entries left by a save that replaced the file but died before removing the journal.
     s3 = synthetic_session("wam", n_demos=2, n_samples=50, seed=4)
     save_session(s3, tmp_path / "other.h5")
     os.replace(tmp_path / "other.h5", path)
     stale = load_session(path)
     assert session_differences(s3, stale) == []
-    assert any("already folded" in m for m in stale.recovered) and not stale.recovered_from_autosave
-    # The stale entry is removed; the damaged one cannot be identified and is kept, reported.
-    assert sorted(os.listdir(journal_dir(path))) == ["000002.h5"]
-    assert any("000002.h5 could not be used" in m for m in stale.recovered)
+    assert any("removed 2 autosave entries already folded" in m for m in stale.recovered)
+    assert not stale.recovered_from_autosave and os.listdir(journal_dir(path)) == []
 
 
 def test_temporary_files_of_dead_writers_are_cleaned(tmp_path, session):
