@@ -1,0 +1,115 @@
+"""``teach-app bench model``: Baum-Welch against hmmlearn, BIC sweep, reproduction step against gmr.
+
+Data: 8 demonstrations x 200 samples, D = 12, K = 8 (random-walk motions with smooth noise).
+Both libraries start from the same parameters with zero regularisation and run the same
+number of iterations; the results are compared as well as the times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from teach_app.bench import report, timeit
+from teach_app.model import HMM, Reproducer, select_n_states
+
+
+def demonstrations(n_demos: int = 8, n: int = 200, d: int = 12, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [np.cumsum(rng.normal(size=(n, d)), 0) * 0.05 for _ in range(n_demos)]
+
+
+def _hmmlearn(model: HMM, n_iter: int):
+    from hmmlearn.hmm import GaussianHMM
+
+    ref = GaussianHMM(model.n_states, covariance_type="full", n_iter=n_iter, tol=-np.inf, init_params="",
+                      params="stmc", covars_prior=0, covars_weight=0, means_weight=0, startprob_prior=1,
+                      transmat_prior=1, implementation="scaling")
+    ref.startprob_, ref.transmat_ = model.priors.copy(), model.trans.copy()
+    ref.means_, ref.covars_ = model.means.copy(), model.covs.copy()
+    return ref
+
+
+def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int) -> dict:
+    start = HMM(k, max_iter=3).fit(demos)  # a sensible common starting point
+    params = (start.priors, start.trans, start.means, start.covs)
+
+    def ours() -> HMM:
+        return HMM.from_params(*params, reg=0.0, init="params", max_iter=n_iter, tol=-np.inf).fit(demos)
+
+    row = {"measure": f"Baum-Welch iteration (K={k}, D={demos[0].shape[1]}, N={sum(map(len, demos))})",
+           "ours ms": timeit(ours, repeat=5) / n_iter * 1e3}
+    try:
+        x, lengths = np.concatenate(demos), [len(d) for d in demos]
+        ref_time = timeit(lambda: _hmmlearn(start, n_iter).fit(x, lengths), repeat=3) / n_iter
+        ref = _hmmlearn(start, n_iter).fit(x, lengths)
+        mine = ours()
+        row.update({"reference ms": ref_time * 1e3, "speed-up": ref_time * 1e3 / row["ours ms"],
+                    "max rel. diff means": float(np.abs(mine.means - ref.means_).max() / np.abs(ref.means_).max()),
+                    "max rel. diff covs": float(np.abs(mine.covs - ref.covars_).max() / np.abs(ref.covars_).max())})
+    except ImportError:
+        row["reference ms"] = "hmmlearn not installed"
+    return row
+
+
+def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
+    fit = HMM(8)
+    t_fit = timeit(lambda: fit.fit(demos), repeat=3, warmup=0)
+    t0 = time.perf_counter()
+    best, scores = select_n_states(demos, range(1, 13))
+    t_sweep = time.perf_counter() - t0
+    return [{"measure": "whole fit K=8 to convergence", "ours ms": t_fit * 1e3, "iterations": fit.n_iter_,
+             "target ms": 500.0},
+            {"measure": "BIC sweep K=1..12 (sequential)", "ours ms": t_sweep * 1e3, "best K": best.n_states,
+             "target ms": 500.0}]
+
+
+def bench_reproduction(demos: list[np.ndarray]) -> list[dict]:
+    p = demos[0].shape[1] // 2
+    model = HMM(8).fit([np.hstack([d[:, :p], np.gradient(d[:, :p], 0.01, axis=0)]) for d in demos])
+    rep = Reproducer(model, pos_dims=range(p), vel_dims=range(p, 2 * p), dt=0.01)
+    x0 = model.means[0, :p]
+    single = timeit(lambda: rep.rollout(x0, 1000), repeat=5) / 1000
+    batch = timeit(lambda: rep.rollout(np.tile(x0, (16, 1)), 1000), repeat=5)
+    rows = [{"measure": f"reproduction step, 1 start (K=8, P={p})", "ours ms": single * 1e3},
+            {"measure": "reproduction, 16 starts x 1000 steps", "ours ms": batch * 1e3, "target ms": 50.0,
+             "per start-step us": batch / 16000 * 1e6}]
+    try:
+        from gmr import GMM
+
+        ref = GMM(8, priors=model.priors, means=model.means, covariances=model.covs)
+        query = timeit(lambda: ref.predict(np.arange(p), x0[None]), repeat=5, number=20) / 20
+        rows[0].update({"reference ms": query * 1e3, "speed-up": query / single})
+        rows[1].update({"reference ms": query * 16000 * 1e3, "speed-up": query * 16000 / batch})
+    except ImportError:
+        rows[0]["reference ms"] = "gmr not installed"
+    return rows
+
+
+def bench_scaling() -> list[dict]:
+    rows = []
+    for n in (1_000, 10_000, 100_000):
+        demos = demonstrations(8, n // 8, 12, seed=1)
+        model = HMM(8, reg=1e-3, max_iter=5, tol=-np.inf, init="kbins")
+        rows.append({"measure": f"fit 5 iterations, N={n}, K=8", "ours ms": timeit(lambda: model.fit(demos), repeat=2, warmup=0) * 1e3})
+    demos = demonstrations(8, 200, 12, seed=2)
+    for k in (2, 4, 8, 16):
+        model = HMM(k, max_iter=5, tol=-np.inf)
+        rows.append({"measure": f"fit 5 iterations, N=1600, K={k}", "ours ms": timeit(lambda: model.fit(demos), repeat=2, warmup=0) * 1e3})
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="teach-app bench model", description=__doc__.splitlines()[0])
+    parser.add_argument("--iterations", type=int, default=20, help="Baum-Welch iterations timed (default 20)")
+    parser.add_argument("--no-scaling", action="store_true", help="skip the scaling rows (1k..100k samples)")
+    parser.add_argument("--json", default=None, help="also write the JSON result to this file")
+    args = parser.parse_args(argv)
+    demos = demonstrations()
+    rows = [bench_baum_welch(demos, 8, args.iterations), *bench_fit_and_sweep(demos), *bench_reproduction(demos)]
+    if not args.no_scaling:
+        rows += bench_scaling()
+    report("teach-app bench model", rows, json_path=args.json)
+    return 0
