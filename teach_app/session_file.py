@@ -11,12 +11,14 @@ by an interrupted fold are recognised as stale. A full save folds the journal an
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import secrets
 import shutil
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -158,6 +160,16 @@ def _remove_journal(path: Path) -> None:
     folder.rmdir()
 
 
+@contextlib.contextmanager
+def _disk_errors(path: Path) -> Iterator[None]:
+    """Report a failing disk (full, read-only, permissions) as a SessionError."""
+    try:
+        yield
+    except OSError as exc:
+        raise SessionError(f"cannot write {path}: {exc.strerror or exc}; free some space or "
+                           "save to another folder (the previous file is unchanged).") from exc
+
+
 def _folder_of(path: Path) -> Path:
     if not path.parent.is_dir():
         raise SessionError(f"cannot save {path.name}: folder {path.parent} does not exist.")
@@ -169,6 +181,8 @@ def save_session(session: Session, path: str | os.PathLike) -> Path:
 
     Validates first (SessionError, nothing written), folds and removes the autosave journal,
     removes leftovers of interrupted saves. Updates ``session.modified``/``path``/``store``.
+    Raises only SessionError (also for disk errors). The caller must not change the session
+    while it is being saved (hold the lock that guards the session).
     """
     path = Path(path)
     with _lock(path):
@@ -178,9 +192,13 @@ def save_session(session: Session, path: str | os.PathLike) -> Path:
         save_id = new_uid()
         clean_temporary_files(path)
         image = to_image(checked, save_id)
-        _backup(path)
-        _replace_into(folder, path, image)
-        _remove_journal(path)
+        with _disk_errors(path):
+            _backup(path)
+            _replace_into(folder, path, image)
+        try:
+            _remove_journal(path)
+        except OSError:
+            pass  # its entries name the previous save: ignored, then removed, by the next load
         session.modified, session.app_version, session.path = checked.modified, checked.app_version, path
         session.store = StoreState(path=path.resolve(), save_id=save_id, robot=session.robot,
                                    uids={d.uid for d in session.demonstrations},
@@ -193,7 +211,8 @@ def autosave(session: Session, path: str | os.PathLike) -> str:
 
     Appends one journal entry holding only the new demonstrations and the changed sections.
     Falls back to a full :func:`save_session` when ``path`` was not saved/loaded by this session
-    (or was overwritten since). Returns "journal", "saved" or "unchanged".
+    (or was overwritten since). Returns "journal", "saved" or "unchanged". Raises only
+    SessionError.
     """
     path = Path(path)
     with _lock(path):
@@ -221,16 +240,17 @@ def autosave(session: Session, path: str | os.PathLike) -> str:
         image = to_image(part, new_uid(), kind="journal", demos=part.demonstrations, sections=changed,
                          journal={"base_id": st.save_id, "seq": seq, "manifest": manifest})
         folder = journal_dir(path)
-        if not folder.is_dir():
-            folder.mkdir()
-            _fsync_dir(path.parent)
-        clean_temporary_files(path)
-        # Entries numbered after ours belong to a history that a damaged entry cut off: they
-        # must never be applied after this one.
-        for name in os.listdir(folder):
-            if re.fullmatch(r"\d{6}\.h5", name) and int(name[:6]) >= seq:
-                (folder / name).unlink(missing_ok=True)
-        _replace_into(folder, folder / f"{seq:06d}.h5", image)
+        with _disk_errors(path):
+            if not folder.is_dir():
+                folder.mkdir()
+                _fsync_dir(path.parent)
+            clean_temporary_files(path)
+            # Entries numbered after ours belong to a history that a damaged entry cut off:
+            # they must never be applied after this one.
+            for name in os.listdir(folder):
+                if re.fullmatch(r"\d{6}\.h5", name) and int(name[:6]) >= seq:
+                    (folder / name).unlink(missing_ok=True)
+            _replace_into(folder, folder / f"{seq:06d}.h5", image)
         st.seq, st.token, st.sections = seq, token, digests
         st.uids |= {d.uid for d in new}
         session.modified = part.modified

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 
@@ -330,3 +331,25 @@ def test_a_file_written_with_plain_h5py_from_the_documented_layout_loads(tmp_pat
     s = load_session(path)
     assert s.notes == "from a real robot" and s.demonstrations[0].name == "real"
     np.testing.assert_array_equal(s.demonstrations[0].joints[WAM_JOINTS[1]], q)
+
+
+def test_disk_errors_become_session_errors(tmp_path, session, monkeypatch):
+    path = save_session(session, tmp_path / "s.h5")
+    before = path.read_bytes()
+
+    def disk_full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with monkeypatch.context() as m:  # the disk fills up while the new file is flushed
+        m.setattr(os, "fsync", disk_full)
+        with pytest.raises(SessionError, match="cannot write .*No space left.*previous file is unchanged"):
+            save_session(session, path)
+        s2 = load_session(path)
+        s2.add_demonstration(**new_demo(seed=5))
+        with pytest.raises(SessionError, match="cannot write .*No space left"):
+            autosave(s2, path)
+    assert path.read_bytes() == before and backup_path(path).read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["s.h5", "s.h5.bak", "s.h5.journal"]
+    assert os.listdir(journal_dir(path)) == []  # the failed entry's temporary file is removed
+    with pytest.raises(SessionError, match="folder .* does not exist"):
+        save_session(session, tmp_path / "nowhere" / "s.h5")
