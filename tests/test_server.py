@@ -44,6 +44,9 @@ def test_drag_moves_the_robot_and_records_a_uniform_demonstration(app):
         client.wait_for(lambda c: "/demos/0" in c.nodes and _notified(c, "Recorded"), 10.0)
         moved = [n for n in links if not np.allclose(before[n], client.world_transform(n), atol=1e-6)]
         assert len(moved) >= 5
+        # What the browser draws is the robot at the reached joint angles.
+        racket = [n for n in links if n.endswith("/racket")][0]
+        assert np.allclose(client.world_transform(racket), app.rig.fk(app.q)["racket"], atol=1e-6)
 
         assert len(app.session.demonstrations) == 1
         demo = app.session.demonstrations[0]

@@ -30,6 +30,8 @@ def test_spoon_drag_records_and_a_landmark_drag_changes_the_next_demonstration(a
         client.drag(SPOON, start + np.linspace(0.0, 1.0, 21)[:, None] * [0.03, 0.04, 0.05])
         client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
         assert not np.allclose(before, client.world_transform(hand), atol=1e-4)
+        spoon = [n for n in nodes if n.startswith("/robot/") and n.endswith("/spoon")][0]
+        assert np.allclose(client.world_transform(spoon), app.rig.fk(app.q)["spoon"], atol=1e-6)
         first = app.session.demonstrations[0]
         assert 90 <= first.n_samples <= 110 and np.allclose(np.diff(first.t), 0.01, atol=1e-9)
         fk = np.array([matrix_to_pose(rig.fk({j: first.joints[j][k] for j in rig.joint_names})["spoon"])

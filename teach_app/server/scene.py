@@ -60,10 +60,11 @@ class RobotView:
         handles, origins, axes, names = [], [], [], []
         for joint, frame in zip(self._urdf._urdf.joint_map.values(), frames):
             self.frame_names[joint.name] = frame.name
+            origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
+            _set_pose(frame, origin)  # A revolute joint only turns its frame from here on.
             if joint.type not in ("revolute", "continuous"):
                 continue
             handles.append(frame)
-            origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
             origins.append(origin[:3, :3])
             axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), dtype=float)
             axes.append(axis / np.linalg.norm(axis))
