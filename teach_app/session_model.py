@@ -1,8 +1,9 @@
 """The teaching session's data model: demonstrations, landmarks, learned models, reproductions.
 
 Pure data plus validation (:mod:`teach_app.session_checks`); files live in
-:mod:`teach_app.session_file` (HDF5) and :mod:`teach_app.session_io` (CSV/NPZ, paths). Import
-the public names from :mod:`teach_app.session`.
+:mod:`teach_app.session_h5`, :mod:`teach_app.session_file` (HDF5) and
+:mod:`teach_app.session_io` (CSV/NPZ, paths). Import the public names from
+:mod:`teach_app.session`.
 
 Units: seconds, metres, radians; poses are ``(7,)`` ``(x, y, z, qw, qx, qy, qz)`` in the world
 frame (see :mod:`teach_app.poses`). Arrays are float64 and copied on the way in, so a
