@@ -14,7 +14,8 @@ from typing import Any
 def default_panels() -> list[Any]:
     """Panel classes of the teaching page, top to bottom."""
     from teach_app.server.panels.demonstrations import DemonstrationsPanel
+    from teach_app.server.panels.help import HelpPanel
     from teach_app.server.panels.sessions import SessionPanel
     from teach_app.server.panels.teach import TeachPanel
 
-    return [TeachPanel, DemonstrationsPanel, SessionPanel]
+    return [TeachPanel, DemonstrationsPanel, SessionPanel, HelpPanel]
