@@ -2,14 +2,18 @@
 
 Tests and user scripts drive the app through it exactly as a person would through the page::
 
+    import numpy as np
     from teach_app.testing import HeadlessClient
 
     with HeadlessClient("http://127.0.0.1:8080") as client:
+        n = sum(name.startswith("/demos/") for name in client.nodes)  # demonstrations drawn
         start = client.nodes["/gizmos/wam/racket"]["position"]
         path = start + np.linspace(0.0, 1.0, 21)[:, None] * [0.0, 0.15, 0.05]
         client.drag("/gizmos/wam/racket", path)          # 1 s, an update every 50 ms
-        client.wait_for(lambda c: "1 demonstration" in c.gui_value("Status"), timeout=5.0)
-        client.click("Save session")
+        client.wait_for(lambda c: f"/demos/{n}" in c.nodes, timeout=5.0)  # the new one's line
+        client.set("Session name", "strokes")
+        client.click("Save session")                     # -> sessions/strokes.h5
+        client.wait_for(lambda c: "Saved strokes.h5" in c.gui_value("Status"), timeout=5.0)
 
 Protocol (viser 1.1.1, see ``viser/infra/_infra.py`` and the client's
 ``WebsocketClientWorker.ts``): the subprotocol is ``viser-v<version>``; client -> server

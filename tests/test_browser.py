@@ -1,12 +1,14 @@
 """The teaching page in a real browser: Debian's chromium driven by playwright.
 
 Skipped (with the reason) when chromium or playwright is missing; `.ci/run` installs chromium.
-Saves the README screenshot to static/screenshot_teaching.png.
+Saves the README screenshot to static/screenshot_teaching.png when it is missing, or always
+with TEACH_APP_UPDATE_SCREENSHOT=1 (otherwise only into the test's temporary folder).
 """
 
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import time
 from urllib.parse import urlparse
@@ -18,6 +20,8 @@ from teach_app import STATIC_DIR
 from teach_app.testing import running_app
 
 CHROMIUM = shutil.which("chromium")
+SCREENSHOT = STATIC_DIR / "screenshot_teaching.png"
+UPDATE_SCREENSHOT = os.environ.get("TEACH_APP_UPDATE_SCREENSHOT") == "1"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
 
@@ -98,8 +102,10 @@ def test_page_loads_renders_and_a_mouse_drag_records_a_demonstration(tmp_path):
             for close in page.locator(".mantine-Notification-root button").all():
                 close.click()  # the README screenshot shows the scene, not the toasts
             time.sleep(0.5)
-            STATIC_DIR.mkdir(exist_ok=True)
-            page.screenshot(path=str(STATIC_DIR / "screenshot_teaching.png"))
+            page.screenshot(path=str(tmp_path / SCREENSHOT.name))
+            if UPDATE_SCREENSHOT or not SCREENSHOT.is_file():  # don't rewrite a tracked file each run
+                STATIC_DIR.mkdir(exist_ok=True)
+                shutil.copyfile(tmp_path / SCREENSHOT.name, SCREENSHOT)
         finally:
             browser.close()
     assert not errors, f"console errors: {errors}"

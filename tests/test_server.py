@@ -179,3 +179,26 @@ def test_switching_robot_with_unsaved_changes_asks_first(app):
         client.wait_for(lambda c: c.gui_value("Robot") == "hoap3", 5.0)
         assert app.robot == "hoap3"
         assert not app.session.demonstrations
+
+
+def test_download_and_open_a_saved_session(app, tmp_path):
+    from teach_app.session import session_from_bytes
+
+    with HeadlessClient(app.url) as client:
+        client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.12, 0.0], n=11))
+        client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+        client.click("Download session")
+        client.wait_for(lambda c: len(c.downloads) == 1, 10.0)
+        (name, data), = client.downloads.items()
+        assert name.endswith(".h5")
+        downloaded = session_from_bytes(data)
+        assert [d.uid for d in downloaded.demonstrations] == [d.uid for d in app.session.demonstrations]
+        saved = app.save_session("first")
+        app.new_session(discard=True)
+        client.wait_for(lambda c: "/demos/0" not in c.nodes, 10.0)
+        client.wait_for(lambda c: "first" in c.find_gui("Saved sessions")["options"], 10.0)
+        client.set("Saved sessions", "first")
+        client.click("Open session")
+        client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
+    assert saved == tmp_path / "first.h5" and len(app.session.demonstrations) == 1
+    assert app.store.file_of(app.session) == saved
