@@ -202,3 +202,53 @@ def test_download_and_open_a_saved_session(app, tmp_path):
         client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
     assert saved == tmp_path / "first.h5" and len(app.session.demonstrations) == 1
     assert app.store.file_of(app.session) == saved
+
+
+def test_opens_on_the_example_session_and_never_writes_into_it(tmp_path):
+    with running_app(robot="wam", sessions_dir=tmp_path) as app:
+        example = tmp_path / "example_wam.h5"
+        assert example.is_file() and len(app.session.demonstrations) >= 3
+        before = example.read_bytes()
+        rig = load_rig("wam")
+        demo = app.session.demonstrations[0]  # made by a scripted drag through the real IK
+        q = {j: demo.joints[j][-1] for j in rig.joint_names}
+        assert np.linalg.norm(rig.fk(q)["racket"][:3, 3] - demo.poses["racket"][-1, :3]) < 1e-3
+        with HeadlessClient(app.url) as client:
+            assert {"/demos/0", "/demos/1", "/demos/2"} <= set(client.nodes)
+            n = len(app.session.demonstrations)
+            client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.1, 0.0], n=11))
+            client.wait_for(lambda c: f"/demos/{n}" in c.nodes, 10.0)
+        own = app.store.file_of(app.session)
+        assert own is not None and own != example and own.parent == tmp_path
+    assert example.read_bytes() == before
+    assert len(load_session(own).demonstrations) == n + 1
+
+
+def test_cli_reports_a_busy_port_and_stops_cleanly_on_ctrl_c(tmp_path):
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.Popen([sys.executable, "-m", "teach_app", "--port", str(port), "--new",
+                                 "--sessions-dir", str(tmp_path)], stdout=subprocess.PIPE, text=True)
+        try:
+            lines = []
+            while not any("open http://" in line for line in lines):
+                line = proc.stdout.readline()
+                assert line, f"teach-app exited early: {lines}"
+                lines.append(line)
+            text = "".join(lines)
+            assert f"port {port} is busy" in text
+            url = text.split("open ")[-1].split()[0]
+            assert url.startswith("http://127.0.0.1:") and url != f"http://127.0.0.1:{port}"
+            with HeadlessClient(url) as client:
+                assert "/gizmos/wam/racket" in client.nodes
+        finally:
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0 and "stopping" in out

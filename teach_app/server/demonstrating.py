@@ -19,6 +19,7 @@ from teach_app.poses import matrix_to_pose, pose_to_matrix, quat_normalise
 from teach_app.recording import DemonstrationRecorder, RecordingError
 from teach_app.server.drags import GizmoEvent
 from teach_app.server.scene import _set_pose, draw_demonstrations
+from teach_app.session import SessionError
 
 
 class Demonstrating:
@@ -134,8 +135,12 @@ class Demonstrating:
             self.notify(str(exc), client_id=client_id)
             return None
         self.last_recording = recording
-        demo = self.session.add_demonstration(recording.t, recording.poses, recording.joints,
-                                              self.landmark_poses(), source="drag")
+        try:
+            demo = self.session.add_demonstration(recording.t, recording.poses, recording.joints,
+                                                  self.landmark_poses(), source="drag")
+        except SessionError as exc:  # e.g. the session is full; the drag is lost, the session intact
+            self.notify(f"Demonstration not added: {exc}", client_id=client_id, error=True)
+            return None
         draw_demonstrations(self.server, self.scene, self.session.demonstrations)
         self._autosave()
         self.notify(f"Recorded {demo.name}: {recording.duration:.2f} s, {len(recording.t)} samples.")

@@ -16,8 +16,9 @@ from teach_app.session import (
     session_from_bytes, session_to_bytes,
 )
 
-#: Example session shipped per robot (by the experiments), looked up in the sessions folders.
-SHIPPED_EXAMPLES = {"wam": "wam_strokes.h5", "hoap3": "hoap3_feeding.h5"}
+#: Example sessions shipped per robot (by the experiments), looked up in the sessions folders
+#: in this order; the first that loads is opened.
+SHIPPED_EXAMPLES = {"wam": ("wam_strokes.h5",), "hoap3": ("hoap3_feeding.h5", "feeding.h5")}
 
 
 class SessionStore:
@@ -51,8 +52,8 @@ class SessionStore:
             return self.new(robot)
         from teach_app.server.example import example_session_path
 
-        for folder in (self.sessions_dir, SESSIONS_DIR):
-            shipped = folder / SHIPPED_EXAMPLES.get(robot, "")
+        for shipped in (folder / name for folder in (self.sessions_dir, SESSIONS_DIR)
+                        for name in SHIPPED_EXAMPLES.get(robot, ())):
             if shipped.is_file():
                 try:
                     return self._adopt(load_session(shipped), shipped, template=True)
@@ -69,7 +70,8 @@ class SessionStore:
         if not path.is_file():
             raise SessionError(f"there is no session file {path}; choose one of {self.list()}.")
         session = load_session(path)
-        template = path.name in SHIPPED_EXAMPLES.values() or path.name.startswith("example_")
+        shipped = {name for names in SHIPPED_EXAMPLES.values() for name in names}
+        template = path.name in shipped or path.name.startswith("example_")
         return self._adopt(session, path.resolve(), template=template)
 
     def save(self, session: Session, name: str | None = None) -> Path:

@@ -39,8 +39,8 @@ class SessionPanel:
         if session is None:
             return
         path = app.store.file_of(session)
-        where = f"`{path.name}`" if path is not None else "not saved yet"
-        flag = "**unsaved changes**" if session.dirty else "all changes saved"
+        where = f"file `{path.name}`" if path is not None else "no file yet (the first autosave makes one)"
+        flag = "**unsaved changes**" if session.dirty else "nothing unsaved"
         self.state.content = f"{session.robot} session, {where}: {flag}."
         listed = tuple(app.saved_sessions()) or ("",)
         if listed != self._listed:
