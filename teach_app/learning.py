@@ -59,6 +59,7 @@ class FitResult:
         settings: JSON-ready dict: dims, dt, effector, orientation reference, HMM options,
             how K was chosen, candidates that failed, notes on left-out demonstrations, seconds.
         error: a message for the user when no model could be fitted, else None.
+        provisional: a quick preview (K fixed) delivered while the BIC search goes on.
     """
 
     frame: str
@@ -72,6 +73,7 @@ class FitResult:
     log_likelihoods: list[float] = field(default_factory=list)
     settings: dict[str, Any] = field(default_factory=dict)
     error: str | None = None
+    provisional: bool = False
 
     @property
     def ok(self) -> bool:
@@ -102,7 +104,8 @@ class FitResult:
 
 def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: int | None = None,
                candidates: Iterable[int] = range(1, 13), progress: Callable[[dict], None] | None = None,
-               cancel: Callable[[], bool] | None = None, orientation: bool = False,
+               cancel: Callable[[], bool] | None = None, preview_states: int | None = None,
+               on_preview: Callable[[dict[str, FitResult]], None] | None = None, orientation: bool = False,
                **hmm_options: Any) -> dict[str, FitResult]:
     """Fit one HMM per frame; returns ``{frame: FitResult}`` in frame order.
 
@@ -110,6 +113,11 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     ``orientation`` as in :func:`teach_app.training_data.frame_data`) or prepared frame data.
     ``n_states=None`` picks K by BIC over ``candidates``; an int fixes it. ``hmm_options`` go to
     :class:`HMM` (see :data:`HMM_OPTIONS`).
+
+    Preview: with K by BIC, ``preview_states`` and ``on_preview``, every frame is first fitted
+    with ``preview_states`` states and ``on_preview({frame: FitResult})`` gets those results
+    (``provisional=True``) before the BIC search (which reuses that fit): a quick model to draw
+    while the search runs.
 
     ``progress(info)`` gets small dicts: ``phase`` ("bic" or "em"), ``frame``, ``K``,
     ``iteration``, ``log_likelihood``, ``fraction`` (0..1 over the whole job); when a K is
@@ -133,24 +141,28 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         items = list(source)
     try:
         ks = [_check_k(n_states)] if n_states is not None else sorted({_check_k(k) for k in candidates})
+        preview = None if n_states is not None or on_preview is None or preview_states is None \
+            else _check_k(preview_states)
     except ValueError as exc:
         return {it.frame: FitResult(it.frame, error=str(exc)) for it in items}
     if not ks:
         return {it.frame: FitResult(it.frame, error="no candidate number of states given") for it in items}
-    plan = _Plan(ks, len(items), int(hmm_options.get("max_iter", 100)), progress)
-    out: dict[str, FitResult] = {}
-    for index, item in enumerate(items):
-        if isinstance(item, FitResult):
-            out[item.frame] = item
-            continue
-        try:
-            out[item.frame] = _fit_frame(item, index, plan, n_states is None, cancel, hmm_options)
-        except FitCancelled:
-            raise
-        except Exception as exc:  # never let one frame's failure escape: it is a message
-            log.debug("fit of frame %r failed", item.frame, exc_info=True)
-            out[item.frame] = FitResult(item.frame, error=f"{type(exc).__name__}: {exc}")
-    return out
+    frames = [it for it in items if isinstance(it, FrameData)]
+    first = [preview] if preview is not None else []
+    rest = [k for k in ks if k != preview]
+    job = _Job(n_states is None, hmm_options, progress, cancel)
+    for f in frames:
+        job.plan(f, first)
+    for f in frames:
+        job.plan(f, rest)
+    if first:
+        for f in frames:
+            job.fit(f, preview)
+        on_preview({f.frame: job.result(f, first, provisional=True) for f in frames})
+    for f in frames:
+        for k in rest:
+            job.fit(f, k)
+    return {it.frame: it if isinstance(it, FitResult) else job.result(it, ks) for it in items}
 
 
 def _check_k(k: Any) -> int:
@@ -159,72 +171,82 @@ def _check_k(k: Any) -> int:
     return int(k)
 
 
-@dataclass
-class _Plan:
-    """Where a job is, for the progress fraction: each (frame, K) fit weighs K (its EM cost)."""
+class _Job:
+    """The (frame, K) fits of one call of :func:`fit_frames`, in order, and their outcomes.
 
-    ks: list[int]
-    n_frames: int
-    max_iter: int
-    progress: Callable[[dict], None] | None
+    For the progress fraction each fit weighs K (its EM cost grows with K)."""
 
-    def fraction(self, frame_index: int, k_index: int, iteration: int) -> float:
-        per_frame = sum(self.ks)
-        done = frame_index * per_frame + sum(self.ks[:k_index])
-        part = self.ks[k_index] * min(iteration / max(self.max_iter, 1), 1.0)
-        return min((done + part) / (self.n_frames * per_frame), 1.0)
+    def __init__(self, by_bic: bool, hmm_options: dict[str, Any], progress: Callable[[dict], None] | None,
+                 cancel: Callable[[], bool] | None) -> None:
+        self.phase = "bic" if by_bic else "em"
+        self.hmm_options, self.progress, self.cancel = hmm_options, progress, cancel
+        self.max_iter = max(int(hmm_options.get("max_iter", 100)), 1)
+        self.start: dict[tuple[str, int], float] = {}  # (frame, K) -> weight of the fits before
+        self.total = 0.0
+        self.models: dict[tuple[str, int], tuple[HMM, float]] = {}  # (frame, K) -> (model, BIC)
+        self.failed: dict[tuple[str, int], str] = {}
+        self.seconds: dict[str, float] = {}
 
-    def report(self, **info: Any) -> None:
+    def plan(self, data: FrameData, ks: list[int]) -> None:
+        for k in ks:
+            self.start[(data.frame, k)] = self.total
+            self.total += k
+
+    def _report(self, data: FrameData, k: int, iteration: int, **info: Any) -> None:
         if self.progress is not None:
-            self.progress(info)
+            done = self.start[(data.frame, k)] + k * min(iteration / self.max_iter, 1.0)
+            self.progress(dict(phase=self.phase, frame=data.frame, K=k, iteration=iteration,
+                               fraction=min(done / self.total, 1.0), **info))
 
-
-def _fit_frame(data: FrameData, index: int, plan: _Plan, by_bic: bool, cancel: Callable[[], bool] | None,
-               hmm_options: dict[str, Any]) -> FitResult:
-    start = time.perf_counter()
-    phase = "bic" if by_bic else "em"
-    bic: dict[int, float] = {}
-    failed: dict[str, str] = {}
-    best: HMM | None = None
-    for k_index, k in enumerate(plan.ks):
-        def step(iteration: int, ll: float, k: int = k, k_index: int = k_index) -> None:
-            if cancel is not None and cancel():
-                raise FitCancelled
-            plan.report(phase=phase, frame=data.frame, K=k, iteration=iteration, log_likelihood=ll,
-                        fraction=plan.fraction(index, k_index, iteration))
-
-        if cancel is not None and cancel():
+    def _check_cancel(self) -> None:
+        if self.cancel is not None and self.cancel():
             raise FitCancelled
+
+    def fit(self, data: FrameData, k: int) -> None:
+        def step(iteration: int, ll: float) -> None:
+            self._check_cancel()
+            self._report(data, k, iteration, log_likelihood=ll)
+
+        self._check_cancel()
+        start = time.perf_counter()
         try:
-            model = HMM(k, **hmm_options).fit(data.demos, callback=step)
-            score = model.bic(data.demos)
-            if not math.isfinite(score):
+            model = HMM(k, **self.hmm_options).fit(data.demos, callback=step)
+            bic = model.bic(data.demos)
+            if not math.isfinite(bic):
                 raise ValueError("non-finite BIC")
-        except ValueError as exc:  # this K does not suit the data; the others may
-            failed[str(k)] = str(exc)
-            plan.report(phase=phase, frame=data.frame, K=k, error=str(exc),
-                        fraction=plan.fraction(index, k_index, plan.max_iter))
-            continue
-        bic[k] = float(score)
-        plan.report(phase=phase, frame=data.frame, K=k, iteration=model.n_iter_, bic=float(score),
-                    fraction=plan.fraction(index, k_index, plan.max_iter))
-        if best is None or score < bic[best.n_states]:
-            best = model
-    settings = {
-        "frame": data.frame, "effector": data.effector, "pos_dims": list(data.pos_dims),
-        "vel_dims": list(data.vel_dims), "dt": float(data.dt), "orientation": data.orientation,
-        "reference": None if data.reference is None else np.asarray(data.reference, dtype=float).tolist(),
-        "chosen_by": phase if by_bic else "fixed", "candidates": list(plan.ks), "failed": failed,
-        "hmm": dict(hmm_options), "demonstrations": list(data.names), "notes": list(data.notes),
-        "n_samples": data.n_samples, "seconds": time.perf_counter() - start,
-    }
-    if best is None:
-        reasons = "; ".join(f"K={k}: {msg}" for k, msg in failed.items())
-        return FitResult(data.frame, bic=bic, settings=settings,
-                         error=f"no model could be fitted in frame {data.frame!r} ({reasons})")
-    settings.update(n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_))
-    return FitResult(data.frame, best.n_states, best.priors, best.trans, best.means, best.covs,
-                     best.finals, bic, list(best.log_likelihoods_), settings)
+        except FitCancelled:
+            raise
+        except Exception as exc:  # this K does not suit the data (or the options): a message
+            message = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            self.failed[(data.frame, k)] = message
+            self._report(data, k, self.max_iter, error=message)
+        else:
+            self.models[(data.frame, k)] = (model, float(bic))
+            self._report(data, k, self.max_iter, bic=float(bic), n_iter=model.n_iter_)
+        self.seconds[data.frame] = self.seconds.get(data.frame, 0.0) + time.perf_counter() - start
+
+    def result(self, data: FrameData, ks: list[int], provisional: bool = False) -> FitResult:
+        """The best of the fits with ``ks`` states (lowest BIC)."""
+        fits = {k: self.models[(data.frame, k)] for k in ks if (data.frame, k) in self.models}
+        failed = {str(k): self.failed[(data.frame, k)] for k in ks if (data.frame, k) in self.failed}
+        bic = {k: b for k, (_, b) in fits.items()}
+        settings = {
+            "frame": data.frame, "effector": data.effector, "pos_dims": list(data.pos_dims),
+            "vel_dims": list(data.vel_dims), "dt": float(data.dt), "orientation": data.orientation,
+            "reference": None if data.reference is None else np.asarray(data.reference, dtype=float).tolist(),
+            "chosen_by": "bic" if self.phase == "bic" and not provisional else "fixed",
+            "candidates": list(ks), "failed": failed, "hmm": dict(self.hmm_options),
+            "demonstrations": list(data.names), "notes": list(data.notes), "n_samples": data.n_samples,
+            "seconds": self.seconds.get(data.frame, 0.0),
+        }
+        if not fits:
+            reasons = "; ".join(f"K={k}: {msg}" for k, msg in failed.items())
+            return FitResult(data.frame, bic=bic, settings=settings, provisional=provisional,
+                             error=f"no model could be fitted in frame {data.frame!r} ({reasons})")
+        best = fits[min(bic, key=bic.get)][0]
+        settings.update(n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_))
+        return FitResult(data.frame, best.n_states, best.priors, best.trans, best.means, best.covs,
+                         best.finals, bic, list(best.log_likelihoods_), settings, provisional=provisional)
 
 
 # -- the worker process ------------------------------------------------------------------------
@@ -256,17 +278,22 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
 
     items: list[FrameData | FitResult] = [FitResult.from_dict(f) if "error" in f else FrameData.from_dict(f)
                                           for f in frames]
+
+    def merged(fitted: dict[str, FitResult]) -> dict[str, dict]:
+        return {i.frame: (i if isinstance(i, FitResult) else fitted[i.frame]).to_dict() for i in items}
+
     try:
-        data = [i for i in items if isinstance(i, FrameData)]
-        fitted = fit_frames(data, progress=progress, cancel=lambda: latest.value != job, **settings)
-        results = {i.frame: (i if isinstance(i, FitResult) else fitted[i.frame]) for i in items}
+        fitted = fit_frames([i for i in items if isinstance(i, FrameData)], progress=progress,
+                            cancel=lambda: latest.value != job,
+                            on_preview=lambda r: messages.put(("preview", job, merged(r))), **settings)
+        results = merged(fitted)
     except FitCancelled:
         return
     except Exception as exc:  # fit_frames turns failures into results; this is the last guard
         message = f"the fit failed: {type(exc).__name__}: {exc}"
         log.debug("job %d failed\n%s", job, traceback.format_exc())
-        results = {i.frame: FitResult(i.frame, error=message) for i in items}
-    messages.put(("result", job, {f: r.to_dict() for f, r in results.items()}))
+        results = {i.frame: FitResult(i.frame, error=message).to_dict() for i in items}
+    messages.put(("result", job, results))
 
 
 # -- the parent side ---------------------------------------------------------------------------
@@ -280,9 +307,11 @@ class Learner:
 
     ``on_progress(job, info)`` gets the progress dicts of :func:`fit_frames` (throttled to
     one EM-iteration message per :data:`PROGRESS_INTERVAL`); ``on_result(job, {frame:
-    FitResult})`` gets the results. Both run in the learner's threads, one at a time, never
-    for a superseded job: once :meth:`submit` has returned, nothing of an older job is
-    delivered. Keep them short (hand drawing to your own thread).
+    FitResult})`` gets the results, once per job (and before that once more with
+    ``provisional`` results when the job asked for a ``preview_states`` preview). Both run in
+    the learner's threads, one at a time, never for a superseded job: once :meth:`submit` has
+    returned, nothing of an older job is delivered. Keep them short (hand drawing to your own
+    thread).
 
     The worker process is started at construction and warmed up (it imports numpy, scipy and
     the model), so spawn's ~1 s is paid when the server starts, not at the first fit. A worker
@@ -318,19 +347,21 @@ class Learner:
                settings: Mapping[str, Any] | None = None) -> int:
         """Start fitting ``source`` (a session or frame data); returns the job id.
 
-        ``settings``: ``n_states`` (None: by BIC), ``candidates``, ``orientation`` (session
-        only) and :data:`HMM_OPTIONS`. A job still running is superseded: it stops at its next
+        ``settings``: ``n_states`` (None: by BIC), ``candidates``, ``preview_states`` (with
+        BIC: first deliver a provisional fit with this K, e.g. the K of the model shown now),
+        ``orientation`` (session only) and :data:`HMM_OPTIONS`. A job still running is superseded: it stops at its next
         EM iteration and its result is dropped. A session is turned into frame data here, in
         the caller's thread (a few ms); bad settings raise ``ValueError`` here.
         """
         settings = dict(settings or {})
         orientation = bool(settings.pop("orientation", False))
-        unknown = set(settings) - {"n_states", "candidates", *HMM_OPTIONS}
+        unknown = set(settings) - {"n_states", "candidates", "preview_states", *HMM_OPTIONS}
         if unknown:
             raise ValueError(f"unknown learning settings {sorted(unknown)}; use n_states, candidates, "
-                             f"orientation, {', '.join(HMM_OPTIONS)}")
-        if settings.get("n_states") is not None:
-            _check_k(settings["n_states"])
+                             f"preview_states, orientation, {', '.join(HMM_OPTIONS)}")
+        for name in ("n_states", "preview_states"):
+            if settings.get(name) is not None:
+                _check_k(settings[name])
         settings["candidates"] = [_check_k(k) for k in settings.get("candidates", range(1, 13))]
         frames = self._payload(source, orientation)
         with self._lock:
@@ -434,8 +465,8 @@ class Learner:
                 continue
             if kind == "stop":
                 return
-            if kind == "result":
-                self._deliver_result(job, body)
+            if kind in ("result", "preview"):
+                self._deliver_result(job, body, final=kind == "result")
             elif kind == "progress":
                 self._deliver_progress(job, body)
 
@@ -448,11 +479,12 @@ class Learner:
             except Exception:
                 log.exception("on_progress callback failed")
 
-    def _deliver_result(self, job: int, body: dict[str, dict]) -> None:
+    def _deliver_result(self, job: int, body: dict[str, dict], final: bool = True) -> None:
         with self._lock:
             if job != self._job or job <= self._finished or self._closed:
                 return
-            self._finished = job
+            if final:
+                self._finished = job
             if self.on_result is None:
                 return
             try:

@@ -75,7 +75,7 @@ class Collector:
         self.cond = threading.Condition()
         self.progress: list[tuple[int, dict, float]] = []
         self.results: dict[int, dict[str, FitResult]] = {}
-        self.result_times: dict[int, float] = {}
+        self.previews: dict[int, dict[str, FitResult]] = {}
 
     def on_progress(self, job: int, info: dict) -> None:
         with self.cond:
@@ -85,8 +85,13 @@ class Collector:
     def on_result(self, job: int, results: dict[str, FitResult]) -> None:
         with self.cond:
             assert job not in self.results, "a job's result was delivered twice"
-            self.results[job] = results
-            self.result_times[job] = time.monotonic()
+            provisional = {r.provisional for r in results.values()}
+            assert len(provisional) == 1, "a delivery mixes provisional and final results"
+            if provisional.pop():
+                assert job not in self.previews, "a job's preview was delivered twice"
+                self.previews[job] = results
+            else:
+                self.results[job] = results
             self.cond.notify_all()
 
     def wait(self, predicate, timeout: float = 30.0) -> None:
@@ -226,6 +231,24 @@ def test_learner_fits_with_bic(learner_and_events):
     stored = session.set_model(frame, result.record())
     np.testing.assert_array_equal(stored.means, result.means)
     assert stored.settings["n_states"] == result.n_states and len(stored.settings["bic"]) == 12
+
+
+def test_a_preview_comes_first_then_the_bic_choice(learner_and_events):
+    learner, events = learner_and_events
+    job = learner.submit(wam_session(4, seed=7), {"preview_states": 4, "candidates": range(2, 9)})
+    final = events.result(job)["ball"]
+    preview = events.previews[job]["ball"]
+    assert preview.provisional and not final.provisional
+    _check_model(preview, 4, 6)
+    assert list(preview.bic) == [4] and preview.settings["chosen_by"] == "fixed"
+    assert set(final.bic) == set(range(2, 9)) and final.settings["chosen_by"] == "bic"
+    assert final.bic[4] == preview.bic[4]  # the preview's fit is reused, not redone
+    ks = [info["K"] for j, info, _ in events.progress if j == job]
+    n_first = next(i for i, k in enumerate(ks) if k != 4)
+    assert n_first > 0 and 4 not in ks[n_first:]  # K=4 ran first, and only once
+    # No preview when K is fixed.
+    fixed = learner.submit(wam_session(4, seed=7), {"preview_states": 4, "n_states": 3})
+    assert events.result(fixed)["ball"].n_states == 3 and fixed not in events.previews
 
 
 def test_learner_honours_a_fixed_number_of_states(learner_and_events):
