@@ -218,6 +218,7 @@ def test_opens_on_the_example_session_and_never_writes_into_it(tmp_path):
             n = len(app.session.demonstrations)
             client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.1, 0.0], n=11))
             client.wait_for(lambda c: f"/demos/{n}" in c.nodes, 10.0)
+            app.wait_idle()
         own = app.store.file_of(app.session)
         assert own is not None and own != example and own.parent == tmp_path
     assert example.read_bytes() == before
@@ -252,3 +253,16 @@ def test_cli_reports_a_busy_port_and_stops_cleanly_on_ctrl_c(tmp_path):
             proc.send_signal(signal.SIGINT)
             out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0 and "stopping" in out
+
+
+def test_a_panel_gizmo_is_routed_through_the_drag_worker_in_order(app):
+    seen = []
+    handle = app.server.scene.add_transform_controls("/gizmos/start", position=(0.5, 0.0, 1.0))
+    app.add_gizmo(handle, lambda ev: seen.append((ev.phase, tuple(np.round(ev.position, 6)))))
+    with HeadlessClient(app.url) as client:
+        path = _path(client, "/gizmos/start", [0.1, 0.0, 0.0], n=5)
+        client.drag("/gizmos/start", path)
+        client.wait_for(lambda c: len(seen) == 7, 5.0)
+    assert [p for p, _ in seen] == ["start"] + ["update"] * 5 + ["end"]
+    assert np.allclose([x for p, x in seen if p == "update"], path)
+    assert not app.session.demonstrations

@@ -61,6 +61,7 @@ class TeachingServer(Demonstrating):
         self.dt = float(dt)
         self._lock = threading.RLock()
         self._listeners: list[Callable[[], None]] = []
+        self._extra_gizmos: dict[str, Callable[[GizmoEvent], None]] = {}
         self._rigs: dict[str, Rig] = {}
         self.record_drags = True
         self.status = "Drag the gizmo at the robot's hand to demonstrate."
@@ -193,15 +194,24 @@ class TeachingServer(Demonstrating):
     def _bind_gizmos(self) -> None:
         assert self.scene is not None
         for handle in [*self.scene.effector_gizmos.values(), *self.scene.landmark_gizmos.values()]:
-            def submit(event: viser.TransformControlsEvent, handle: viser.TransformControlsHandle = handle) -> None:
-                self._worker.submit(GizmoEvent(event.phase, handle.name, event.client_id, time.perf_counter(),
-                                               np.array(handle.position, dtype=float),
-                                               np.array(handle.wxyz, dtype=float)))
+            self._bind(handle)
 
-            async def on_update(event: viser.TransformControlsEvent, submit=submit) -> None:
-                submit(event)  # async: runs in order on viser's loop; never blocks.
+    def _bind(self, handle: viser.TransformControlsHandle) -> None:
+        """Stamp the gizmo's events in viser's loop and hand them to the drag worker."""
+        worker = self._worker
 
-            handle.on_update(on_update)
+        async def on_update(event: viser.TransformControlsEvent) -> None:
+            # async: runs in order on viser's event loop; only stamps and queues, never blocks.
+            worker.submit(GizmoEvent(event.phase, handle.name, event.client_id, time.perf_counter(),
+                                     np.array(handle.position, dtype=float), np.array(handle.wxyz, dtype=float)))
+
+        handle.on_update(on_update)
+
+    def add_gizmo(self, handle: viser.TransformControlsHandle, handler: Callable[[GizmoEvent], None]) -> None:
+        """Route a panel's own gizmo (e.g. a reproduction's start point) through the drag worker:
+        ``handler(event)`` then runs for each of its events, in order, under the app lock."""
+        self._extra_gizmos[handle.name] = handler
+        self._bind(handle)
 
     def select_robot(self, robot: str, *, discard: bool = False) -> bool:
         """Switch to ``robot`` with its own (example or empty) session.

@@ -45,6 +45,10 @@ class Demonstrating:
 
     def _handle_event(self, ev: GizmoEvent) -> None:
         with self._lock:
+            extra = self._extra_gizmos.get(ev.name)
+            if extra is not None:
+                extra(ev)
+                return
             target = self._gizmo(ev.name)
             if target is None:
                 return  # A late event for the previous robot's gizmo.
@@ -141,8 +145,8 @@ class Demonstrating:
         except SessionError as exc:  # e.g. the session is full; the drag is lost, the session intact
             self.notify(f"Demonstration not added: {exc}", client_id=client_id, error=True)
             return None
+        self._autosave()  # Stored before it is shown.
         draw_demonstrations(self.server, self.scene, self.session.demonstrations)
-        self._autosave()
         self.notify(f"Recorded {demo.name}: {recording.duration:.2f} s, {len(recording.t)} samples.")
         return demo
 

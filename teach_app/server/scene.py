@@ -77,7 +77,8 @@ class RobotView:
 
     def update(self, q: dict[str, float]) -> int:
         """Show joint angles ``q`` (name -> rad; missing joints keep their angle). Returns frames sent."""
-        new = np.array([q.get(n, old) for n, old in zip(self.joint_names, self._q)], dtype=float)
+        new = np.array([q.get(n, 0.0 if np.isnan(old) else old) for n, old in zip(self.joint_names, self._q)],
+                       dtype=float)
         changed = np.flatnonzero(~(np.abs(new - self._q) < 1e-9))
         if changed.size == 0:
             return 0
