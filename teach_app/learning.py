@@ -92,6 +92,17 @@ class FitResult:
                         log_likelihoods=list(self.log_likelihoods), finals=np.asarray(self.finals).tolist())
         return ModelRecord(self.priors, self.trans, self.means, self.covs, settings)
 
+    @classmethod
+    def from_record(cls, frame: str, record: ModelRecord) -> FitResult:
+        """The inverse of :meth:`record` (e.g. for a model loaded with a session)."""
+        settings = dict(record.settings)
+        bic = {int(k): float(v) for k, v in settings.pop("bic", {}).items()}
+        log_likelihoods = [float(v) for v in settings.pop("log_likelihoods", [])]
+        finals = settings.pop("finals", None)
+        return cls(frame, len(record.priors), np.array(record.priors), np.array(record.trans),
+                   np.array(record.means), np.array(record.covs),
+                   None if finals is None else np.asarray(finals, dtype=np.float64), bic, log_likelihoods, settings)
+
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
@@ -384,7 +395,7 @@ class Learner:
         """Stop the running job; its result is never delivered."""
         with self._lock:
             self._job += 1
-            self._latest.value = self._job
+            self._latest.value = self._finished = self._job
 
     @property
     def busy(self) -> bool:
@@ -458,17 +469,20 @@ class Learner:
                 kind, job, body = messages.get(timeout=0.2)
             except queue_module.Empty:
                 continue
-            except (EOFError, OSError, ValueError):
+            except Exception:  # a queue left broken by a killed worker is replaced on restart
                 if self._closed:
                     return
-                time.sleep(0.05)  # the queue was replaced after a crash
+                time.sleep(0.05)
                 continue
             if kind == "stop":
                 return
-            if kind in ("result", "preview"):
-                self._deliver_result(job, body, final=kind == "result")
-            elif kind == "progress":
-                self._deliver_progress(job, body)
+            try:
+                if kind in ("result", "preview"):
+                    self._deliver_result(job, body, final=kind == "result")
+                elif kind == "progress":
+                    self._deliver_progress(job, body)
+            except Exception:  # the drainer must outlive any bad message
+                log.exception("learner could not deliver a %s message", kind)
 
     def _deliver_progress(self, job: int, info: dict) -> None:
         with self._lock:

@@ -98,13 +98,15 @@ def session_frames(session: Session) -> list[str]:
 
 
 def frame_effector(session: Session, frame: str) -> str:
-    """The effector a frame constrains: the landmark's effector in rig.toml, else the first
-    effector that every enabled demonstration recorded."""
-    effector = _rig_landmarks(session.robot).get(frame)
-    if effector is not None:
-        return effector
+    """The effector a frame constrains: the landmark's effector in rig.toml; for another frame
+    (e.g. "world") the first effector every enabled demonstration recorded, preferring one
+    that a landmark constrains (the task's effector, e.g. the spoon rather than the free hand)."""
+    landmarks = _rig_landmarks(session.robot)
+    if frame in landmarks:
+        return landmarks[frame]
     demos = session.enabled_demonstrations()
-    common = [e for e in (demos[0].poses if demos else ()) if all(e in d.poses for d in demos)]
+    recorded = list(demos[0].poses) if demos else []
+    common = [e for e in dict.fromkeys([*landmarks.values(), *recorded]) if all(e in d.poses for d in demos)]
     if not common:
         raise ValueError("the enabled demonstrations share no effector: record them with the same robot")
     return common[0]

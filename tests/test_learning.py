@@ -183,6 +183,15 @@ def test_session_without_landmarks_learns_in_the_world_frame():
         session.add_demonstration(demo.t, demo.poses, demo.joints)
     assert session_frames(session) == ["world"]
     assert frame_data(session).effector == "racket"
+    hoap3 = Session.new("hoap3")
+    for demo in hoap3_session(2).demonstrations:
+        still_hand = np.tile([0.2, 0.1, 0.3, 1.0, 0.0, 0.0, 0.0], (demo.n_samples, 1))
+        hoap3.add_demonstration(demo.t, {"l_hand": still_hand, "spoon": demo.poses["spoon"]}, {})
+    data = frame_data(hoap3)
+    assert data.frame == "world" and data.effector == "spoon"  # the task's effector, not the first
+    np.testing.assert_array_equal(data.demos[1][:, :3], hoap3.demonstrations[1].poses["spoon"][:, :3])
+    with pytest.raises(ValueError, match="no pose of effector"):
+        frame_data(hoap3, effector="racket")
 
 
 def test_short_and_degenerate_data_become_messages():
@@ -231,6 +240,10 @@ def test_learner_fits_with_bic(learner_and_events):
     stored = session.set_model(frame, result.record())
     np.testing.assert_array_equal(stored.means, result.means)
     assert stored.settings["n_states"] == result.n_states and len(stored.settings["bic"]) == 12
+    back = FitResult.from_record(frame, stored)
+    assert back.bic == result.bic and back.log_likelihoods == result.log_likelihoods
+    np.testing.assert_array_equal(back.finals, result.finals)
+    np.testing.assert_array_equal(back.covs, result.covs)
 
 
 def test_a_preview_comes_first_then_the_bic_choice(learner_and_events):
@@ -275,6 +288,37 @@ def test_newer_submission_supersedes_a_running_fit(learner_and_events):
     assert not [t for j, _, t in events.progress if j == slow and t >= submitted]
     assert any(j == fast for j, _, _ in events.progress)
     assert not learner.busy
+
+
+def test_cancel_stops_the_running_fit(learner_and_events):
+    learner, events = learner_and_events
+    job = learner.submit(wam_session(8, n_samples=200), {"tol": -np.inf, "max_iter": 3000})
+    events.wait(lambda: any(j == job for j, _, _ in events.progress))
+    assert learner.busy
+    learner.cancel()
+    assert not learner.busy
+    learner.ping(timeout=15)  # the worker is free again long before the fit would have ended
+    time.sleep(0.2)
+    assert job not in events.results
+
+
+def test_a_failing_callback_does_not_stop_the_learner(learner_and_events):
+    learner, events = learner_and_events
+    calls = []
+
+    def explode(job, results):
+        with events.cond:
+            calls.append(job)
+            events.cond.notify_all()
+        raise RuntimeError("callback bug")
+
+    learner.on_result = explode
+    try:
+        first = learner.submit(wam_session(3), {"n_states": 2})
+        events.wait(lambda: first in calls)
+    finally:
+        learner.on_result = events.on_result
+    _check_model(events.result(learner.submit(wam_session(3), {"n_states": 2}))["ball"], 2, 6)
 
 
 def test_learner_survives_bad_data_and_bad_settings(learner_and_events):
