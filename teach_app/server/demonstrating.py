@@ -76,7 +76,8 @@ class Demonstrating:
             else:
                 if who in self._rejected:
                     self._rejected.discard(who)
-                    self._snap_gizmos()
+                    if self._drag is None:  # else the running drag's end snaps every tab's gizmo
+                        self._snap_gizmos()
                     return
                 if self._drag == who:
                     self._drag = None
