@@ -139,17 +139,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     unknown = set(hmm_options) - set(HMM_OPTIONS)
     if unknown:
         raise TypeError(f"unknown HMM options {sorted(unknown)}; use {', '.join(HMM_OPTIONS)}")
-    if isinstance(source, FrameData):
-        source = [source]
-    if isinstance(source, Session):
-        items: list[FrameData | FitResult] = []
-        for frame in session_frames(source):
-            try:
-                items.append(frame_data(source, frame, orientation=orientation))
-            except ValueError as exc:
-                items.append(FitResult(frame, error=str(exc)))
-    else:
-        items = list(source)
+    items = _frame_items(source, orientation)
     try:
         ks = [_check_k(n_states)] if n_states is not None else sorted({_check_k(k) for k in candidates})
         preview = None if n_states is not None or on_preview is None or preview_states is None \
@@ -174,6 +164,22 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         for k in rest:
             job.fit(f, k)
     return {it.frame: it if isinstance(it, FitResult) else job.result(it, ks) for it in items}
+
+
+def _frame_items(source: Session | FrameData | Sequence[FrameData], orientation: bool
+                 ) -> list[FrameData | FitResult]:
+    """The frames' data, or for a frame whose data cannot be made, an error result."""
+    if isinstance(source, FrameData):
+        return [source]
+    if not isinstance(source, Session):
+        return list(source)
+    items: list[FrameData | FitResult] = []
+    for frame in session_frames(source):
+        try:
+            items.append(frame_data(source, frame, orientation=orientation))
+        except ValueError as exc:
+            items.append(FitResult(frame, error=str(exc)))
+    return items
 
 
 def _check_k(k: Any) -> int:
@@ -360,9 +366,10 @@ class Learner:
 
         ``settings``: ``n_states`` (None: by BIC), ``candidates``, ``preview_states`` (with
         BIC: first deliver a provisional fit with this K, e.g. the K of the model shown now),
-        ``orientation`` (session only) and :data:`HMM_OPTIONS`. A job still running is superseded: it stops at its next
-        EM iteration and its result is dropped. A session is turned into frame data here, in
-        the caller's thread (a few ms); bad settings raise ``ValueError`` here.
+        ``orientation`` (session only) and :data:`HMM_OPTIONS`. A job still running is
+        superseded: it stops at its next EM iteration and its result is dropped. A session is
+        turned into frame data here, in the caller's thread (3-6 ms for 8 demonstrations of
+        2 s); bad settings raise ``ValueError`` here.
         """
         settings = dict(settings or {})
         orientation = bool(settings.pop("orientation", False))
@@ -374,7 +381,7 @@ class Learner:
             if settings.get(name) is not None:
                 _check_k(settings[name])
         settings["candidates"] = [_check_k(k) for k in settings.get("candidates", range(1, 13))]
-        frames = self._payload(source, orientation)
+        frames = [item.to_dict() for item in _frame_items(source, orientation)]
         with self._lock:
             if self._closed:
                 raise RuntimeError("the learner is shut down: create a new Learner")
@@ -404,7 +411,9 @@ class Learner:
             return self._finished < self._job and self._job > 0 and not self._closed
 
     def ping(self, timeout: float = 30.0) -> int:
-        """The worker's process id, once it answers (waits for a running job to finish)."""
+        """The worker's process id, once it answers (waits for a running job to finish).
+        Raises ``BrokenProcessPool`` when the worker could not start (spawn needs the main
+        module to be a file with an ``if __name__ == "__main__":`` guard)."""
         with self._lock:
             executor = self._executor
         return executor.submit(_worker_pid).result(timeout)
@@ -419,7 +428,8 @@ class Learner:
             self._latest.value = self._job
         self._executor.shutdown(wait=True, cancel_futures=True)
         self._messages.put(("stop", 0, None))
-        self._drainer.join(timeout=10)
+        if threading.current_thread() is not self._drainer:  # shut down from a callback
+            self._drainer.join(timeout=10)
         self._messages.close()
         self._messages.join_thread()
 
@@ -430,20 +440,6 @@ class Learner:
         self.shutdown()
 
     # -- internals ----------------------------------------------------------------------------
-
-    @staticmethod
-    def _payload(source: Session | FrameData | Sequence[FrameData], orientation: bool) -> list[dict[str, Any]]:
-        if isinstance(source, FrameData):
-            source = [source]
-        if not isinstance(source, Session):
-            return [f.to_dict() for f in source]
-        out = []
-        for frame in session_frames(source):
-            try:
-                out.append(frame_data(source, frame, orientation=orientation).to_dict())
-            except ValueError as exc:
-                out.append(FitResult(frame, error=str(exc)).to_dict())
-        return out
 
     def _restart(self) -> None:
         """A fresh worker (and queue: a killed worker may hold the old queue's lock)."""
