@@ -99,6 +99,7 @@ def test_page_loads_renders_and_a_mouse_drag_records_a_demonstration(tmp_path):
             demo = app.session.demonstrations[-1]
             assert demo.source == "drag" and demo.n_samples > 20
             assert np.allclose(np.diff(demo.t), 0.01, atol=1e-9)
+            time.sleep(0.8)  # the "Recorded" toast arrives after the demonstration
             for close in page.locator(".mantine-Notification-root button").all():
                 close.click()  # the README screenshot shows the scene, not the toasts
             time.sleep(0.5)

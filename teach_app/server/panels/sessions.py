@@ -21,7 +21,7 @@ class SessionPanel:
                                      hint="Letters, digits, - and _; saved as <name>.h5 in the sessions folder.")
             self.save = gui.add_button("Save session")
             self.download = gui.add_button("Download session", hint="The .h5 file to your computer.")
-            self.upload = gui.add_upload_button("Load session", mime_type="*/*",
+            self.upload = gui.add_upload_button("Load session", mime_type=".h5",
                                                 hint="Open a .h5 session file from your computer.")
             self.saved = gui.add_dropdown("Saved sessions", ("",), initial_value="")
             self.open = gui.add_button("Open session")

@@ -26,7 +26,7 @@ class TeachPanel:
                                            hint="Each drag of the hand's gizmo, start to end, is one demonstration.")
             self.start = gui.add_button("Start demonstration", hint="Record several drags as one demonstration.")
             self.stop = gui.add_button("Stop demonstration", disabled=True)
-            self.status = gui.add_text("Status", initial_value="", disabled=True)
+            self.status = gui.add_text("Status", initial_value="", disabled=True, multiline=True)
         self.robot.on_update(self._on_robot)
         self.record.on_update(self._on_record)
         self.start.on_click(lambda e: e.client is not None and app.start_demonstration(e.client_id))
