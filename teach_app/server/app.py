@@ -30,7 +30,7 @@ from teach_app.poses import pose_to_matrix
 from teach_app.recording import DemonstrationRecorder, Recording
 from teach_app.server.demonstrating import Demonstrating
 from teach_app.server.drags import EventWorker, GizmoEvent
-from teach_app.server.scene import RigScene, _set_pose, build_scene, draw_demonstrations, frame_camera
+from teach_app.server.scene import RigScene, set_pose, build_scene, draw_demonstrations, frame_camera
 from teach_app.server.store import SessionStore
 from teach_app.session import Session, SessionError
 
@@ -187,7 +187,7 @@ class TeachingServer(Demonstrating):
                 self.scene.robot.update(self.q)
                 self._snap_gizmos()
                 for name, handle in self.scene.landmark_gizmos.items():
-                    _set_pose(handle, landmarks.get(name, rig.landmarks[name].pose))
+                    set_pose(handle, landmarks.get(name, rig.landmarks[name].pose))
             draw_demonstrations(self.server, self.scene, session.demonstrations)
         self._changed()
 

@@ -18,7 +18,7 @@ import numpy as np
 from teach_app.poses import matrix_to_pose, pose_to_matrix, quat_normalise
 from teach_app.recording import DemonstrationRecorder, RecordingError
 from teach_app.server.drags import GizmoEvent
-from teach_app.server.scene import _set_pose, draw_demonstrations
+from teach_app.server.scene import set_pose, draw_demonstrations
 from teach_app.session import SessionError
 
 
@@ -117,9 +117,9 @@ class Demonstrating:
         assert self.scene is not None and self.rig is not None
         with self.server.atomic():
             for effector, handle in self.scene.effector_gizmos.items():
-                _set_pose(handle, self.reached[effector])
+                set_pose(handle, self.reached[effector])
             for name, handle in self.scene.landmark_gizmos.items():
-                _set_pose(handle, self._landmark_matrix(name))
+                set_pose(handle, self._landmark_matrix(name))
 
     def _landmark_matrix(self, name: str) -> np.ndarray:
         pose = self.session.landmarks.get(name) if self.session is not None else None

@@ -61,7 +61,7 @@ class RobotView:
         for joint, frame in zip(self._urdf._urdf.joint_map.values(), frames):
             self.frame_names[joint.name] = frame.name
             origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
-            _set_pose(frame, origin)  # A revolute joint only turns its frame from here on.
+            set_pose(frame, origin)  # A revolute joint only turns its frame from here on.
             if joint.type not in ("revolute", "continuous"):
                 continue
             handles.append(frame)
@@ -114,7 +114,8 @@ class RigScene:
                 handle.remove()
 
 
-def _set_pose(handle: Any, T: np.ndarray) -> None:
+def set_pose(handle: Any, T: np.ndarray) -> None:
+    """Place a scene node at the ``(4, 4)`` pose ``T`` (in its parent frame)."""
     handle.wxyz = matrix_to_quat(T[:3, :3])
     handle.position = T[:3, 3]
 
@@ -157,7 +158,7 @@ def build_scene(server: viser.ViserServer, rig: Any, q: dict[str, float],
     nodes: list[Any] = [server.scene.add_grid("/ground", width=6.0, height=6.0, cell_size=0.1, section_size=0.5,
                                              position=(0.0, 0.0, 0.0))]
     base = server.scene.add_frame(ROBOT_ROOT, show_axes=False)  # Removing it removes the robot.
-    _set_pose(base, rig.base_pose)
+    set_pose(base, rig.base_pose)
     nodes.append(base)
     robot = RobotView(server, rig.urdf_path, ROBOT_ROOT)
     robot.update(q)
@@ -177,7 +178,7 @@ def build_scene(server: viser.ViserServer, rig: Any, q: dict[str, float],
         handle = server.scene.add_transform_controls(
             f"/landmarks/{lm.name}", scale=0.7 * gizmo_scale, disable_rotations=lm.companion is None,
             depth_test=False, opacity=0.8)
-        _set_pose(handle, T)
+        set_pose(handle, T)
         landmark_gizmos[lm.name] = handle
         nodes.append(server.scene.add_label(f"/landmarks/{lm.name}/label", lm.name, position=(0.0, 0.0, 0.06)))
 
@@ -195,11 +196,11 @@ def build_scene(server: viser.ViserServer, rig: Any, q: dict[str, float],
             lm = rig.landmarks[attached[comp.name]]
             root = f"/landmarks/{lm.name}/{comp.name}"
             frame = server.scene.add_frame(root, show_axes=False)
-            _set_pose(frame, np.linalg.inv(lm.offset))
+            set_pose(frame, np.linalg.inv(lm.offset))
         else:
             root = f"/companions/{comp.name}"
             frame = server.scene.add_frame(root, show_axes=False)
-            _set_pose(frame, comp.pose)
+            set_pose(frame, comp.pose)
         nodes.append(frame)
         companions[comp.name] = RobotView(server, comp.urdf_path, root)
         companions[comp.name].update({})
@@ -210,7 +211,7 @@ def build_scene(server: viser.ViserServer, rig: Any, q: dict[str, float],
         handle = server.scene.add_transform_controls(
             f"/gizmos/{rig.name}/{name}", scale=gizmo_scale, disable_rotations=spec.mode == "position",
             depth_test=False)
-        _set_pose(handle, reached[name])
+        set_pose(handle, reached[name])
         effector_gizmos[name] = handle
     return RigScene(robot=robot, effector_gizmos=effector_gizmos, landmark_gizmos=landmark_gizmos,
                     nodes=nodes, companions=companions)
