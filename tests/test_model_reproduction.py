@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from teach_app.bench._synthetic import DT, alternatives, landmark_layout, reaching, two_landmarks
-from teach_app.model import HMM, Reproducer, TaskFrame, select_n_states
+from teach_app.model import HMM, PAPER, Reproducer, TaskFrame, select_n_states
 from teach_app.model.dmp import DMP
 
 
@@ -63,9 +63,6 @@ def test_bad_arguments_say_what_to_change(reach_model):
         rep.rollout(np.array([np.nan, 0.0]), 10)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 2): with the paper's HMM weights one start in ten "
-                   "stalls at rest in its first state; emission_weight < 1 fixes this case but not the "
-                   "landmark one, so the default is still being measured")
 def test_motion_alternatives_follow_the_start_region():
     alt = alternatives(4, seed=0)
     model, scores = select_n_states(alt.demos, range(2, 13))
@@ -79,7 +76,7 @@ def test_motion_alternatives_follow_the_start_region():
         ro = rep.rollout(starts, 300)
         own = np.linalg.norm(ro.x - alt.vias[variant], axis=2).min(1)
         other = np.linalg.norm(ro.x - alt.vias[1 - variant], axis=2).min(1)
-        assert np.all(own < 0.05) and np.all(other > 0.3), (variant, own, other)
+        assert np.all(own < 0.03) and np.all(other > 0.3), (variant, own, other)
 
 
 def frame_demos(data, name):
@@ -90,22 +87,19 @@ def frame_demos(data, name):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 2): the fused reproduction ends 2-27 cm from a "
-                   "moved landmark B in some layouts (goal 2 cm); HMM-GMR has no convergence guarantee")
 def test_two_landmarks_moved_the_reproduction_follows_them():
     data = two_landmarks(6, seed=0)
-    models = {name: HMM(8).fit(frame_demos(data, name)) for name in "AB"}
+    models = {name: HMM(12).fit(frame_demos(data, name)) for name in "AB"}
     rng = np.random.default_rng(5)
     errors = []
-    for _ in range(3):
+    for _ in range(4):
         layout = landmark_layout(rng)
         rep = Reproducer(models, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT,
                          frames={n: TaskFrame(*layout[n]) for n in "AB"})
-        ro = rep.rollout(rng.normal(0, 0.01, 2), 300)
+        ro = rep.rollout(rng.normal(0, 0.01, 2), 400)
         errors.append((np.linalg.norm(ro.x - layout["A"][0], axis=1).min(), np.linalg.norm(ro.x[-1] - layout["B"][0])))
     errors = np.array(errors)
-    # Loose bounds: the fidelity benchmark reports the exact numbers (goal: 2 cm).
-    assert np.all(errors[:, 0] < 0.05) and np.all(errors[:, 1] < 0.08), errors
+    assert np.all(errors[:, 0] < 0.03) and np.all(errors[:, 1] < 0.02), errors
 
 
 def test_frames_must_match_models():
@@ -115,6 +109,14 @@ def test_frames_must_match_models():
         Reproducer(models, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, frames={"A": TaskFrame.identity(2)})
     with pytest.raises(ValueError, match="rotation"):
         TaskFrame(np.zeros(2), np.array([[1.0, 0.0], [0.0, -1.0]]))
+
+
+def test_the_papers_form_stays_available(reach_model):
+    demos, model = reach_model
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **PAPER)
+    assert rep.position_target == "conditional" and rep.emission_weight == 1.0
+    assert 0 < rep.kp_max < 1.0 / DT**2
+    assert np.all(np.isfinite(rep.rollout(demos[0][0, :2], 200).x))
 
 
 def test_perturbation_is_recovered_by_the_hmm_but_not_by_the_dmp(reach_model):

@@ -2,7 +2,8 @@
 
 Protocol: 26 single-pattern shapes; train on demonstrations 1-4, reproduce from the starts of
 demonstrations 5-7; 100 samples per demonstration including the last; the file's velocities.
-Per shape: DTW distance to the test demonstration, final error to the target, swept error
+Per shape: DTW distance to the test demonstration (the reproduction from its start until it
+comes to rest, resampled to 100 points), final error to the target, swept error
 area, velocity RMSE and direction error of the model's velocity field at the test positions.
 The floor is the DTW from each test demonstration to its nearest training demonstration.
 Several controller variants are compared; the per-shape table is for the first one.
@@ -15,18 +16,26 @@ import argparse
 import numpy as np
 
 from teach_app.bench import _lasa, report
-from teach_app.model import (HMM, Reproducer, direction_error, dtw_distance, gmr, rmse, select_n_states,
-                             swept_error_area)
+from teach_app.model import (HMM, PAPER, Reproducer, direction_error, dtw_distance, gmr, resample, rmse,
+                             select_n_states, swept_error_area)
 
 #: Controller variants compared (name -> Reproducer keyword arguments).
 VARIANTS: dict[str, dict] = {
-    "paper": {},
-    "goal attractor": {"goal_attractor": True},
-    "emission weight 0.1": {"emission_weight": 0.1},
-    "emission weight 0.1 + attractor": {"emission_weight": 0.1, "goal_attractor": True},
+    "defaults": {},
+    "paper": PAPER,
+    "paper, emission weight 0.03": {**PAPER, "emission_weight": 0.03},
+    "mean target, emission weight 1": {"emission_weight": 1.0},
+    "defaults + goal attractor": {"goal_attractor": True},
     "basic controller": {"controller": "basic"},
 }
 FAIL_UNITS = 5.0  # a reproduction ending further than this (mm) from the target failed
+
+
+def until_rest(x: np.ndarray, dx: np.ndarray, fraction: float = 0.01) -> np.ndarray:
+    """``x (T, P)`` up to the last sample whose speed is above ``fraction`` of the peak speed."""
+    speed = np.linalg.norm(dx, axis=1)
+    moving = np.flatnonzero(speed > fraction * speed.max())
+    return x[: (moving[-1] + 2 if len(moving) else len(x))]
 
 
 def evaluate_shape(path, name: str, n_states: int | None, variants: dict[str, dict]) -> dict[str, dict]:
@@ -44,8 +53,9 @@ def evaluate_shape(path, name: str, n_states: int | None, variants: dict[str, di
     for variant, kwargs in variants.items():
         rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=dt, **kwargs)
         ro = rep.rollout(np.stack([t.pos[0] for t in test]), 150)
-        # Compare the part that corresponds to the demonstration: the same duration, 100 samples.
-        part = ro.x[:, :100]
+        # The reproduction's motion, from its start until it comes to rest, resampled to the
+        # demonstrations' 100 samples (its duration need not equal the demonstration's).
+        part = [resample(until_rest(x, dx), 100) for x, dx in zip(ro.x, ro.dx)]
         out[variant] = {
             "shape": name, "K": model.n_states,
             "dtw": float(np.median([dtw_distance(p, t.pos) for p, t in zip(part, test)])),
@@ -62,7 +72,7 @@ def evaluate_shape(path, name: str, n_states: int | None, variants: dict[str, di
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="teach-app bench lasa", description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=str(_lasa.DEFAULT_PATH), help="folder of the LASA .mat files (read in place)")
-    parser.add_argument("--states", type=int, default=8, help="number of states K (0: choose by BIC over 2..12)")
+    parser.add_argument("--states", type=int, default=12, help="number of states K (0: choose by BIC over 2..12)")
     parser.add_argument("--shapes", nargs="*", default=None, help="only these shapes")
     parser.add_argument("--json", default=None, help="also write the JSON result to this file")
     args = parser.parse_args(argv)

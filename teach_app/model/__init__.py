@@ -7,7 +7,7 @@ equilibria. Baseline: :class:`DMP`. Fidelity: the metrics of METHOD.md section 7
 
 from teach_app.model.analysis import (StatePoles, basic_poles, discrete_extended_poles, equilibria,
                                       extended_poles, max_stable_kp, pole_table)
-from teach_app.model.control import Reproducer, Rollout
+from teach_app.model.control import PAPER, Reproducer, Rollout
 from teach_app.model.dmp import DMP, DMPRollout
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gmr import gmr
@@ -17,7 +17,7 @@ from teach_app.model.metrics import (direction_error, dtw_distance, final_error,
 from teach_app.model.selection import select_n_states
 
 __all__ = [
-    "DMP", "DMPRollout", "HMM", "Reproducer", "Rollout", "StatePoles", "TaskFrame", "basic_poles",
+    "DMP", "DMPRollout", "HMM", "PAPER", "Reproducer", "Rollout", "StatePoles", "TaskFrame", "basic_poles",
     "direction_error", "discrete_extended_poles", "dtw_distance", "equilibria", "extended_poles",
     "final_error", "gmr", "max_stable_kp", "pole_table", "resample", "rmse", "select_n_states",
     "swept_error_area", "velocity_rmse",

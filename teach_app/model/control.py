@@ -18,6 +18,13 @@ from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
 from teach_app.model.hmm import HMM
 
+#: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
+PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0}
+
+#: Default exponent on the position densities in the forward variable, chosen by measurement
+#: (README, "Paper's form vs the defaults").
+EMISSION_WEIGHT = 0.03
+
 #: Added to the predicted state distribution so that a start point far from every state's
 #: successors still gets finite, normalisable weights (it then falls back to plain GMR).
 _PRED_FLOOR = 1e-300
@@ -136,13 +143,19 @@ class Reproducer:
     pos_dims, vel_dims : which model dimensions are the position and the velocity (P each).
     dt : control period in seconds.
     controller : "extended" (the paper's eq. 3-5, default) or "basic" (Euler on GMR velocity).
-    kp_max : largest position gain (1/s^2); default: half the largest gain for which every
-        state's discretised closed loop is stable.
+    kp_max : largest position gain (1/s^2). Default: with ``position_target="mean"``, ``1/dt^2``
+        (half the gain at which the discrete position loop ``1 - dt^2 kP`` leaves the unit
+        circle); with "conditional", half the largest gain for which every state's
+        discretised closed loop stays within the least stable state's spectral radius.
     kv : velocity gain (1/s); default ``1/dt`` as in the paper.
-    position_target : "conditional" (the paper: x_hat = E[x | dx]) or "mean" (sum_i h_i mu_i^x).
+    position_target : "mean" (default: x_hat = sum_i h_i mu_i^x) or "conditional" (the paper:
+        x_hat = E[x | dx]).
     emission_weight : exponent beta on the position densities in the forward variable,
         ``h_t ~ (h_{t-1} A) N(x_t)^beta``; 1 is the paper's HMM. Below 1 the transitions carry
-        more weight, which lets a reproduction that starts at rest leave its first state.
+        more weight: a reproduction that starts at rest leaves its first state, and one that
+        strays keeps its place in the sequence instead of jumping to the nearest state. Far
+        from the demonstrations (and at the start, where chains of motion alternatives lie
+        apart) the positions still decide. ``**PAPER`` restores the paper's form.
     goal_attractor : make the states where the demonstrations end (``HMM.finals``) stable
         attractors at their centre (METHOD.md section 3's "last state as an attractor").
     workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
@@ -150,8 +163,8 @@ class Reproducer:
 
     def __init__(self, model: HMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
                  controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
-                 kv: float | None = None, position_target: str = "conditional",
-                 emission_weight: float = 1.0, goal_attractor: bool = False,
+                 kv: float | None = None, position_target: str = "mean",
+                 emission_weight: float = EMISSION_WEIGHT, goal_attractor: bool = False,
                  workspace: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if controller not in ("extended", "basic"):
             raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
@@ -187,6 +200,8 @@ class Reproducer:
     def _default_kp_max(self) -> float:
         from teach_app.model.analysis import max_stable_kp
 
+        if self.position_target == "mean":
+            return 1.0 / self.dt**2
         bounds = [max_stable_kp(m.means, m.covs, self.pos_dims, self.vel_dims, kv=self.kv, dt=self.dt)
                   for m in self.models.values()]
         return 0.5 * float(min(bounds))
