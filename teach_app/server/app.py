@@ -94,7 +94,20 @@ class TeachingServer(Demonstrating):
         from teach_app.server.panels import default_panels  # Panels import the app's module.
 
         self.panels = [cls(self) for cls in default_panels()]
+        self._add_learning_panels()
         self._open(opened)
+
+    def _add_learning_panels(self) -> None:
+        """The background learner with the model view, and the playback of reproductions."""
+        from teach_app.server.modeling import Modeling
+        from teach_app.server.panels.model import ModelPanel
+        from teach_app.server.panels.playback import PlaybackPanel
+        from teach_app.server.reproducing import Reproducing
+
+        self.modeling = Modeling(self)
+        self.reproducing = Reproducing(self)
+        self.add_panel(ModelPanel)
+        self.add_panel(PlaybackPanel)
 
     # -- plumbing --------------------------------------------------------------------------
     @property
@@ -147,7 +160,9 @@ class TeachingServer(Demonstrating):
     def close(self) -> None:
         """Stop replay and the worker, autosave unsaved work, stop the server."""
         self._stop_replay()
+        self.reproducing.close()
         self._worker.stop()
+        self.modeling.close()
         with self._lock:
             if self.session is not None and self.session.dirty and self.session.demonstrations:
                 try:
@@ -212,6 +227,26 @@ class TeachingServer(Demonstrating):
         ``handler(event)`` then runs for each of its events, in order, under the app lock."""
         self._extra_gizmos[handle.name] = handler
         self._bind(handle)
+
+    def intercept_gizmo(self, name: str, handler: Callable[[GizmoEvent], None] | None) -> None:
+        """Send the events of an existing gizmo (e.g. the hand's, to push a playing
+        reproduction) to ``handler`` instead of the app; ``None`` gives them back."""
+        with self._lock:
+            if handler is None:
+                self._extra_gizmos.pop(name, None)
+            else:
+                self._extra_gizmos[name] = handler
+
+    def show_joints(self, q: dict[str, float], *, snap: bool = True) -> None:
+        """Put the robot at joint angles ``q`` (the IK continues from there); ``snap`` moves
+        the effector gizmos to the reached poses."""
+        with self._lock:
+            self.q = dict(q)
+            self.scene.robot.update(self.q)
+            if snap:
+                self.rig.reset(self.q)
+                self.reached = self.rig.fk(self.q)
+                self._snap_gizmos()
 
     def select_robot(self, robot: str, *, discard: bool = False) -> bool:
         """Switch to ``robot`` with its own (example or empty) session.

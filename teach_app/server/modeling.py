@@ -1,0 +1,282 @@
+"""Auto-fit and the model in the scene: the app's :class:`~teach_app.learning.Learner`, the
+fitted models (stored in the session) and their ``/model/<frame>/gaussians`` ellipsoids.
+
+Whenever the enabled demonstrations (or the K settings) change, the session goes to the
+learner (a spawn process, so drags keep their latency); a newer submission supersedes a
+running fit. Results come back on the learner's thread and are handed to this module's own
+worker, which stores them (``session.set_model``) and draws them; nothing here runs in a viser
+callback. A session opened with models that match its demonstrations shows them without a fit.
+
+Lock order: the app lock may be held while submitting (which takes the learner's lock); the
+learner's callbacks only queue work, so they never wait for the app lock.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import threading
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import trimesh
+
+from teach_app.learning import FitResult, Learner
+from teach_app.poses import matrix_to_quat, pose_to_matrix
+from teach_app.server.drags import EventWorker
+from teach_app.server.scene import set_pose
+from teach_app.training_data import WORLD, session_frames
+
+if TYPE_CHECKING:
+    from teach_app.server.app import TeachingServer
+
+#: Ellipsoids are drawn at this many standard deviations.
+N_STD = 1.5
+#: Candidates of the BIC search.
+CANDIDATES = tuple(range(1, 13))
+_SPHERE = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+
+
+def state_color(i: int) -> tuple[int, int, int]:
+    """A distinct RGB colour for state ``i`` (golden-ratio hues, offset from the demos')."""
+    r, g, b = colorsys.hsv_to_rgb((0.55 + 0.618034 * i) % 1.0, 0.65, 0.9)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def ellipsoids(means: np.ndarray, covs: np.ndarray, n_std: float = N_STD) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Instance ``positions (K, 3)``, ``wxyzs (K, 4)`` and per-axis ``scales (K, 3)`` that turn a
+    unit sphere into the ``n_std`` ellipsoids of ``means (K, 3)``, ``covs (K, 3, 3)``."""
+    eigval, eigvec = np.linalg.eigh(0.5 * (covs + np.swapaxes(covs, 1, 2)))
+    flip = np.linalg.det(eigvec) < 0
+    eigvec[flip, :, 0] *= -1.0  # a proper rotation (det +1)
+    return means.copy(), matrix_to_quat(eigvec), n_std * np.sqrt(np.maximum(eigval, 1e-12))
+
+
+class Modeling:
+    """The app's learning state.
+
+    Attributes:
+        by_bic: choose K by BIC (else ``n_states``).
+        n_states: the "States" slider's K.
+        results: ``{frame: FitResult}`` shown now (may be a provisional preview).
+        final: the shown results are the final ones for the current demonstrations.
+        progress: the last progress dict of the running fit (None when idle).
+        message: a line for the panel (what is fitted, or why there is no model).
+    """
+
+    def __init__(self, app: TeachingServer) -> None:
+        self.app = app
+        self.by_bic = True
+        self.n_states = 5
+        self.results: dict[str, FitResult] = {}
+        self.final = False
+        self.progress: dict[str, Any] | None = None
+        self.message = "No model yet: record demonstrations."
+        self.active_state: int | None = None
+        self._learner: Learner | None = None
+        self._key: tuple | None = None
+        self._job = 0
+        self._listeners: list[Callable[[str], None]] = []
+        self._nodes: dict[str, tuple[Any, Any]] = {}  # frame -> (frame node, gaussians node)
+        self._done = threading.Condition()
+        self._worker = EventWorker(lambda ev: None, name="teach-model")
+        app.on_change(self._on_app_change)
+
+    # -- public API ------------------------------------------------------------------------
+    def on_update(self, callback: Callable[[str], None]) -> None:
+        """``callback(what)`` after a change: "progress", "model" (results drawn) or "highlight"."""
+        self._listeners.append(callback)
+
+    def fit(self, *, force: bool = True) -> int | None:
+        """Submit the enabled demonstrations to the learner (``force`` even if unchanged).
+        Returns the job id, or None when there is nothing to fit (or nothing changed)."""
+        app = self.app
+        with app._lock:
+            session = app.session
+            if session is None:
+                return None
+            key = self._data_key()
+            if not force and key == self._key:
+                return None
+            self._key = key
+            if not session.enabled_demonstrations():
+                self._show({}, final=True, message="No model yet: record demonstrations (or enable some).")
+                return None
+            if not force and self._adopt_stored():
+                return None
+            settings: dict[str, Any] = {"n_states": None if self.by_bic else int(self.n_states),
+                                        "candidates": list(CANDIDATES)}
+            shown = next((r for r in self.results.values() if r.ok), None)
+            if self.by_bic and shown is not None:
+                settings["preview_states"] = shown.n_states  # a quick model while BIC searches
+            if self._learner is None:
+                self._learner = Learner(on_progress=self._on_progress, on_result=self._on_result)
+            self.final = False
+            self.progress = {"fraction": 0.0, "phase": "bic" if self.by_bic else "em"}
+            self._job = self._learner.submit(session, settings)
+        self._emit("progress")
+        return self._job
+
+    def set_k(self, *, by_bic: bool | None = None, n_states: int | None = None) -> None:
+        """Change how K is chosen; refits when that changes the model."""
+        if by_bic is not None:
+            self.by_bic = bool(by_bic)
+        if n_states is not None:
+            if not 1 <= int(n_states) <= max(CANDIDATES):
+                raise ValueError(f"the number of states must be 1 to {max(CANDIDATES)}, not {n_states}")
+            self.n_states = int(n_states)
+        self.fit(force=False)
+
+    def wait(self, timeout: float = 30.0) -> bool:
+        """Wait until the shown models are final for the current data (tests, scripts)."""
+        with self._done:
+            ok = self._done.wait_for(lambda: self.final, timeout)
+        return ok and self._worker.drain(timeout)
+
+    def models(self) -> dict[str, FitResult]:
+        """The frames that have a model, ``{frame: FitResult}``."""
+        return {f: r for f, r in self.results.items() if r.ok}
+
+    def landmark_matrix(self, frame: str) -> np.ndarray:
+        """``(4, 4)`` current world pose of ``frame`` (identity for "world")."""
+        if frame == WORLD or frame not in self.app.rig.landmarks:
+            return np.eye(4)
+        return pose_to_matrix(self.app.landmark_poses()[frame])
+
+    def highlight(self, state: int | None) -> None:
+        """Light up ``state`` of the first frame's ellipsoids and graph (None: all plain)."""
+        if state == self.active_state:
+            return
+        self.active_state = state
+        frames = list(self.models())
+        if frames and frames[0] in self._nodes:
+            k = self.results[frames[0]].n_states
+            opacity = np.full(k, 0.35 if state is not None else 0.6)
+            if state is not None and state < k:
+                opacity[state] = 0.95
+            self._nodes[frames[0]][1].batched_opacities = opacity
+        self._emit("highlight")
+
+    def close(self) -> None:
+        if self._learner is not None:
+            self._learner.shutdown()
+        self._worker.stop()
+
+    # -- internals -------------------------------------------------------------------------
+    def _data_key(self) -> tuple:
+        session = self.app.session
+        demos = tuple((d.uid, d.n_samples) for d in session.enabled_demonstrations())
+        return id(session), demos, self.by_bic, None if self.by_bic else self.n_states
+
+    def _adopt_stored(self) -> bool:
+        """Show the session's stored models if they were fitted on exactly these demonstrations."""
+        session = self.app.session
+        names = [d.name for d in session.enabled_demonstrations()]
+        frames = session_frames(session)
+        if not frames or any(f not in session.models for f in frames):
+            return False
+        results = {f: FitResult.from_record(f, session.models[f]) for f in frames}
+        for r in results.values():
+            chosen = r.settings.get("chosen_by")
+            if r.settings.get("demonstrations") != names or (chosen == "bic") != self.by_bic \
+                    or (not self.by_bic and r.n_states != self.n_states):
+                return False
+        self._show(results, final=True, message=self._describe(results))
+        return True
+
+    def _on_app_change(self) -> None:
+        if self.app.session is None or self.app.rig is None:
+            return
+        self.fit(force=False)
+        self._worker.call(self._place_frames)
+
+    def _on_progress(self, job: int, info: dict) -> None:  # learner thread: tiny
+        self.progress = info
+        self._emit("progress")
+
+    def _on_result(self, job: int, results: dict[str, FitResult]) -> None:  # learner thread: queue only
+        self._worker.call(lambda: self._deliver(job, results))
+
+    def _deliver(self, job: int, results: dict[str, FitResult]) -> None:
+        if job != self._job:
+            return
+        provisional = any(r.provisional for r in results.values())
+        if not provisional:
+            with self.app._lock:
+                session = self.app.session
+                for frame in list(session.models):
+                    if frame not in results:
+                        del session.models[frame]
+                for frame, r in results.items():
+                    if r.ok:
+                        session.set_model(frame, r.record())
+                    else:
+                        session.models.pop(frame, None)
+        self._show(results, final=not provisional, message=self._describe(results))
+
+    def _describe(self, results: dict[str, FitResult]) -> str:
+        lines = []
+        for frame, r in results.items():
+            if r.ok:
+                how = "by BIC" if r.settings.get("chosen_by") == "bic" else "fixed"
+                lines.append(f"**{frame}**: K = {r.n_states} ({how}"
+                             f"{', preview' if r.provisional else ''}), "
+                             f"{len(r.settings.get('demonstrations', []))} demonstrations")
+            else:
+                lines.append(f"**{frame}**: no model. {r.error}")
+            lines += [f"- {note}" for note in r.settings.get("notes", [])]
+        return "\n\n".join(lines) or "No model."
+
+    def _show(self, results: dict[str, FitResult], *, final: bool, message: str) -> None:
+        self.results = dict(results)
+        self.message = message
+        self.active_state = None
+        self._draw()
+        if final:
+            self.progress = None
+        with self._done:
+            self.final = final
+            self._done.notify_all()
+        self._emit("model")
+
+    def _draw(self) -> None:
+        """One frame node per model (at the landmark's pose) with all K ellipsoids in one node."""
+        scene = self.app.server.scene
+        models = self.models()
+        for frame in [f for f in self._nodes if f not in models]:
+            self._remove(frame)
+        for frame, r in models.items():
+            pos = r.settings.get("pos_dims", [0, 1, 2])[:3]
+            means = r.means[:, pos]
+            covs = r.covs[:, pos][:, :, pos]
+            positions, wxyzs, scales = ellipsoids(means, covs)
+            colors = np.array([state_color(i) for i in range(r.n_states)], dtype=np.uint8)
+            self._remove(frame)
+            node = scene.add_frame(f"/model/{frame}", show_axes=False)
+            set_pose(node, self.landmark_matrix(frame))
+            mesh = scene.add_batched_meshes_simple(
+                f"/model/{frame}/gaussians", vertices=np.asarray(_SPHERE.vertices, dtype=np.float32),
+                faces=np.asarray(_SPHERE.faces, dtype=np.uint32), batched_wxyzs=wxyzs.astype(np.float32),
+                batched_positions=positions.astype(np.float32), batched_scales=scales.astype(np.float32),
+                batched_colors=colors, batched_opacities=np.full(r.n_states, 0.6, dtype=np.float32),
+                opacity=1.0, cast_shadow=False, receive_shadow=False, lod="off")
+            self._nodes[frame] = (node, mesh)
+
+    def _remove(self, frame: str) -> None:
+        nodes = self._nodes.pop(frame, None)
+        for node in reversed(nodes or ()):  # the child first: a client may not drop it with its parent
+            node.remove()
+
+    def _place_frames(self) -> None:
+        """Keep each model's frame node on its landmark (after a landmark was moved)."""
+        for frame, (node, _) in list(self._nodes.items()):
+            set_pose(node, self.landmark_matrix(frame))
+
+    def _emit(self, what: str) -> None:
+        for cb in self._listeners:
+            try:
+                cb(what)
+            except Exception:  # a panel's failure must not stop learning
+                import traceback
+
+                traceback.print_exc()

@@ -1,0 +1,128 @@
+"""The "Model" panel: how K is chosen, fit progress, and for one frame the BIC curve, the EM
+log-likelihood curve, the state graph (paper Fig. 5) and the per-state pole table.
+
+Callbacks only set a value on :class:`~teach_app.server.modeling.Modeling` (which submits to
+the background learner); drawing happens on the modeling worker's thread.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import viser
+
+from teach_app.model import Reproducer, pole_table
+from teach_app.server.graph import state_graph_svg
+from teach_app.server.modeling import CANDIDATES, state_color
+from teach_app.server.plots import line_chart_svg, pole_table_html
+
+if TYPE_CHECKING:
+    from teach_app.learning import FitResult
+    from teach_app.server.app import TeachingServer
+
+
+class ModelPanel:
+    def __init__(self, app: TeachingServer) -> None:
+        self.app = app
+        self.modeling = modeling = app.modeling
+        gui = app.server.gui
+        with gui.add_folder("Model", order=3):
+            self.by_bic = gui.add_checkbox("Choose states by BIC", modeling.by_bic,
+                                           hint="Pick the number of states K with the lowest BIC (1 to 12).")
+            self.states = gui.add_slider("States", min=1, max=max(CANDIDATES), step=1,
+                                         initial_value=modeling.n_states, disabled=modeling.by_bic,
+                                         hint="K when 'Choose states by BIC' is off.")
+            self.fit = gui.add_button("Fit model", hint="Fit again now (fits also run by themselves).")
+            self.bar = gui.add_progress_bar(0.0, visible=False, animated=True)
+            self.status = gui.add_markdown(modeling.message)
+            self.frame = gui.add_dropdown("Model frame", ("-",), initial_value="-",
+                                          hint="The frame whose curves, graph and poles are shown.")
+            self.graph = gui.add_html("")
+            self.bic = gui.add_html("")
+            self.loglik = gui.add_html("")
+            self.poles = gui.add_html("")
+        self.by_bic.on_update(self._on_by_bic)
+        self.states.on_update(self._on_states)
+        self.fit.on_click(lambda e: modeling.fit(force=True))
+        self.frame.on_update(lambda e: e.client is not None and self._draw_frame())
+        modeling.on_update(self._on_modeling)
+        self._poles_of: tuple | None = None
+
+    # -- callbacks (tiny) ------------------------------------------------------------------
+    def _on_by_bic(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        self.states.disabled = self.by_bic.value
+        self.modeling.set_k(by_bic=self.by_bic.value)
+
+    def _on_states(self, event: viser.GuiEvent) -> None:
+        if event.client is not None:
+            self.modeling.set_k(n_states=int(self.states.value))
+
+    # -- drawing (modeling worker / learner threads) ---------------------------------------
+    def _on_modeling(self, what: str) -> None:
+        if what == "progress":
+            self._draw_progress()
+        elif what == "model":
+            self._draw_progress()
+            self.status.content = self.modeling.message
+            frames = tuple(self.modeling.results) or ("-",)
+            if tuple(self.frame.options) != frames:
+                self.frame.options = frames
+            if self.frame.value not in frames:
+                self.frame.value = frames[0]
+            self._draw_frame()
+        elif what == "highlight":
+            self._draw_graph(self._result())
+
+    def _draw_progress(self) -> None:
+        info = self.modeling.progress
+        if info is None:
+            self.bar.visible = False
+            return
+        self.bar.visible = True
+        self.bar.value = float(100.0 * info.get("fraction", 0.0))
+        if "K" in info:
+            what = "choosing K by BIC" if info.get("phase") == "bic" else "fitting"
+            self.status.content = (f"Learning in frame **{info.get('frame')}**: {what}, K = {info['K']}, "
+                                   f"EM iteration {info.get('iteration', 0)}")
+
+    def _result(self) -> FitResult | None:
+        r = self.modeling.results.get(self.frame.value)
+        return r if r is not None and r.ok else None
+
+    def _draw_frame(self) -> None:
+        r = self._result()
+        self._draw_graph(r)
+        if r is None:
+            for html in (self.bic, self.loglik, self.poles):
+                html.content = ""
+            return
+        ks = sorted(r.bic)
+        self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks], title="BIC over the number of states",
+                                          xlabel="K", mark=r.n_states, integer_x=True)
+        ll = r.log_likelihoods
+        self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
+                                             xlabel="iteration")
+        self.poles.content = self._pole_html(r)
+
+    def _draw_graph(self, r: FitResult | None) -> None:
+        if r is None:
+            self.graph.content = ""
+            return
+        frames = list(self.modeling.models())
+        active = self.modeling.active_state if frames and frames[0] == r.frame else None
+        self.graph.content = state_graph_svg(r.priors, r.trans, colors=[state_color(i) for i in range(r.n_states)],
+                                             active=active, title=f"states in frame {r.frame}")
+
+    def _pole_html(self, r: FitResult) -> str:
+        pos, vel, dt = r.settings["pos_dims"], r.settings["vel_dims"], float(r.settings["dt"])
+        try:
+            kp = Reproducer(r.model(), pos_dims=pos, vel_dims=vel, dt=dt).kp_max
+            basic = pole_table(r.means, r.covs, pos, vel, system="basic")
+            extended = pole_table(r.means, r.covs, pos, vel, system="extended", kp=kp, kv=1.0 / dt)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            return f"<div>No pole table: {exc}</div>"
+        return pole_table_html(basic, extended, [state_color(i) for i in range(r.n_states)]) + \
+            f'<div style="font-size:0.7em;color:#666">extended: kp = {kp:.3g} 1/s², kv = {1 / dt:.3g} 1/s</div>'

@@ -1,0 +1,93 @@
+"""The "Playback" panel: controller choice, DMP toggle, "Reproduce", the list of kept
+reproductions with play / pause / speed / time scrubber, and joint-trajectory CSV export.
+
+Shift-click in the scene moves the start point (the ray's point nearest the current start).
+Callbacks only queue work on :class:`~teach_app.server.reproducing.Reproducing`.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import TYPE_CHECKING
+
+import numpy as np
+import viser
+
+if TYPE_CHECKING:
+    from teach_app.server.app import TeachingServer
+
+
+class PlaybackPanel:
+    def __init__(self, app: TeachingServer) -> None:
+        self.app = app
+        self.rep = rep = app.reproducing
+        gui = app.server.gui
+        with gui.add_folder("Playback", order=4):
+            gui.add_markdown("Drag the **start** gizmo (or shift-click in the scene), then Reproduce. "
+                             "While it plays, drag the hand's gizmo to push the robot.")
+            self.controller = gui.add_dropdown("Controller", ("extended", "basic"), initial_value=rep.controller,
+                                               hint="extended: the paper's eq. 3-5; basic: Euler on the GMR velocity.")
+            self.dmp = gui.add_checkbox("Show DMP", rep.show_dmp, hint="Also draw a DMP reproduction from the same start.")
+            self.reproduce = gui.add_button("Reproduce", hint="From the start point, with the landmarks where they are now.")
+            self.items = gui.add_dropdown("Reproductions", ("-",), initial_value="-")
+            self.play = gui.add_button("Play")
+            self.pause = gui.add_button("Pause")
+            self.speed = gui.add_slider("Speed", min=0.1, max=3.0, step=0.1, initial_value=1.0)
+            self.time = gui.add_slider("Time", min=0.0, max=1.0, step=0.01, initial_value=0.0,
+                                       hint="Seconds into the reproduction.")
+            self.export = gui.add_button("Export joints CSV", hint="The played joint trajectory (time, joints; s, rad).")
+            self.status = gui.add_markdown("")
+        self.controller.on_update(lambda e: setattr(rep, "controller", self.controller.value))
+        self.dmp.on_update(lambda e: setattr(rep, "show_dmp", bool(self.dmp.value)))
+        self.reproduce.on_click(lambda e: rep.request())
+        self.items.on_update(self._on_select)
+        self.play.on_click(lambda e: self._safe(rep.play))
+        self.pause.on_click(lambda e: rep.pause())
+        self.speed.on_update(lambda e: setattr(rep, "speed", float(self.speed.value)))
+        self.time.on_update(lambda e: e.client is not None and rep.seek(float(self.time.value)))
+        self.export.on_click(self._on_export)
+        app.server.scene.on_click(modifier="shift")(
+            lambda e: rep.pick_start(np.array(e.ray_origin), np.array(e.ray_direction)))
+        rep.on_update(self._on_rep)
+
+    def _safe(self, fn) -> None:
+        try:
+            fn()
+        except ValueError as exc:
+            self.status.content = str(exc)
+
+    def _on_select(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        names = [item.name for item in self.rep.items]
+        if self.items.value in names:
+            self._safe(lambda: self.rep.play(names.index(self.items.value), from_start=True))
+
+    def _on_export(self, event: viser.GuiEvent) -> None:
+        rep, client = self.rep, event.client
+        if client is None or rep.current is None:
+            self.status.content = "No reproduction to export yet: press Reproduce."
+            return
+        i = rep.current
+        name = re.sub(r"[^A-Za-z0-9_-]+", "_", rep.items[i].name).strip("_") + ".csv"
+        rep._executor.submit(lambda: client.send_file_download(name, rep.csv_bytes(i)))
+
+    def _on_rep(self, what: str) -> None:
+        rep = self.rep
+        if what == "list":
+            names = tuple(item.name for item in rep.items) or ("-",)
+            self.items.options = names
+            if rep.current is not None:
+                self.items.value = names[rep.current]
+        if rep.current is not None and rep.current < len(rep.items):
+            item = rep.items[rep.current]
+            if what == "list":
+                self.time.max = float(item.t[-1])
+            self.time.value = float(item.t[min(rep.k, item.n - 1)])
+            err = float(np.max(item.ik_error[item.q_valid])) if item.q_valid.any() else 0.0
+            pushes = f", {len(item.perturb)} pushes" if item.perturb else ""
+            self.status.content = (f"**{item.name}**: {item.t[-1]:.2f} s, "
+                                   f"{'playing' if rep.playing else 'paused'}{pushes}; "
+                                   f"largest IK error {err * 1000:.1f} mm")
+        if rep.error:
+            self.status.content = rep.error

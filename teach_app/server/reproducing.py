@@ -1,0 +1,468 @@
+"""Reproductions: from the start gizmo with the landmarks where they are now, to joint motion
+played on the robot, pushable while it plays.
+
+"Reproduce" (:meth:`Reproducing.reproduce`) builds a :class:`~teach_app.model.Reproducer`
+from every frame's model with each landmark's *current* pose as its
+:class:`~teach_app.model.TaskFrame`, rolls out from the ``/gizmos/start`` point, draws
+``/reproductions/<i>``, turns it into joint angles with the rig's IK (a copy of the rig, so the
+drag worker's solver is never shared) and plays it. Perturbation: while it plays, the hand's
+gizmo is routed here; each drag update adds a displacement at the step being played
+(``Reproducer.rollout(perturb=)``), the rollout is recomputed from the start with all the
+pushes so far (its past is unchanged, the forward variable keeps its history) and playback
+continues from the pushed state, solving IK step by step.
+
+Threads: button callbacks only queue on a one-thread executor; the player is its own thread;
+gizmo handlers run on the app's drag worker and only store the pushed position.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from teach_app.kinematics import Rig, load_rig
+from teach_app.model import DMP, Reproducer, TaskFrame
+from teach_app.server.drags import GizmoEvent
+from teach_app.session import Reproduction, SessionError, write_reproduction_csv
+from teach_app.training_data import frame_data, frame_effector, session_frames
+
+if TYPE_CHECKING:
+    from teach_app.server.app import TeachingServer
+
+START = "/gizmos/start"
+#: A reproduction lasts this many times the demonstrations' mean duration.
+DURATION_FACTOR = 2.0
+_COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 242), (253, 126, 20), (34, 139, 230))
+
+
+@dataclass
+class Played:
+    """One reproduction in the playback list.
+
+    ``t (T,)`` s, ``x (T, 3)`` world positions (m), ``h (T, K)`` forward variable of the first
+    frame (None for one loaded from a file), ``q (T, J)`` joint angles in ``joint_names``
+    order, valid where ``q_valid``; ``ik_error (T,)`` m. ``perturb`` holds the pushes so far
+    (step -> displacement) of the rollout from ``x0``.
+    """
+
+    name: str
+    t: np.ndarray
+    x: np.ndarray
+    h: np.ndarray | None
+    q: np.ndarray
+    q_valid: np.ndarray
+    ik_error: np.ndarray
+    effector: str
+    joint_names: list[str]
+    x0: np.ndarray
+    controller: str
+    reproducer: Reproducer | None = None
+    perturb: dict[int, np.ndarray] = field(default_factory=dict)
+    dmp_x: np.ndarray | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    def record(self) -> Reproduction:
+        return Reproduction(self.name, self.t, self.x, {j: self.q[:, i] for i, j in enumerate(self.joint_names)},
+                            self.x0, self.settings)
+
+
+class Reproducing:
+    """The app's reproductions and their playback (see the module docstring).
+
+    Attributes:
+        items: the kept reproductions, ``/reproductions/<i>`` for ``items[i]``.
+        current: index of the one being played (or last played), or None.
+        k: the step shown on the robot.
+        speed: playback speed factor.
+        played: ``(k, q (J,), effector world position (3,))`` of every step shown, since the
+            last play started (tests compare FK with the reproduction).
+    """
+
+    def __init__(self, app: TeachingServer) -> None:
+        self.app = app
+        self.items: list[Played] = []
+        self.current: int | None = None
+        self.k = 0
+        self.speed = 1.0
+        self.controller = "extended"
+        self.show_dmp = False
+        self.played: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.error: str | None = None
+        self.start: np.ndarray | None = None
+        self.start_moved = False
+        self._rigs: dict[str, Rig] = {}
+        self._ik_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._playing = False
+        self._push: np.ndarray | None = None
+        self._dragging = False
+        self._closed = False
+        self._session_id: int | None = None
+        self._lines: list[Any] = []
+        self._listeners: list[Callable[[str], None]] = []
+        self._gizmo: Any = None
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teach-reproduce")
+        self._player = threading.Thread(target=self._play_loop, name="teach-player", daemon=True)
+        self._player.start()
+        app.on_change(self._on_app_change)
+
+    # -- public API ------------------------------------------------------------------------
+    def on_update(self, callback: Callable[[str], None]) -> None:
+        """``callback(what)``: "list" (reproductions changed), "time" (step shown), "state"."""
+        self._listeners.append(callback)
+
+    def set_start(self, position: np.ndarray) -> None:
+        """Move the start point (and its gizmo) to world ``position (3,)``."""
+        self.start = np.asarray(position, dtype=float).reshape(3).copy()
+        self.start_moved = True
+        if self._gizmo is not None:
+            self._gizmo.position = self.start
+
+    def pick_start(self, ray_origin: np.ndarray, ray_direction: np.ndarray) -> np.ndarray:
+        """The start point from a click: the point of the ray nearest to the current start."""
+        o, d = np.asarray(ray_origin, dtype=float), np.asarray(ray_direction, dtype=float)
+        d = d / np.linalg.norm(d)
+        ref = self.start if self.start is not None else o + d
+        point = o + max(float((ref - o) @ d), 0.0) * d
+        self.set_start(point)
+        return point
+
+    def request(self, **options: Any) -> Future:
+        """Queue :meth:`reproduce` on the reproduction thread (what the button does)."""
+        return self._executor.submit(self._guarded, **options)
+
+    def reproduce(self, *, controller: str | None = None, dmp: bool | None = None, play: bool = True) -> int:
+        """Reproduce from the start point; returns the new index. Raises ``ValueError`` saying
+        what to do when there is no model or no start point."""
+        app = self.app
+        controller = controller or self.controller
+        dmp = self.show_dmp if dmp is None else dmp
+        with app._lock:
+            models = app.modeling.models()
+            if not models:
+                raise ValueError("no model yet: record demonstrations and wait for the fit")
+            if self.start is None:
+                raise ValueError("no start point: drag the start gizmo")
+            first = next(iter(models.values()))
+            pos, vel, dt = first.settings["pos_dims"], first.settings["vel_dims"], float(first.settings["dt"])
+            if len(pos) != 3:
+                raise ValueError("playback handles position models (P = 3); fit without orientation")
+            frames = {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in
+                      ((f, app.modeling.landmark_matrix(f)) for f in models)}
+            effector = first.settings["effector"]
+            mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1)
+                                for r in models.values()])
+            session, robot, q_now = app.session, app.robot, dict(app.q)
+            x0 = self.start.copy()
+        reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=pos, vel_dims=vel, dt=dt,
+                                controller=controller, frames=frames)
+        n_steps = int(round(DURATION_FACTOR * mean_len))
+        out = reproducer.rollout(x0, n_steps)
+        t = np.arange(n_steps + 1) * dt
+        dmp_x = self._dmp(session, next(iter(models)), frames, x0, n_steps, first.n_states) if dmp else None
+        rig = self._rig(robot)
+        joint_names = list(rig.joint_names)
+        q = np.zeros((len(t), len(joint_names)))
+        item = Played("", t, out.x, out.h, q, np.zeros(len(t), bool), np.zeros(len(t)), effector, joint_names,
+                      x0, controller, reproducer, dmp_x=dmp_x,
+                      settings={"controller": controller, "frames": list(models), "dt": dt,
+                                "landmarks": {f: np.concatenate([fr.origin, fr.rotation.reshape(-1)]).tolist()
+                                              for f, fr in frames.items()}})
+        self._solve(item, 0, len(t), q_now)
+        with app._lock:
+            i = len(self.items)
+            item.name = f"Reproduction {i + 1} ({controller})"
+            self.items.append(item)
+            try:
+                session.add_reproduction(item.record())
+            except SessionError as exc:
+                self.error = f"Reproduction not stored in the session: {exc}"
+            self._draw(i)
+        self.current = i
+        self._emit("list")
+        if play:
+            self.play(i, from_start=True)
+        return i
+
+    def play(self, i: int | None = None, *, from_start: bool = False) -> None:
+        """Play reproduction ``i`` (default the current one) on the robot."""
+        if i is not None:
+            if not 0 <= i < len(self.items):
+                raise ValueError(f"there is no reproduction {i}; there are {len(self.items)}")
+            if i != self.current:
+                from_start = True
+            self.current = i
+        if self.current is None:
+            raise ValueError("no reproduction yet: press Reproduce")
+        item = self.items[self.current]
+        with self._cond:
+            if from_start or self.k >= item.n - 1:
+                self.k = 0
+                self.played = []
+            self._playing = True
+            self._cond.notify_all()
+        gizmo = self._effector_gizmo(item)
+        if gizmo is not None:
+            self.app.intercept_gizmo(gizmo, self._on_push)
+        self._emit("state")
+
+    def pause(self) -> None:
+        with self._cond:
+            self._playing = False
+            self._cond.notify_all()
+        self._release()
+        self._emit("state")
+
+    @property
+    def playing(self) -> bool:
+        return self._playing
+
+    def seek(self, seconds: float) -> None:
+        """Show the current reproduction at time ``seconds`` (paused or playing)."""
+        if self.current is None:
+            return
+        item = self.items[self.current]
+        with self._cond:
+            self.k = int(np.clip(round(seconds / (item.t[1] - item.t[0])), 0, item.n - 1))
+            self._cond.notify_all()
+        if not self._playing:
+            self._executor.submit(self._show, item, self.k)
+
+    def wait_played(self, timeout: float = 30.0) -> bool:
+        """Wait until playback stops (tests, scripts)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._playing, timeout)
+
+    def csv_bytes(self, i: int) -> bytes:
+        """Reproduction ``i``'s joint trajectory as CSV (``time,<joint>...``; s, rad)."""
+        item = self.items[i]
+        missing = np.flatnonzero(~item.q_valid)
+        if missing.size:
+            self._solve(item, int(missing[0]), item.n, None)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = write_reproduction_csv(item.record(), Path(tmp) / "r.csv", item.joint_names)
+            return path.read_bytes()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._playing = False
+            self._cond.notify_all()
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        self._player.join(timeout=5)
+
+    # -- internals -------------------------------------------------------------------------
+    def _guarded(self, **options: Any) -> int | None:
+        try:
+            self.error = None
+            return self.reproduce(**options)
+        except ValueError as exc:
+            self.error = str(exc)
+            self._emit("state")
+            return None
+
+    def _rig(self, robot: str) -> Rig:
+        if robot not in self._rigs:
+            self._rigs[robot] = load_rig(robot)
+        return self._rigs[robot]
+
+    def _solve(self, item: Played, k0: int, k1: int, q0: dict[str, float] | None) -> None:
+        """IK for steps ``k0..k1-1``, warm-started from ``q0`` (else the step before k0)."""
+        rig = self._rig(self.app.robot)
+        with self._ik_lock:
+            if q0 is not None:
+                rig.reset(q0)
+            elif k0 > 0 and item.q_valid[k0 - 1]:
+                rig.reset(dict(zip(item.joint_names, item.q[k0 - 1])))
+            for k in range(k0, k1):
+                result = rig.solve({item.effector: item.x[k]})
+                item.q[k] = [result.q[j] for j in item.joint_names]
+                item.ik_error[k] = result.errors[item.effector]
+                item.q_valid[k] = True
+
+    def _dmp(self, session: Any, frame: str, frames: dict[str, TaskFrame], x0: np.ndarray, n_steps: int,
+             n_kernels: int) -> np.ndarray:
+        """A DMP learned in ``frame`` from the same demonstrations, from the same start."""
+        data = frame_data(session, frame)
+        tf = frames[frame]
+        dmp = DMP(max(n_kernels, 2)).fit([d[:, :3] for d in data.demos], data.dt)
+        return tf.to_world(dmp.rollout(tf.to_local(x0), n_steps).x)
+
+    def _draw(self, i: int) -> None:
+        scene = self.app.server.scene
+        item = self.items[i]
+        color = _COLORS[i % len(_COLORS)]
+        segments = np.stack([item.x[:-1], item.x[1:]], axis=1).astype(np.float32)
+        line = scene.add_line_segments(f"/reproductions/{i}", points=segments, colors=color, thickness=0.006)
+        self._lines.append(line)
+        if item.dmp_x is not None:
+            seg = np.stack([item.dmp_x[:-1], item.dmp_x[1:]], axis=1).astype(np.float32)
+            self._lines.append(scene.add_line_segments(f"/dmp/{i}", points=seg, colors=(120, 120, 120),
+                                                       thickness=0.004))
+
+    def _redraw(self, i: int) -> None:
+        item = self.items[i]
+        segments = np.stack([item.x[:-1], item.x[1:]], axis=1).astype(np.float32)
+        self.app.server.scene.add_line_segments(f"/reproductions/{i}", points=segments,
+                                                colors=_COLORS[i % len(_COLORS)], thickness=0.006)
+
+    def _effector_gizmo(self, item: Played) -> str | None:
+        handle = self.app.scene.effector_gizmos.get(item.effector) if self.app.scene else None
+        return None if handle is None else handle.name
+
+    def _release(self) -> None:
+        if self.current is not None and self.current < len(self.items):
+            name = self._effector_gizmo(self.items[self.current])
+            if name is not None:
+                self.app.intercept_gizmo(name, None)
+
+    def _on_push(self, ev: GizmoEvent) -> None:
+        """The hand's gizmo while a reproduction plays (drag worker, app lock held)."""
+        if ev.phase == "start":
+            self._dragging = True
+        elif ev.phase == "update":
+            with self._cond:
+                self._push = np.array(ev.position, dtype=float)
+        else:
+            self._dragging = False
+            if not self._playing:
+                self.app.show_joints(self.app.q)
+
+    def _apply_push(self, item: Played, k: int) -> None:
+        """Add the pending push at step ``k`` and continue from there (rollout from the start
+        with every push so far; its past is unchanged)."""
+        with self._cond:
+            push, self._push = self._push, None
+        if push is None or item.reproducer is None:
+            return
+        item.perturb[k] = item.perturb.get(k, 0.0) + (push - item.x[k])
+        out = item.reproducer.rollout(item.x0, item.n - 1, perturb=item.perturb)
+        item.x, item.h = out.x, out.h
+        item.q_valid[k:] = False
+        item.settings["pushes"] = len(item.perturb)
+        self._redraw(self.items.index(item))
+
+    def _show(self, item: Played, k: int) -> None:
+        if not item.q_valid[k]:
+            self._solve(item, k, k + 1, None if k > 0 and item.q_valid[k - 1] else dict(self.app.q))
+        q = dict(zip(item.joint_names, item.q[k]))
+        self.app.show_joints(q, snap=not self._dragging)
+        self.played.append((k, item.q[k].copy(), item.x[k].copy()))
+        if item.h is not None:
+            self.app.modeling.highlight(int(np.argmax(item.h[k])))
+
+    def _play_loop(self) -> None:
+        last_emit = 0.0
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._playing or self._closed)
+                if self._closed:
+                    return
+                item, k = self.items[self.current], self.k
+            step = float(item.t[1] - item.t[0])
+            t0 = time.perf_counter()
+            try:
+                self._apply_push(item, k)
+                self._show(item, k)
+            except Exception as exc:  # the player must survive; say what happened
+                self.error = f"playback stopped: {exc}"
+                with self._cond:
+                    self._playing = False
+                    self._cond.notify_all()
+                self._release()
+                self._emit("state")
+                continue
+            now = time.perf_counter()
+            if now - last_emit > 0.1:
+                last_emit = now
+                self._emit("time")
+            with self._cond:
+                if self.k == k:  # not moved by a seek meanwhile
+                    self.k = k + 1
+                if self.k >= item.n:
+                    self.k = item.n - 1
+                    self._playing = False
+                    self._cond.notify_all()
+                    finished = True
+                else:
+                    finished = False
+                    self._cond.wait(max(0.0, t0 + step / self.speed - time.perf_counter()))
+            if finished:
+                self._release()
+                self.app.modeling.highlight(None)
+                self._update_record(item)
+                self._emit("time")
+                self._emit("state")
+
+    def _update_record(self, item: Played) -> None:
+        """After a pushed playback, the session keeps the reproduction as it was played."""
+        if not item.perturb or not item.q_valid.all():
+            return
+        with self.app._lock:
+            i = self.items.index(item)
+            reps = self.app.session.reproductions
+            if i < len(reps) and reps[i].name == item.name:
+                reps[i] = item.record().checked(self.app.robot)
+
+    def _on_app_change(self) -> None:
+        app = self.app
+        if app.scene is None:
+            return
+        if id(app.session) != self._session_id:
+            self._session_id = id(app.session)
+            self.pause()
+            for line in self._lines:
+                line.remove()
+            self._lines.clear()
+            self.items.clear()
+            self.current = None
+            self.start_moved = False
+            self._emit("list")
+        if self._gizmo is None:
+            self._gizmo = app.server.scene.add_transform_controls(
+                START, scale=0.12, disable_rotations=True, depth_test=False, opacity=0.9)
+            app.server.scene.add_label(f"{START}/label", "start", position=(0.0, 0.0, 0.04))
+            app.add_gizmo(self._gizmo, self._on_start_gizmo)
+        if not self.start_moved:
+            self._place_start()
+
+    def _place_start(self) -> None:
+        """The start gizmo at the demonstrations' mean start point (until the user moves it)."""
+        session = self.app.session
+        demos = session.enabled_demonstrations()
+        try:
+            effector = frame_effector(session, session_frames(session)[0]) if demos else None
+        except ValueError:
+            effector = None
+        starts = [d.poses[effector][0, :3] for d in demos if effector in d.poses]
+        if starts:
+            self.start = np.mean(starts, axis=0)
+        elif self.start is None and self.app.reached:
+            self.start = next(iter(self.app.reached.values()))[:3, 3].copy()
+        if self.start is not None:
+            self._gizmo.position = self.start
+
+    def _on_start_gizmo(self, ev: GizmoEvent) -> None:  # drag worker: store only
+        if ev.phase != "start":
+            self.start = np.array(ev.position, dtype=float)
+            self.start_moved = True
+
+    def _emit(self, what: str) -> None:
+        for cb in self._listeners:
+            try:
+                cb(what)
+            except Exception:
+                import traceback
+
+                traceback.print_exc()
