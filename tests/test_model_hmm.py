@@ -139,3 +139,46 @@ def test_reg_zero_is_accepted_and_far_samples_keep_finite_posteriors():
     gamma = model.posteriors([far])[0]
     assert np.all(np.isfinite(gamma))
     np.testing.assert_allclose(gamma.sum(1), 1.0)
+
+
+def test_far_outliers_score_and_posteriors_equal_hmmlearn():
+    # Six consecutive samples 40 standard deviations away from every state.
+    demos, fitted = random_walks(seed=4)
+    far = demos[0].copy()
+    far[40:46] += 40.0 * np.sqrt(np.diagonal(fitted.covs, axis1=1, axis2=2)).max(0)
+    ours = HMM.from_params(fitted.priors, fitted.trans, fitted.means, fitted.covs, reg=0)
+    ref = reference(fitted)
+    expected = ref.score(far, [len(far)])
+    assert abs(ours.score([far]) - expected) <= 1e-8 * abs(expected)
+    np.testing.assert_allclose(ours.posteriors([far])[0], ref.predict_proba(far, [len(far)]), atol=1e-8, rtol=0)
+
+
+def test_block_whose_scale_underflows_is_recomputed_step_by_step(monkeypatch):
+    # A left-to-right chain (hard zeros) already in state 3 meets 12 samples that earlier,
+    # unreachable states explain far better: every step loses ~1e-55, so an 8-step block falls
+    # below 1e-250 and must be redone step by step; the result equals hmmlearn's log-space pass.
+    from teach_app.model import forward_backward
+    from teach_app.model.gaussian import log_density
+
+    demos = reaching(4, seed=3)
+    model = HMM(5, left_to_right=True).fit(demos)
+    seq = demos[0].copy()
+    t0 = int(np.argmax(model.posteriors([seq])[0][:, 3] > 0.9))
+    for lam in np.linspace(0, 1, 401):
+        x = (1 - lam) * seq[t0] + lam * model.means[0]
+        log_b = log_density(x[None], model.means, model.covs)[0]
+        # States 0 and 1 explain it best, but the chain can no longer go back to them.
+        if np.argmax(log_b) < 2 and -200 < log_b[2:].max() - log_b.max() < -120:
+            break
+    else:
+        pytest.fail("no sample with the wanted likelihood gap")
+    seq[t0:t0 + 12] = x
+    redone = []
+    original = forward_backward._renormalise
+    monkeypatch.setattr(forward_backward, "_renormalise",
+                        lambda row, total=None: (redone.append(total is None), original(row, total))[1])
+    ours = HMM.from_params(model.priors, model.trans, model.means, model.covs).score([seq])
+    assert any(redone), "the test data did not exercise the step-by-step recomputation"
+    ref = reference(model)
+    expected = ref.score(seq, [len(seq)])
+    assert abs(ours - expected) <= 1e-8 * abs(expected)

@@ -64,29 +64,39 @@ def _scan(v0: np.ndarray, trans: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
         v = _recurse(v0, trans, b, RENORMALISE_EVERY)
-        if v is None:
-            v = _recurse(v0, trans, b, 1)
         total = v.sum(-1, keepdims=True)
         return np.where(total > 0, v / np.where(total > 0, total, 1.0), 1.0 / v.shape[-1])
 
 
-def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int) -> np.ndarray | None:
-    """The recursion with a renormalisation each ``every`` steps; ``None`` if a scale fell
-    below ``_LOW`` (only possible for ``every > 1``)."""
+def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int) -> np.ndarray:
+    """The recursion, renormalised at the end of every block of ``every`` steps. A block whose
+    scale fell below ``_LOW`` somewhere it had not been zero is recomputed renormalising at
+    every step, so only that block pays for it."""
     v = np.empty(b.shape)
     v[0] = v0
-    for t in range(1, len(b)):
-        np.matmul(v[t - 1], trans, out=v[t])
-        v[t] *= b[t]
-        if t % every == 0:
-            total = v[t].sum(-1, keepdims=True)
-            if every > 1 and total.min() < _LOW:
-                if np.any((total < _LOW) & (v[t - every].sum(-1, keepdims=True) > 0)):
-                    return None
-            v[t] /= np.where(total > 0, total, 1.0)
-            # What is negligible against its row would otherwise decay into subnormal floats.
-            np.putmask(v[t], v[t] < FLUSH, 0.0)
+    start, last = 0, len(b) - 1
+    while start < last:
+        stop = min(start + every, last)
+        for t in range(start + 1, stop + 1):
+            np.matmul(v[t - 1], trans, out=v[t])
+            v[t] *= b[t]
+        total = v[stop].sum(-1, keepdims=True)
+        if total.min() < _LOW and np.any((total < _LOW) & (v[start].sum(-1, keepdims=True) > 0)):
+            for t in range(start + 1, stop + 1):
+                np.matmul(v[t - 1], trans, out=v[t])
+                v[t] *= b[t]
+                _renormalise(v[t])
+        else:
+            _renormalise(v[stop], total)
+        start = stop
     return v
+
+
+def _renormalise(row: np.ndarray, total: np.ndarray | None = None) -> None:
+    total = row.sum(-1, keepdims=True) if total is None else total
+    row /= np.where(total > 0, total, 1.0)
+    # What is negligible against its row would otherwise decay into subnormal floats.
+    np.putmask(row, row < FLUSH, 0.0)
 
 
 @dataclass
