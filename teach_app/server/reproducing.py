@@ -390,18 +390,18 @@ class Reproducing:
             with self._cond:
                 if self.k == k:  # not moved by a seek meanwhile
                     self.k = k + 1
-                if self.k >= item.n:
+                finished = self.k >= item.n
+                if finished:
                     self.k = item.n - 1
-                    self._playing = False
-                    self._cond.notify_all()
-                    finished = True
                 else:
-                    finished = False
                     self._cond.wait(max(0.0, t0 + step / self.speed - time.perf_counter()))
-            if finished:
+            if finished:  # tidy up first: whoever waits for the end sees the final state
                 self._release()
                 self.app.modeling.highlight(None)
                 self._update_record(item)
+                with self._cond:
+                    self._playing = False
+                    self._cond.notify_all()
                 self._emit("time")
                 self._emit("state")
 

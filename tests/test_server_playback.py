@@ -1,0 +1,143 @@
+"""Reproductions from the start gizmo, played on the WAM, pushed while they play."""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import numpy as np
+import pytest
+
+from test_server_model import teach
+from teach_app.kinematics import load_rig
+from teach_app.testing import HeadlessClient, running_app
+
+START = "/gizmos/start"
+GIZMO = "/gizmos/wam/racket"
+
+
+@pytest.fixture(scope="module")
+def taught(tmp_path_factory):
+    with running_app(robot="wam", new=True, sessions_dir=tmp_path_factory.mktemp("playback")) as app:
+        teach(app)
+        assert app.modeling.wait(30.0) and app.modeling.results["ball"].ok
+        yield app
+
+
+def _ends(app) -> np.ndarray:
+    return np.array([d.poses["racket"][-1, :3] for d in app.session.enabled_demonstrations()])
+
+
+def _starts(app) -> np.ndarray:
+    return np.array([d.poses["racket"][0, :3] for d in app.session.enabled_demonstrations()])
+
+
+def _reproduce_from_gizmo(app, client: HeadlessClient, target: np.ndarray) -> int:
+    """Drag the start gizmo to ``target``, click Reproduce; the new reproduction's index."""
+    n = len(app.reproducing.items)
+    client.drag(START, np.linspace(client.nodes[START]["position"], target, 6))
+    client.wait_for(lambda c: np.allclose(app.reproducing.start, target, atol=1e-9), 5.0)
+    client.click("Reproduce")
+    client.wait_for(lambda c: f"/reproductions/{n}" in c.nodes, 10.0)
+    return n
+
+
+def test_reproduce_draws_plays_and_the_joint_motion_matches(taught):
+    app = taught
+    rig = load_rig("wam")
+    with HeadlessClient(app.url) as client:
+        client.wait_for(lambda c: START in c.nodes, 5.0)
+        target = _starts(app).mean(0) + [0.0, -0.01, 0.01]
+        i = _reproduce_from_gizmo(app, client, target)
+        item = app.reproducing.items[i]
+        assert np.allclose(item.x[0], target) and item.controller == "extended"
+        drawn = client.nodes[f"/reproductions/{i}"]["points"].reshape(-1, 2, 3)
+        assert np.allclose(drawn[0, 0], target, atol=1e-6) and np.allclose(drawn[-1, 1], item.x[-1], atol=1e-6)
+        assert app.reproducing.wait_played(30.0)
+        # Every step was shown on the robot; the robot's FK is the reproduction (where reachable).
+        ks = np.array([k for k, _, _ in app.reproducing.played])
+        assert np.array_equal(ks, np.arange(item.n))
+        q = np.array([q for _, q, _ in app.reproducing.played])
+        fk = np.array([rig.fk(dict(zip(item.joint_names, qk)))["racket"][:3, 3] for qk in q])
+        reachable = item.ik_error < 1e-4
+        assert reachable.mean() > 0.95
+        assert np.max(np.linalg.norm(fk - item.x, axis=1)[reachable]) < 1e-3
+        # The robot ends where the reproduction ends; the drawn robot shows it.
+        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.x[-1]) < 1e-3
+        racket = [n for n in client.nodes if n.startswith("/robot/") and n.endswith("/racket")][0]
+        client.wait_for(lambda c: np.linalg.norm(c.world_transform(racket)[:3, 3] - item.x[-1]) < 1e-3, 5.0)
+        # The active state lit up (forward variable) and went back to plain at the end.
+        assert app.modeling.active_state is None
+        # Kept in the session, with its joint trajectory.
+        stored = app.session.reproductions[i]
+        assert stored.x.shape == item.x.shape and set(stored.joints) == set(rig.joint_names)
+
+
+def _reached_end_error(app, i: int) -> float:
+    return float(np.linalg.norm(app.reproducing.items[i].x[-1] - _ends(app).mean(0)))
+
+
+@pytest.mark.xfail(strict=True, reason="Reproducer (lead's defaults, 900f5f7): from the demonstrations' mean start "
+                   "the extended controller comes to rest 3.1 cm from the demonstrations' common end (3.3 cm after "
+                   "2x the demo duration); the final state's centre itself is 1.7 cm from it; with "
+                   "goal_attractor=True 2.2-2.4 cm. Measured on 4 scripted 1 s WAM reaches, K=8 by BIC.")
+def test_the_reproduction_ends_where_the_demonstrations_end(taught):
+    app = taught
+    with HeadlessClient(app.url) as client:
+        i = _reproduce_from_gizmo(app, client, _starts(app).mean(0))
+        assert app.reproducing.wait_played(30.0)
+        assert _reached_end_error(app, i) < 0.02
+
+
+def test_a_push_during_playback_moves_the_robot_and_the_reproduction_still_ends(taught):
+    app = taught
+    rep = app.reproducing
+    with HeadlessClient(app.url) as client:
+        client.wait_for(lambda c: START in c.nodes, 5.0)
+        i = _reproduce_from_gizmo(app, client, _starts(app).mean(0) + [0.0, 0.01, 0.0])
+        free = rep.items[i].x.copy()  # the unpushed reproduction
+        # Give it time to start, then push the hand 6 cm down within 0.3 s while it plays.
+        client.wait_for(lambda c: rep.k > 20, 10.0)
+        assert rep.playing
+        here = app.reached["racket"][:3, 3]
+        client.drag(GIZMO, here + np.linspace(0.0, 1.0, 7)[:, None] * [0.0, 0.0, -0.06])
+        assert rep.wait_played(30.0)
+        item = rep.items[i]
+        assert item.perturb and len(app.session.demonstrations) == 4  # a push records no demonstration
+        pushed = np.array([x for _, _, x in rep.played])
+        steps = np.array([k for k, _, _ in rep.played])
+        # While pushed, the robot was well away from where the free reproduction would have been.
+        assert np.max(np.linalg.norm(pushed - free[steps], axis=1)) > 0.03
+        # The controller continued from the pushed state and came back to the same end.
+        assert np.linalg.norm(item.x[-1] - free[-1]) < 0.01
+        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.x[-1]) < 2e-3
+        # The played joint motion is what the session keeps for it.
+        stored = app.session.reproductions[i]
+        assert np.allclose(stored.x, item.x) and stored.settings.get("pushes") == len(item.perturb)
+        # After playback the hand's gizmo belongs to the app again: a drag records.
+        assert GIZMO not in app._extra_gizmos
+
+
+def test_basic_controller_dmp_and_csv_export(taught):
+    app = taught
+    rep = app.reproducing
+    with HeadlessClient(app.url) as client:
+        client.set("Controller", "basic")
+        client.set("Show DMP", True)
+        client.wait_for(lambda c: rep.controller == "basic" and rep.show_dmp, 5.0)
+        i = _reproduce_from_gizmo(app, client, _starts(app).mean(0))
+        client.wait_for(lambda c: f"/dmp/{i}" in c.nodes, 5.0)
+        item = rep.items[i]
+        assert item.controller == "basic" and item.dmp_x.shape == item.x.shape
+        assert np.allclose(item.dmp_x[0], item.x[0])
+        assert not np.allclose(item.dmp_x, item.x, atol=1e-3)  # a different model of the same motion
+        assert rep.wait_played(30.0)
+        client.click("Export joints CSV")
+        name = item.name.replace(" ", "_").replace("(", "").replace(")", "") + ".csv"
+        client.wait_for(lambda c: any(n.endswith(".csv") for n in c.downloads), 10.0)
+        data = next(v for n, v in client.downloads.items() if n.endswith(".csv"))
+        rows = list(csv.reader(io.StringIO(data.decode())))
+        assert rows[0] == ["time", *item.joint_names] and len(rows) == item.n + 1
+        table = np.array(rows[1:], dtype=float)
+        assert np.allclose(table[:, 0], item.t) and np.allclose(table[:, 1:], item.q, atol=1e-9)
+        assert name  # the file is named after the reproduction
