@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg import cho_factor, cho_solve
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -35,15 +35,10 @@ def precision_cholesky(covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     chol = cholesky(covs)
     eye = np.broadcast_to(np.eye(covs.shape[-1]), covs.shape)
-    # U = L^-T: a triangular solve of the factor, not an inverse of the covariance.
-    prec = np.swapaxes(solve_triangular_batch(chol, eye), -1, -2)
-    log_det = np.log(np.diagonal(prec, axis1=-2, axis2=-1)).sum(-1)
+    # U = L^-T: a solve with the factor (one batched call), not an inverse of the covariance.
+    prec = np.swapaxes(np.linalg.solve(chol, eye), -1, -2)
+    log_det = -np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1)
     return prec, log_det
-
-
-def solve_triangular_batch(lower: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve ``L X = B`` for a stack of lower-triangular ``L (K, D, D)`` and ``B (K, D, R)``."""
-    return np.stack([solve_triangular(l, b, lower=True) for l, b in zip(lower, rhs)])
 
 
 def log_density(x: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
