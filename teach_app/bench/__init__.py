@@ -31,16 +31,21 @@ def run(name: str, argv: Sequence[str]) -> int:
     return int(module.main(list(argv)) or 0)
 
 
-def timeit(fn: Callable[[], Any], *, repeat: int = 5, number: int = 1, warmup: int = 1) -> float:
-    """Best wall time of ``fn`` in seconds per call (min over ``repeat`` runs of ``number`` calls)."""
+def timeit(fn: Callable[[], Any], *, repeat: int = 5, number: int = 1, warmup: int = 1,
+           clock: Callable[[], float] = time.perf_counter) -> float:
+    """Best time of ``fn`` in seconds per call (min over ``repeat`` runs of ``number`` calls).
+
+    ``clock=time.process_time`` measures this process's CPU time instead of wall time: for
+    single-threaded work on a shared machine it is not inflated by other processes.
+    """
     for _ in range(warmup):
         fn()
     best = float("inf")
     for _ in range(repeat):
-        start = time.perf_counter()
+        start = clock()
         for _ in range(number):
             fn()
-        best = min(best, (time.perf_counter() - start) / number)
+        best = min(best, (clock() - start) / number)
     return best
 
 

@@ -2,7 +2,8 @@
 
 Data: 8 demonstrations x 200 samples, D = 12, K = 8 (random-walk motions with smooth noise).
 Both libraries start from the same parameters with zero regularisation and run the same
-number of iterations; the results are compared as well as the times.
+number of iterations; the results are compared as well as the times. Times are CPU time of
+this process (single-threaded BLAS), best of several runs.
 """
 
 from __future__ import annotations
@@ -12,8 +13,15 @@ import time
 
 import numpy as np
 
-from teach_app.bench import report, timeit
+from functools import partial
+
+from teach_app.bench import report
+from teach_app.bench import timeit as _timeit
 from teach_app.model import HMM, Reproducer, select_n_states
+
+
+# CPU time of this process: BLAS is single-threaded, and the machine may be shared.
+timeit = partial(_timeit, clock=time.process_time)
 
 
 def demonstrations(n_demos: int = 8, n: int = 200, d: int = 12, seed: int = 0) -> list[np.ndarray]:
@@ -57,9 +65,9 @@ def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int) -> dict:
 def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
     fit = HMM(8)
     t_fit = timeit(lambda: fit.fit(demos), repeat=3, warmup=0)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     best, scores = select_n_states(demos, range(1, 13))
-    t_sweep = time.perf_counter() - t0
+    t_sweep = time.process_time() - t0
     return [{"measure": "whole fit K=8 to convergence", "ours ms": t_fit * 1e3, "iterations": fit.n_iter_,
              "target ms": 500.0},
             {"measure": "BIC sweep K=1..12 (sequential)", "ours ms": t_sweep * 1e3, "best K": best.n_states,
