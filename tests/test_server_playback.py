@@ -10,6 +10,7 @@ import pytest
 
 from test_server_model import teach
 from teach_app.kinematics import load_rig
+from teach_app.model import Reproducer
 from teach_app.testing import HeadlessClient, running_app
 
 START = "/gizmos/start"
@@ -77,10 +78,11 @@ def _reached_end_error(app, i: int) -> float:
     return float(np.linalg.norm(app.reproducing.items[i].x[-1] - _ends(app).mean(0)))
 
 
-@pytest.mark.xfail(strict=True, reason="Reproducer (lead's defaults, 900f5f7): from the demonstrations' mean start "
-                   "the extended controller comes to rest 3.1 cm from the demonstrations' common end (3.3 cm after "
-                   "2x the demo duration); the final state's centre itself is 1.7 cm from it; with "
-                   "goal_attractor=True 2.2-2.4 cm. Measured on 4 scripted 1 s WAM reaches, K=8 by BIC.")
+@pytest.mark.xfail(strict=True, reason="Reproducer (lead's defaults of 900f5f7) itself: from the demonstrations' "
+                   "mean start the extended controller comes to rest (end speed 0.5 mm/s) 3.1 cm from the "
+                   "demonstrations' common end; the basic one ends 7.3 cm away; the final state's centre is 1.7 cm "
+                   "from that end; goal_attractor=True gives 2.2-2.4 cm. Measured on these 4 scripted 1 s WAM "
+                   "reaches, K=8 by BIC, rollout of 2x the demonstration duration.")
 def test_the_reproduction_ends_where_the_demonstrations_end(taught):
     app = taught
     with HeadlessClient(app.url) as client:
@@ -141,3 +143,70 @@ def test_basic_controller_dmp_and_csv_export(taught):
         table = np.array(rows[1:], dtype=float)
         assert np.allclose(table[:, 0], item.t) and np.allclose(table[:, 1:], item.q, atol=1e-9)
         assert name  # the file is named after the reproduction
+
+
+# -- HOAP-3 feeding: two landmarks (plate, mouth) moved after teaching ---------------------------
+
+PLATE_UP = np.array([0.0, 0.0, 0.06])    # the spoon starts above the plate
+AT_MOUTH = np.array([-0.03, 0.0, 0.0])   # and ends in front of the mouth
+MOVED = {"plate": [0.0, 0.04, 0.0], "mouth": [0.03, -0.03, 0.01]}
+
+
+def _feed(app, d_plate, d_mouth) -> None:
+    """One demonstration spoon -> mouth with the plate and the mouth moved by these offsets."""
+    rig = app.rig
+    plate = rig.landmarks["plate"].pose[:3, 3] + d_plate
+    mouth = rig.landmarks["mouth"].pose[:3, 3] + d_mouth
+    app.move_landmark("plate", plate)
+    app.move_landmark("mouth", mouth)
+    a, b = plate + PLATE_UP, mouth + AT_MOUTH
+    u = np.linspace(0.0, 1.0, 21)[:, None]
+    app.set_record_drags(False)
+    app.drag_effector("spoon", np.linspace(app.reached["spoon"][:3, 3], a, 4), realtime=True)
+    app.set_record_drags(True)
+    app.drag_effector("spoon", a + (b - a) * (3 * u**2 - 2 * u**3) + np.sin(np.pi * u) * [0.0, 0.0, 0.04],
+                      realtime=True)
+
+
+@pytest.fixture(scope="module")
+def fed(tmp_path_factory):
+    with running_app(robot="hoap3", new=True, sessions_dir=tmp_path_factory.mktemp("feeding")) as app:
+        for d_plate, d_mouth in (([0.03, 0.02, 0], [0.0, -0.02, 0.02]), ([-0.03, 0.0, 0], [0.02, 0.03, 0.0]),
+                                 ([0.0, -0.03, 0], [-0.02, 0.0, -0.02]), ([0.02, 0.03, 0], [0.0, 0.02, 0.03])):
+            _feed(app, np.array(d_plate), np.array(d_mouth))
+        assert len(app.session.demonstrations) == 4 and app.modeling.wait(30.0)
+        rig = app.rig
+        for name, offset in MOVED.items():
+            app.move_landmark(name, rig.landmarks[name].pose[:3, 3] + offset)
+        app.reproducing.set_start(app.landmark_poses()["plate"][:3] + PLATE_UP)
+        i = app.reproducing.reproduce(play=False)
+        yield app, app.reproducing.items[i]
+
+
+def _moved_mouth_target(app) -> np.ndarray:
+    return app.landmark_poses()["mouth"][:3] + AT_MOUTH
+
+
+def test_two_moved_landmarks_are_used_where_they_are_now(fed):
+    app, item = fed
+    assert set(app.modeling.models()) == {"plate", "mouth"}
+    frames = item.reproducer.frames
+    for name in ("plate", "mouth"):
+        pose = app.modeling.landmark_matrix(name)
+        assert np.allclose(frames[name].origin, app.rig.landmarks[name].pose[:3, 3] + MOVED[name])
+        assert np.allclose(frames[name].rotation, pose[:3, :3])
+    # Each frame's model, carried by its landmark's new pose, ends at that landmark: the mouth's
+    # own model alone brings the spoon to the moved mouth.
+    mouth = app.modeling.results["mouth"]
+    alone = Reproducer(mouth.model(), pos_dims=[0, 1, 2], vel_dims=[3, 4, 5], dt=mouth.settings["dt"])
+    end = frames["mouth"].to_world(alone.rollout(frames["mouth"].to_local(item.x0), item.n - 1).x[-1])
+    assert np.linalg.norm(end - _moved_mouth_target(app)) < 0.02
+
+
+@pytest.mark.xfail(strict=True, reason="Reproducer's fusion of the two frames (lead's defaults of 900f5f7): with "
+                   "plate +4 cm y and mouth (+3, -3, +1) cm after teaching, the fused extended reproduction "
+                   "ends 5.7 cm from the moved mouth target after 2 s (9.6 cm at rest after 4 s), nearer the "
+                   "mouth's old place (3.5 cm); the mouth frame's model alone ends 1.4 cm from it.")
+def test_the_reproduction_follows_the_moved_landmarks(fed):
+    app, item = fed
+    assert np.linalg.norm(item.x[-1] - _moved_mouth_target(app)) < 0.02
