@@ -66,9 +66,15 @@ def test_bad_arguments_say_what_to_change(reach_model):
 def test_motion_alternatives_follow_the_start_region():
     alt = alternatives(4, seed=0)
     model, scores = select_n_states(alt.demos, range(2, 13))
-    # Two separate chains: the priors split between two states, no transition from one
-    # variant's states to the other's above 0.1.
+    # Two separate chains: the priors split between two states, and no transition above 0.1
+    # links a state that one variant's demonstrations use to one the other's use.
     assert np.sort(model.priors)[-2:].min() > 0.3
+    used = np.zeros((2, model.n_states))
+    for demo, label, gamma in zip(alt.demos, alt.labels, model.posteriors(alt.demos)):
+        used[label] += gamma.sum(0)
+    owner = used.argmax(0)
+    cross = model.trans[np.ix_(owner == 0, owner == 1)].max(initial=0), model.trans[np.ix_(owner == 1, owner == 0)].max(initial=0)
+    assert max(cross) < 0.1 and set(owner) == {0, 1}, (owner, cross)
     rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
     rng = np.random.default_rng(3)
     for variant in (0, 1):

@@ -68,10 +68,23 @@ def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
     t0 = time.process_time()
     best, scores = select_n_states(demos, range(1, 13))
     t_sweep = time.process_time() - t0
-    return [{"measure": "whole fit K=8 to convergence", "ours ms": t_fit * 1e3, "iterations": fit.n_iter_,
+    rows = [{"measure": "whole fit K=8 to convergence", "ours ms": t_fit * 1e3, "iterations": fit.n_iter_,
              "target ms": 500.0},
-            {"measure": "BIC sweep K=1..12 (sequential)", "ours ms": t_sweep * 1e3, "best K": best.n_states,
+            {"measure": "BIC sweep K=1..12, sequential (CPU)", "ours ms": t_sweep * 1e3, "best K": best.n_states,
              "target ms": 500.0}]
+    # Both cores: a spawn pool of two processes (started beforehand, as the app's worker is),
+    # largest K first so that the two queues finish together. Wall time.
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(abs, range(2)))
+        t0 = time.perf_counter()
+        best2, scores2 = select_n_states(demos, range(12, 0, -1), map=pool.map)
+        t_parallel = time.perf_counter() - t0
+    rows.append({"measure": "BIC sweep K=1..12, 2 processes (wall)", "ours ms": t_parallel * 1e3,
+                 "best K": best2.n_states, "target ms": 500.0})
+    return rows
 
 
 def bench_reproduction(demos: list[np.ndarray]) -> list[dict]:
