@@ -51,13 +51,19 @@ def strokes_poles(results: dict, art: dict) -> str:
     """Fig. 1 (basic controller: eigenvalues of each state's A_i) and Fig. 2 (extended
     controller at kP_max, kV = 1/dt) in the complex plane, coloured by stroke."""
     basic = Panel("basic controller: poles of dx = A_i x + b_i", "Re (1/s)", "Im (1/s)")
-    ext = Panel(f"extended controller: kP = {results['kp_max']:.0f}, kV = {art['variants']['default']['kv']:.0f}",
+    paper, default = art["variants"]["paper"], art["variants"]["default"]
+    ext = Panel(f"paper's extended controller: kP = {paper['kp_max']:.3g}, kV = {paper['kv']:.0f}",
                 "Re (1/s)", "Im (1/s)")
-    for panel, poles in ((basic, art["basic_poles"]), (ext, art["extended_poles"])):
+    disc = Panel(f"default controller as integrated: kP = {default['kp_max']:.3g}, dt = {art['data'].dt:g} s",
+                 "Re", "Im", equal=True)
+    a = np.linspace(0, 2 * np.pi, 181)
+    disc.line(np.cos(a), np.sin(a), "#888888", 1.0, "4 3", label="unit circle")
+    for panel, poles in ((basic, art["basic_poles"]), (ext, art["extended_poles"]), (disc, art["discrete_poles"])):
         for i, kind in enumerate(art["per_state"]):
             panel.points(poles[i].real, poles[i].imag, _kind_color(kind), 3, "cross", label=f"states of {kind}")
-        panel.vline(0.0)
-    return figure([basic, ext], 2, "Strokes: per-state poles (as the paper's Figs. 1 and 2)")
+        if panel is not disc:
+            panel.vline(0.0)
+    return figure([basic, ext, disc], 3, "Strokes: per-state poles (as the paper's Figs. 1 and 2)")
 
 
 def strokes_forward_variable(art: dict) -> str:

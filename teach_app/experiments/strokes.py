@@ -22,13 +22,15 @@ from teach_app.experiments.common import format_table, mean_std, pm, track, velo
 from teach_app.experiments.strokes_scene import BALL, EFFECTOR, STROKES, build_session, racket_reference, start_pose
 from teach_app.kinematics import load_rig
 from teach_app.learning import FitResult, fit_frames
-from teach_app.model import HMM, Reproducer, basic_poles, extended_poles
+from teach_app.model import HMM, PAPER, Reproducer, basic_poles, extended_poles
+from teach_app.model.analysis import discrete_matrices, state_systems
 from teach_app.poses import pose_to_matrix
 from teach_app.session import Session
 from teach_app.training_data import FrameData, frame_data, orientations, rotation_vectors
 
-#: Variants of the reproduction measured besides the defaults (the lead may change defaults).
-VARIANTS = {"default": {}, "emission_weight=0.1": {"emission_weight": 0.1}}
+#: Reproducer options measured: the defaults (whatever they are), emission weight 0.1, and
+#: the paper's exact form.
+VARIANTS = {"default": {}, "emission_weight=0.1": {"emission_weight": 0.1}, "paper": dict(PAPER)}
 #: A transition above this is an edge of the state graph (the paper's Fig. 5).
 EDGE = 0.1
 
@@ -130,7 +132,7 @@ def reproduce(model: HMM, data: FrameData, starts: np.ndarray, rig, n_steps: int
         vels.append(velocities(x, data.dt))
         worst = max(worst, err)
     return {"x": states, "dx": vels, "h": rollout.h, "ik_error": worst, "kp_max": reproducer.kp_max,
-            "kv": reproducer.kv, "rollout": rollout}
+            "kv": reproducer.kv, "rollout": rollout, "position_target": reproducer.position_target}
 
 
 def evaluate(model: HMM, data: FrameData, kinds: list[str], cfg: StrokesConfig, rig, **options) -> dict:
@@ -149,6 +151,7 @@ def evaluate(model: HMM, data: FrameData, kinds: list[str], cfg: StrokesConfig, 
     return {"start_kinds": start_kinds, "chosen": chosen,
             "correct_choices": int(sum(a == b for a, b in zip(start_kinds, chosen))),
             "impacts": impacts, "ik_error": rep["ik_error"], "kp_max": rep["kp_max"], "kv": rep["kv"],
+            "position_target": rep["position_target"],
             "x": rep["x"], "rollout": rep["rollout"]}
 
 
@@ -210,9 +213,27 @@ def run(cfg: StrokesConfig) -> tuple[dict, dict]:
                             "chosen": ev["chosen"], "impact": impact_table(data, kinds, ev)}
                      for name, ev in variants.items()},
     }
-    pos, vel = data.pos_dims, data.vel_dims
     artefacts = {"session": session, "model": model, "data": data, "kinds": kinds, "per_state": per_state,
-                 "variants": variants,
-                 "basic_poles": basic_poles(model.means, model.covs, pos, vel),
-                 "extended_poles": extended_poles(model.means, model.covs, pos, vel, kp=main["kp_max"], kv=main["kv"])}
+                 "variants": variants, **state_poles(model, data, variants["paper"], main)}
+    results["poles"] = {
+        "paper_kp_max": variants["paper"]["kp_max"], "default_kp_max": main["kp_max"],
+        "default_position_target": main["position_target"],
+        "basic_states_with_re_above_0": int((artefacts["basic_poles"].real > 1e-9).any(1).sum()),
+        "extended_states_with_re_above_0": int((artefacts["extended_poles"].real > 1e-9).any(1).sum()),
+        "discrete_max_modulus": float(np.abs(artefacts["discrete_poles"]).max())}
     return results, artefacts
+
+
+def state_poles(model: HMM, data: FrameData, paper: dict, default: dict) -> dict[str, np.ndarray]:
+    """Per-state poles ``(K, ...)``: the basic system (1/s, the paper's Fig. 1); the paper's
+    extended controller at its ``kp_max`` (1/s, Fig. 2); and the default controller as it is
+    integrated (semi-implicit Euler, discrete poles, stable inside the unit circle) at its
+    ``kp_max``, with x_hat = E[x | dx] or, for ``position_target="mean"``, the state centre."""
+    pos, vel = data.pos_dims, data.vel_dims
+    m, _, m2, _ = state_systems(model.means, model.covs, pos, vel)
+    if default["position_target"] == "mean":
+        m2 = np.zeros_like(m2)  # x_hat does not depend on the velocity then
+    phi = discrete_matrices(m, m2, default["kp_max"], kv=default["kv"], dt=data.dt)
+    return {"basic_poles": basic_poles(model.means, model.covs, pos, vel),
+            "extended_poles": extended_poles(model.means, model.covs, pos, vel, kp=paper["kp_max"], kv=paper["kv"]),
+            "discrete_poles": np.linalg.eigvals(phi)}
