@@ -11,6 +11,7 @@ import pytest
 from test_server_model import teach
 from teach_app.kinematics import load_rig
 from teach_app.model import Reproducer
+from teach_app.poses import matrix_to_pose
 from teach_app.testing import HeadlessClient, running_app
 
 START = "/gizmos/start"
@@ -51,9 +52,9 @@ def test_reproduce_draws_plays_and_the_joint_motion_matches(taught):
         target = _starts(app).mean(0) + [0.0, -0.01, 0.01]
         i = _reproduce_from_gizmo(app, client, target)
         item = app.reproducing.items[i]
-        assert np.allclose(item.x[0], target) and item.controller == "extended"
+        assert np.allclose(item.positions[0], target) and item.controller == "extended"
         drawn = client.nodes[f"/reproductions/{i}"]["points"].reshape(-1, 2, 3)
-        assert np.allclose(drawn[0, 0], target, atol=1e-6) and np.allclose(drawn[-1, 1], item.x[-1], atol=1e-6)
+        assert np.allclose(drawn[0, 0], target, atol=1e-6) and np.allclose(drawn[-1, 1], item.positions[-1], atol=1e-6)
         assert app.reproducing.wait_played(30.0)
         # Every step was shown on the robot; the robot's FK is the reproduction (where reachable).
         ks = np.array([k for k, _, _ in app.reproducing.played])
@@ -62,20 +63,20 @@ def test_reproduce_draws_plays_and_the_joint_motion_matches(taught):
         fk = np.array([rig.fk(dict(zip(item.joint_names, qk)))["racket"][:3, 3] for qk in q])
         reachable = item.ik_error < 1e-4
         assert reachable.mean() > 0.95
-        assert np.max(np.linalg.norm(fk - item.x, axis=1)[reachable]) < 1e-3
+        assert np.max(np.linalg.norm(fk - item.positions, axis=1)[reachable]) < 1e-3
         # The robot ends where the reproduction ends; the drawn robot shows it.
-        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.x[-1]) < 1e-3
+        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[-1]) < 1e-3
         racket = [n for n in client.nodes if n.startswith("/robot/") and n.endswith("/racket")][0]
-        client.wait_for(lambda c: np.linalg.norm(c.world_transform(racket)[:3, 3] - item.x[-1]) < 1e-3, 5.0)
+        client.wait_for(lambda c: np.linalg.norm(c.world_transform(racket)[:3, 3] - item.positions[-1]) < 1e-3, 5.0)
         # The active state lit up (forward variable) and went back to plain at the end.
         assert app.modeling.active_state is None
         # Kept in the session, with its joint trajectory.
         stored = app.session.reproductions[i]
-        assert stored.x.shape == item.x.shape and set(stored.joints) == set(rig.joint_names)
+        assert np.allclose(stored.x, item.positions) and set(stored.joints) == set(rig.joint_names)
 
 
 def _reached_end_error(app, i: int) -> float:
-    return float(np.linalg.norm(app.reproducing.items[i].x[-1] - _ends(app).mean(0)))
+    return float(np.linalg.norm(app.reproducing.items[i].positions[-1] - _ends(app).mean(0)))
 
 
 @pytest.mark.xfail(strict=True, reason="Reproducer (lead's defaults of 900f5f7) itself: from the demonstrations' "
@@ -97,7 +98,7 @@ def test_a_push_during_playback_moves_the_robot_and_the_reproduction_still_ends(
     with HeadlessClient(app.url) as client:
         client.wait_for(lambda c: START in c.nodes, 5.0)
         i = _reproduce_from_gizmo(app, client, _starts(app).mean(0) + [0.0, 0.01, 0.0])
-        free = rep.items[i].x.copy()  # the unpushed reproduction
+        free = rep.items[i].positions.copy()  # the unpushed reproduction
         # Give it time to start, then push the hand 6 cm down within 0.3 s while it plays.
         client.wait_for(lambda c: rep.k > 20, 10.0)
         assert rep.playing
@@ -111,11 +112,11 @@ def test_a_push_during_playback_moves_the_robot_and_the_reproduction_still_ends(
         # While pushed, the robot was well away from where the free reproduction would have been.
         assert np.max(np.linalg.norm(pushed - free[steps], axis=1)) > 0.03
         # The controller continued from the pushed state and came back to the same end.
-        assert np.linalg.norm(item.x[-1] - free[-1]) < 0.01
-        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.x[-1]) < 2e-3
+        assert np.linalg.norm(item.positions[-1] - free[-1]) < 0.01
+        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[-1]) < 2e-3
         # The played joint motion is what the session keeps for it.
         stored = app.session.reproductions[i]
-        assert np.allclose(stored.x, item.x) and stored.settings.get("pushes") == len(item.perturb)
+        assert np.allclose(stored.x, item.positions) and stored.settings.get("pushes") == len(item.perturb)
         # After playback the hand's gizmo belongs to the app again: a drag records.
         assert GIZMO not in app._extra_gizmos
 
@@ -130,9 +131,9 @@ def test_basic_controller_dmp_and_csv_export(taught):
         i = _reproduce_from_gizmo(app, client, _starts(app).mean(0))
         client.wait_for(lambda c: f"/dmp/{i}" in c.nodes, 5.0)
         item = rep.items[i]
-        assert item.controller == "basic" and item.dmp_x.shape == item.x.shape
-        assert np.allclose(item.dmp_x[0], item.x[0])
-        assert not np.allclose(item.dmp_x, item.x, atol=1e-3)  # a different model of the same motion
+        assert item.controller == "basic" and item.dmp_x.shape == item.positions.shape
+        assert np.allclose(item.dmp_x[0], item.positions[0])
+        assert not np.allclose(item.dmp_x, item.positions, atol=1e-3)  # a different model of the same motion
         assert rep.wait_played(30.0)
         client.click("Export joints CSV")
         name = item.name.replace(" ", "_").replace("(", "").replace(")", "") + ".csv"
@@ -209,4 +210,29 @@ def test_two_moved_landmarks_are_used_where_they_are_now(fed):
                    "mouth's old place (3.5 cm); the mouth frame's model alone ends 1.4 cm from it.")
 def test_the_reproduction_follows_the_moved_landmarks(fed):
     app, item = fed
-    assert np.linalg.norm(item.x[-1] - _moved_mouth_target(app)) < 0.02
+    assert np.linalg.norm(item.positions[-1] - _moved_mouth_target(app)) < 0.02
+
+
+def test_an_orientation_model_reproduces_poses(tmp_path):
+    """The WAM example session's model has the racket's orientation (P = 6): the reproduction
+    is a pose trajectory with unit quaternions and the IK follows position and face normal."""
+    rig = load_rig("wam")
+    with running_app(robot="wam", sessions_dir=tmp_path) as app:
+        assert app.modeling.wait(60.0)
+        result = app.modeling.results["ball"]
+        assert len(result.settings["pos_dims"]) == 6 and result.settings["reference"] is not None
+        i = app.reproducing.reproduce(play=False)
+        item = app.reproducing.items[i]
+        assert item.x.shape[1] == 6 and item.base is not None
+        stored = app.session.reproductions[i]
+        assert stored.x.shape == (item.n, 7)
+        assert np.allclose(np.linalg.norm(stored.x[:, 3:], axis=1), 1.0)
+        # It starts at the hand's orientation and position now.
+        hand = app.reached["racket"]
+        assert np.allclose(stored.x[0, :3], app.reproducing.start)
+        assert abs(abs(stored.x[0, 3:] @ matrix_to_pose(hand)[3:]) - 1.0) < 1e-9
+        reachable = item.ik_error < 1e-4
+        assert reachable.mean() > 0.9
+        assert np.median(item.ik_angle_error[reachable]) < 0.02
+        fk = np.array([rig.fk(dict(zip(item.joint_names, q)))["racket"][:3, 3] for q in item.q])
+        assert np.max(np.linalg.norm(fk - item.positions, axis=1)[reachable]) < 1e-3

@@ -58,8 +58,10 @@ def state_graph_svg(priors: np.ndarray, trans: np.ndarray, *, colors: Sequence[S
     px, py = centre + _RING * ux, centre + _RING * uy
     parts = [f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {_SIZE:.0f} {_SIZE:.0f}" width="100%" '
              f'class="state-graph" data-states="{k}">',
-             '<defs><marker id="arrowhead" viewBox="0 0 10 10" refX="9" refY="5" markerWidth="4" '
-             'markerHeight="4" orient="auto-start-reverse"><path d="M0,0 L10,5 L0,10 z" fill="#555"/></marker></defs>']
+             # Fixed-size heads (userSpaceOnUse): a thick, probable arrow keeps a small head.
+             '<defs><marker id="arrowhead" viewBox="0 0 10 10" refX="9" refY="5" markerWidth="7" '
+             'markerHeight="7" markerUnits="userSpaceOnUse" orient="auto-start-reverse">'
+             '<path d="M0,0 L10,5 L0,10 z" fill="#555"/></marker></defs>']
     if title:
         parts.append(f'<text x="4" y="12" font-size="10" fill="#666">{title}</text>')
     for i in range(k):

@@ -31,7 +31,8 @@ from teach_app.kinematics import Rig, load_rig
 from teach_app.model import DMP, Reproducer, TaskFrame
 from teach_app.server.drags import GizmoEvent
 from teach_app.session import Reproduction, SessionError, write_reproduction_csv
-from teach_app.training_data import frame_data, frame_effector, session_frames
+from teach_app.poses import matrix_to_pose, matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix
+from teach_app.training_data import frame_data, frame_effector, orientations, rotation_vectors, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -42,14 +43,44 @@ DURATION_FACTOR = 2.0
 _COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 242), (253, 126, 20), (34, 139, 230))
 
 
+def task_frames(models: dict[str, Any], poses: dict[str, np.ndarray]) -> tuple[dict[str, TaskFrame], np.ndarray | None]:
+    """Each frame's :class:`TaskFrame` for a reproduction with the landmarks at ``poses``
+    (frame -> ``(4, 4)`` world pose), and the base quaternion of the orientation coordinates
+    (None for position models).
+
+    Orientation models (P = 6) hold rotation vectors relative to ``q_landmark q_ref`` of their
+    frame (:mod:`teach_app.training_data`). All frames are expressed relative to the first
+    frame's base ``C``: frame f's block is rotated by ``D = C^-1 q_landmark q_ref`` and shifted by
+    ``log D`` (exact for one frame, first order in the rotation vector for the others).
+    """
+    p = len(next(iter(models.values())).settings["pos_dims"])
+    if p == 3:
+        return {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in poses.items()}, None
+    if p != 6:
+        raise ValueError(f"playback needs position (P = 3) or position + orientation (P = 6) models, not P = {p}")
+    bases = {f: quat_multiply(matrix_to_quat(poses[f][:3, :3]), np.asarray(r.settings["reference"], dtype=float))
+             for f, r in models.items()}
+    base = next(iter(bases.values()))
+    frames = {}
+    for f, m in poses.items():
+        d = quat_multiply(quat_conjugate(base), bases[f])
+        rotation = np.zeros((6, 6))
+        rotation[:3, :3], rotation[3:, 3:] = m[:3, :3], quat_to_matrix(d)
+        frames[f] = TaskFrame(np.concatenate([m[:3, 3], rotation_vectors(d[None], np.array([1.0, 0, 0, 0]))[0]]),
+                              rotation)
+    return frames, base
+
+
 @dataclass
 class Played:
     """One reproduction in the playback list.
 
-    ``t (T,)`` s, ``x (T, 3)`` world positions (m), ``h (T, K)`` forward variable of the first
-    frame (None for one loaded from a file), ``q (T, J)`` joint angles in ``joint_names``
-    order, valid where ``q_valid``; ``ik_error (T,)`` m. ``perturb`` holds the pushes so far
-    (step -> displacement) of the rollout from ``x0``.
+    ``t (T,)`` s; ``x (T, P)`` the rollout in world coordinates: positions (m), and with an
+    orientation model (P = 6) rotation vectors relative to ``base`` (rad); ``h (T, K)`` forward
+    variable of the first frame; ``q (T, J)`` joint angles in ``joint_names`` order, valid
+    where ``q_valid``; ``ik_error (T,)`` m and ``ik_angle_error (T,)`` rad (the rig's mode:
+    the racket's face normal). ``perturb`` holds the pushes so far (step ->
+    displacement) of the rollout from ``x0``.
     """
 
     name: str
@@ -67,14 +98,38 @@ class Played:
     perturb: dict[int, np.ndarray] = field(default_factory=dict)
     dmp_x: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict)
+    base: np.ndarray | None = None
+    ik_angle_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        if len(self.ik_angle_error) != len(self.t):
+            self.ik_angle_error = np.zeros(len(self.t))
 
     @property
     def n(self) -> int:
         return len(self.t)
 
+    @property
+    def positions(self) -> np.ndarray:
+        """``(T, 3)`` world positions of the effector, m."""
+        return self.x[:, :3]
+
+    def targets(self) -> np.ndarray:
+        """IK targets: ``(T, 3)`` positions, or ``(T, 4, 4)`` world poses with orientation."""
+        if self.base is None:
+            return self.positions
+        out = np.zeros((self.n, 4, 4))
+        out[:, :3, :3] = quat_to_matrix(orientations(self.x[:, 3:6], self.base))
+        out[:, :3, 3] = self.positions
+        out[:, 3, 3] = 1.0
+        return out
+
     def record(self) -> Reproduction:
-        return Reproduction(self.name, self.t, self.x, {j: self.q[:, i] for i, j in enumerate(self.joint_names)},
-                            self.x0, self.settings)
+        """For the session: ``x`` as world positions, plus unit quaternions (w, x, y, z) when
+        the model has an orientation."""
+        x = self.positions if self.base is None else np.hstack([self.positions, orientations(self.x[:, 3:6], self.base)])
+        return Reproduction(self.name, self.t, x, {j: self.q[:, i] for i, j in enumerate(self.joint_names)},
+                            x[0].copy(), self.settings)
 
 
 class Reproducing:
@@ -156,29 +211,30 @@ class Reproducing:
                 raise ValueError("no start point: drag the start gizmo")
             first = next(iter(models.values()))
             pos, vel, dt = first.settings["pos_dims"], first.settings["vel_dims"], float(first.settings["dt"])
-            if len(pos) != 3:
-                raise ValueError("playback handles position models (P = 3); fit without orientation")
-            frames = {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in
-                      ((f, app.modeling.landmark_matrix(f)) for f in models)}
+            poses = {f: app.modeling.landmark_matrix(f) for f in models}
+            frames, base = task_frames(models, poses)
             effector = first.settings["effector"]
             mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1)
                                 for r in models.values()])
             session, robot, q_now = app.session, app.robot, dict(app.q)
             x0 = self.start.copy()
+            if base is not None:  # the hand's orientation now, in the model's coordinates
+                x0 = np.concatenate([x0, rotation_vectors(matrix_to_quat(app.reached[effector][:3, :3])[None], base)[0]])
         reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=pos, vel_dims=vel, dt=dt,
                                 controller=controller, frames=frames)
         n_steps = int(round(DURATION_FACTOR * mean_len))
         out = reproducer.rollout(x0, n_steps)
         t = np.arange(n_steps + 1) * dt
-        dmp_x = self._dmp(session, next(iter(models)), frames, x0, n_steps, first.n_states) if dmp else None
+        frame = next(iter(models))
+        dmp_x = self._dmp(session, frame, poses[frame], x0[:3], n_steps, first.n_states) if dmp else None
         rig = self._rig(robot)
         joint_names = list(rig.joint_names)
         q = np.zeros((len(t), len(joint_names)))
         item = Played("", t, out.x, out.h, q, np.zeros(len(t), bool), np.zeros(len(t)), effector, joint_names,
                       x0, controller, reproducer, dmp_x=dmp_x,
                       settings={"controller": controller, "frames": list(models), "dt": dt,
-                                "landmarks": {f: np.concatenate([fr.origin, fr.rotation.reshape(-1)]).tolist()
-                                              for f, fr in frames.items()}})
+                                "orientation": base is not None,
+                                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()}}, base=base)
         self._solve(item, 0, len(t), q_now)
         with app._lock:
             i = len(self.items)
@@ -285,17 +341,20 @@ class Reproducing:
                 rig.reset(q0)
             elif k0 > 0 and item.q_valid[k0 - 1]:
                 rig.reset(dict(zip(item.joint_names, item.q[k0 - 1])))
+            targets = item.targets()
             for k in range(k0, k1):
-                result = rig.solve({item.effector: item.x[k]})
+                result = rig.solve({item.effector: targets[k]})
                 item.q[k] = [result.q[j] for j in item.joint_names]
                 item.ik_error[k] = result.errors[item.effector]
+                item.ik_angle_error[k] = result.angle_errors[item.effector]
                 item.q_valid[k] = True
 
-    def _dmp(self, session: Any, frame: str, frames: dict[str, TaskFrame], x0: np.ndarray, n_steps: int,
+    def _dmp(self, session: Any, frame: str, pose: np.ndarray, x0: np.ndarray, n_steps: int,
              n_kernels: int) -> np.ndarray:
-        """A DMP learned in ``frame`` from the same demonstrations, from the same start."""
+        """A DMP learned in ``frame`` (at ``pose (4, 4)`` now) from the same demonstrations'
+        positions, from the same start ``x0 (3,)``."""
         data = frame_data(session, frame)
-        tf = frames[frame]
+        tf = TaskFrame(pose[:3, 3], pose[:3, :3])
         dmp = DMP(max(n_kernels, 2)).fit([d[:, :3] for d in data.demos], data.dt)
         return tf.to_world(dmp.rollout(tf.to_local(x0), n_steps).x)
 
@@ -303,7 +362,7 @@ class Reproducing:
         scene = self.app.server.scene
         item = self.items[i]
         color = _COLORS[i % len(_COLORS)]
-        segments = np.stack([item.x[:-1], item.x[1:]], axis=1).astype(np.float32)
+        segments = np.stack([item.positions[:-1], item.positions[1:]], axis=1).astype(np.float32)
         line = scene.add_line_segments(f"/reproductions/{i}", points=segments, colors=color, thickness=0.006)
         self._lines.append(line)
         if item.dmp_x is not None:
@@ -313,7 +372,7 @@ class Reproducing:
 
     def _redraw(self, i: int) -> None:
         item = self.items[i]
-        segments = np.stack([item.x[:-1], item.x[1:]], axis=1).astype(np.float32)
+        segments = np.stack([item.positions[:-1], item.positions[1:]], axis=1).astype(np.float32)
         self.app.server.scene.add_line_segments(f"/reproductions/{i}", points=segments,
                                                 colors=_COLORS[i % len(_COLORS)], thickness=0.006)
 
@@ -346,7 +405,9 @@ class Reproducing:
             push, self._push = self._push, None
         if push is None or item.reproducer is None:
             return
-        item.perturb[k] = item.perturb.get(k, 0.0) + (push - item.x[k])
+        shift = np.zeros(item.x.shape[1])
+        shift[:3] = push - item.x[k, :3]  # a push moves the hand, not its orientation
+        item.perturb[k] = item.perturb.get(k, 0.0) + shift
         out = item.reproducer.rollout(item.x0, item.n - 1, perturb=item.perturb)
         item.x, item.h = out.x, out.h
         item.q_valid[k:] = False
@@ -358,7 +419,7 @@ class Reproducing:
             self._solve(item, k, k + 1, None if k > 0 and item.q_valid[k - 1] else dict(self.app.q))
         q = dict(zip(item.joint_names, item.q[k]))
         self.app.show_joints(q, snap=not self._dragging)
-        self.played.append((k, item.q[k].copy(), item.x[k].copy()))
+        self.played.append((k, item.q[k].copy(), item.x[k, :3].copy()))
         if item.h is not None:
             self.app.modeling.highlight(int(np.argmax(item.h[k])))
 
