@@ -116,20 +116,26 @@ def _summary(name: str, r: dict) -> list[str]:
                  f"The two chains share no transition above 0.1: {r['chains']['separate']} "
                  f"(largest cross transition {r['chains']['max_cross_transition']:.3g}).",
                  f"{r['correct_choices']}/{r['reproductions']} reproductions followed the stroke of their start "
-                 "region (default Reproducer); with emission_weight=0.1: "
-                 f"{r['variants']['emission_weight=0.1']['correct_choices']}/{r['reproductions']}."]
+                 "region (default Reproducer); "
+                 + "; ".join(f"{name}: {v['correct_choices']}/{r['reproductions']}"
+                             for name, v in r["variants"].items() if name != "default") + "."]
         for kind, e in r["impact"].items():
             if "velocity_within_one_std" in e:
                 lines.append(f"{kind}: impact velocity of the reproductions within one demonstration std of the "
                              f"demonstrations' mean per axis (x, y, z): {e['velocity_within_one_std']}; mean miss "
                              f"of the ball centre {100 * e['reproduction']['miss_distance']['mean'][0]:.1f} cm.")
+        w = r["wide_starts"]
+        lines.append(f"Starts spread wider than the demonstrations' ({100 * w['spread_m_rad'][0]:.1f} cm, "
+                     f"{w['spread_m_rad'][1]:.2f} rad): {w['correct_choices']}/{r['reproductions']} right strokes; "
+                     "impact velocity within one std per axis: "
+                     + "; ".join(f"{k} {e.get('velocity_within_one_std')}" for k, e in w["impact"].items()) + ".")
         return lines
     lines = [f"{r['demonstrations']} demonstrations, one HMM of {r['n_states']} states per landmark frame.",
              f"Inside the demonstrated range ({r['layouts']} layouts, default Reproducer): the spoon passed within "
              f"2 cm of the plate in {r['plate_within_target']} and ended within 2 cm of the mouth in "
              f"{r['mouth_within_target']} (worst {100 * r['plate_max']:.1f} cm / {100 * r['mouth_max']:.1f} cm).",
-             f"With emission_weight=0.1: plate {r['variants']['emission_weight=0.1']['plate_within_target']}, mouth "
-             f"{r['variants']['emission_weight=0.1']['mouth_within_target']} of {r['layouts']}."]
+             *(f"With {name}: plate {v['plate_within_target']}, mouth {v['mouth_within_target']} of {r['layouts']}."
+               for name, v in r["variants"].items() if name != "default")]
     for scale, e in r["outside"].items():
         lines.append(f"Outside the range (box {scale} times as large, {e['layouts']} layouts): plate within 2 cm in "
                      f"{e['plate_within_target']}, mouth in {e['mouth_within_target']} (worst "

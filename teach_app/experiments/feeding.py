@@ -23,11 +23,13 @@ from teach_app.experiments.feeding_scene import (EFFECTOR, LANDMARKS, Layout, bu
                                                  random_layout, waypoint_positions)
 from teach_app.kinematics import load_rig
 from teach_app.learning import fit_frames
-from teach_app.model import HMM, Reproducer, TaskFrame
+from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
 from teach_app.training_data import FrameData, training_data
 
-VARIANTS = {"default": {}, "emission_weight=0.1": {"emission_weight": 0.1}}
+#: Reproducer options measured: the defaults (whatever they are), emission weight 0.1, and
+#: the paper's exact form.
+VARIANTS = {"default": {}, "emission_weight=0.1": {"emission_weight": 0.1}, "paper": dict(PAPER)}
 #: The issue's target: the spoon passes within this of the plate and ends within it of the mouth.
 TARGET = 0.02
 N_STATES = 4

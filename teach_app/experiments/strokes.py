@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from teach_app.experiments.common import format_table, mean_std, pm, track, velocities
-from teach_app.experiments.strokes_scene import BALL, EFFECTOR, STROKES, build_session, racket_reference, start_pose
+from teach_app.experiments.strokes_scene import (BALL, EFFECTOR, STROKES, StrokeStyle, build_session, racket_reference,
+                                                 start_pose, stroke_path)
 from teach_app.kinematics import load_rig
 from teach_app.learning import FitResult, fit_frames
 from teach_app.model import HMM, PAPER, Reproducer, basic_poles, extended_poles
@@ -41,6 +42,8 @@ class StrokesConfig:
     n_reproductions: int = 10
     candidates: tuple[int, ...] = tuple(range(1, 13))
     seed: int = 7
+    #: Also measured: starts spread wider than the demonstrations' (metres, radians).
+    wide_starts: tuple[float, float] = (0.025, 0.05)
 
     @classmethod
     def quick(cls) -> StrokesConfig:
@@ -81,16 +84,23 @@ def impact(x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     return x[i, :3], dx[i, :3], i
 
 
-def reproduction_starts(rig, n: int, seed: int) -> tuple[list[str], np.ndarray]:
+def reproduction_starts(rig, n: int, seed: int, spread: tuple[float, float] | None = None
+                        ) -> tuple[list[str], np.ndarray]:
     """``n`` start poses ``(n, 4, 4)`` near the two start regions, alternating kinds in random
-    order: the stroke's start moved by 2.5 cm (std per axis) and its face by 0.05 rad."""
+    order: where a new demonstration of that stroke would start (a fresh
+    :meth:`StrokeStyle.draw`: amplitude, start offset, aim and face tilt as a person varies
+    them), or with ``spread = (metres, radians)`` the stroke's nominal start moved by that
+    much (std per axis) and its face tilted by that much."""
     rng = np.random.default_rng(seed)
     ball = rig.landmarks[BALL].pose
     reference = racket_reference(rig)
     kinds = [STROKES[i % len(STROKES)] for i in rng.permutation(n)]
-    poses = np.stack([start_pose(k, ball, reference, rng.normal(0.0, 0.025, 3), rng.normal(0.0, 0.05))
-                      for k in kinds])
-    return [k.name for k in kinds], poses
+    if spread is None:
+        poses = [stroke_path(k, StrokeStyle.draw(rng), ball, reference)(np.zeros(1))[0] for k in kinds]
+    else:
+        poses = [start_pose(k, ball, reference, rng.normal(0.0, spread[0], 3), rng.normal(0.0, spread[1]))
+                 for k in kinds]
+    return [k.name for k in kinds], np.stack(poses)
 
 
 def _to_model(poses: np.ndarray, ball: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -135,10 +145,11 @@ def reproduce(model: HMM, data: FrameData, starts: np.ndarray, rig, n_steps: int
             "kv": reproducer.kv, "rollout": rollout, "position_target": reproducer.position_target}
 
 
-def evaluate(model: HMM, data: FrameData, kinds: list[str], cfg: StrokesConfig, rig, **options) -> dict:
+def evaluate(model: HMM, data: FrameData, kinds: list[str], cfg: StrokesConfig, rig, *,
+             spread: tuple[float, float] | None = None, **options) -> dict:
     """Reproductions of one controller variant: choices, impacts, per-stroke summaries."""
     per_state = state_kinds(model, data, kinds)
-    start_kinds, starts = reproduction_starts(rig, cfg.n_reproductions, cfg.seed + 100)
+    start_kinds, starts = reproduction_starts(rig, cfg.n_reproductions, cfg.seed + 100, spread)
     n_steps = int(1.3 * max(len(d) for d in data.demos))
     rep = reproduce(model, data, starts, rig, n_steps, **options)
     names = [s.name for s in STROKES]
@@ -202,6 +213,7 @@ def run(cfg: StrokesConfig) -> tuple[dict, dict]:
     variants = {name: evaluate(model, data, kinds, cfg, rig, **opts) for name, opts in VARIANTS.items()}
     main = variants["default"]
     impacts = impact_table(data, kinds, main)
+    wide = evaluate(model, data, kinds, cfg, rig, spread=cfg.wide_starts)
     results = {
         "experiment": "strokes", "demonstrations": len(kinds), "demonstration_kinds": kinds,
         "n_states": fit.n_states, "bic": {str(k): v for k, v in fit.bic.items()},
@@ -212,6 +224,8 @@ def run(cfg: StrokesConfig) -> tuple[dict, dict]:
         "variants": {name: {"options": VARIANTS[name], "correct_choices": ev["correct_choices"],
                             "chosen": ev["chosen"], "impact": impact_table(data, kinds, ev)}
                      for name, ev in variants.items()},
+        "wide_starts": {"spread_m_rad": list(cfg.wide_starts), "correct_choices": wide["correct_choices"],
+                        "impact": impact_table(data, kinds, wide)},
     }
     artefacts = {"session": session, "model": model, "data": data, "kinds": kinds, "per_state": per_state,
                  "variants": variants, **state_poles(model, data, variants["paper"], main)}
