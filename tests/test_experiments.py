@@ -138,7 +138,8 @@ def test_state_graph_draws_one_arrow_per_transition_above_the_threshold():
     width, height, group = state_graph(priors, trans, ["a", "a", "b", "b"])
     root = ET.fromstring(figure([(width, height, group)], 1))
     lines = [e for e in root.iter("{http://www.w3.org/2000/svg}line") if e.get("marker-end")]
-    assert len(lines) == 3 + 2  # 0->1, 2->3, 3->0 and two initial-probability arrows
+    assert len(lines) == 3 + 1 + 2  # 0->1, 2->3, 3->0, the faint 1->2, two initial-probability arrows
+    assert sum(1 for e in lines if e.get("stroke-dasharray")) == 1
     assert len(list(root.iter("{http://www.w3.org/2000/svg}circle"))) == 4
 
 

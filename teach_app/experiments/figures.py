@@ -34,7 +34,7 @@ def strokes_trajectories(art: dict) -> str:
 def strokes_state_graph(results: dict, art: dict) -> str:
     model = art["model"]
     graph = state_graph(model.priors, model.trans, art["per_state"],
-                        title=f"K = {model.n_states} states (BIC); arrows: a_ij > 0.1")
+                        title=f"K = {model.n_states} states (BIC)")
     return figure([graph], 1, "Strokes: the state graph (as the paper's Fig. 5)")
 
 

@@ -74,8 +74,12 @@ def chain_check(model: HMM, per_state: list[str]) -> dict:
     kind = np.array(per_state)
     cross = kind[:, None] != kind[None, :]
     top = float(model.trans[cross].max()) if cross.any() else 0.0
+    chain = (~cross) & ~np.eye(len(kind), dtype=bool)
     return {"states": {s.name: [int(i) for i in np.flatnonzero(kind == s.name)] for s in STROKES},
-            "max_cross_transition": top, "separate": top <= EDGE}
+            "max_cross_transition": top, "separate": top <= EDGE,
+            # at 100 Hz a chain's own transitions are small too (about 1 / samples per state)
+            "max_transition_within_chains": float(model.trans[chain].max()) if chain.any() else 0.0,
+            "edges_above_0.01_within_chains": int((model.trans[chain] > 0.01).sum())}
 
 
 def impact(x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

@@ -179,9 +179,11 @@ def figure(panels: list, columns: int = 2, title: str = "") -> str:
 
 
 def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None = None, *, threshold: float = 0.1,
-                size: int = 420, title: str = "") -> tuple[int, int, str]:
+                faint: float | None = 0.01, size: int = 420, title: str = "") -> tuple[int, int, str]:
     """The paper's Fig. 5: states on a circle, an arrow ``i -> j`` for every ``a_ij > threshold``
-    (``i != j``) with its width by probability, self-transitions as labels inside the node,
+    (``i != j``) with its width by probability, and a thin dashed one for ``faint < a_ij <=
+    threshold`` (at 100 Hz a state lasts tens of steps, so even the transitions along a chain
+    are about 0.03: the paper's 0.1 alone may draw no arrow), self-transitions as labels inside the node,
     initial probabilities ``pi_i > 0.01`` as arrows from outside. ``groups`` colours the states
     (e.g. by the stroke whose demonstrations visit them). Returns ``(width, height, svg group)``
     for :func:`figure`."""
@@ -197,14 +199,16 @@ def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None 
            f'<text x="{cx:.0f}" y="16" text-anchor="middle" font-size="13" {FONT}>{escape(title)}</text>']
     for i in range(k):
         for j in range(k):
-            if i == j or trans[i, j] <= threshold:
+            weak = trans[i, j] <= threshold
+            if i == j or (weak and (faint is None or trans[i, j] <= faint)):
                 continue
             d = pos[j] - pos[i]
             u = d / np.linalg.norm(d)
             normal = np.array([-u[1], u[0]]) * 4  # two arrows between a pair do not overlap
             a, b = pos[i] + u * node + normal, pos[j] - u * (node + 2) + normal
+            style = ' stroke-dasharray="3 2"' if weak else ""
             out.append(f'<line x1="{_num(a[0])}" y1="{_num(a[1])}" x2="{_num(b[0])}" y2="{_num(b[1])}" stroke="#444" '
-                       f'stroke-width="{_num(0.5 + 5 * trans[i, j])}" marker-end="url(#arrow)"/>')
+                       f'stroke-width="{_num(0.5 + 5 * trans[i, j])}"{style} marker-end="url(#arrow)"/>')
     for i in range(k):
         if priors[i] > 0.01:
             u = (pos[i] - [cx, cy + 14]) / radius
@@ -221,7 +225,9 @@ def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None 
     for n, name in enumerate(names):
         out.append(f'<rect x="8" y="{size + 2 + 14 * n}" width="9" height="9" fill="{PALETTE[n % len(PALETTE)]}"/>'
                    f'<text x="22" y="{size + 10 + 14 * n}" font-size="10" {FONT}>{escape(name)}</text>')
-    return size, size + 16 + 14 * len(names), "\n".join(out)
+    key = f"solid: a_ij > {threshold:g}" + (f"; dashed: {faint:g} < a_ij <= {threshold:g}" if faint is not None else "")
+    out.append(f'<text x="8" y="{size + 10 + 14 * len(names)}" font-size="10" {FONT}>{escape(key)}</text>')
+    return size, size + 30 + 14 * len(names), "\n".join(out)
 
 
 def write(path: str | Path, svg: str) -> Path:
