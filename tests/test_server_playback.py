@@ -146,6 +146,35 @@ def test_basic_controller_dmp_and_csv_export(taught):
         assert name  # the file is named after the reproduction
 
 
+def test_shift_click_picks_the_start_and_the_time_slider_scrubs(taught):
+    app = taught
+    rep = app.reproducing
+    with HeadlessClient(app.url) as client:
+        client.wait_for(lambda c: START in c.nodes, 5.0)
+        before = rep.start.copy()
+        origin = before + np.array([1.0, -1.0, 0.5])
+        aim = before + np.array([0.0, 0.03, 0.0])  # a click 3 cm beside the current start
+        direction = (aim - origin) / np.linalg.norm(aim - origin)
+        client.send({"type": "ScenePointerMessage", "event_type": "click", "ray_origin": tuple(map(float, origin)),
+                     "ray_direction": tuple(map(float, direction)), "screen_pos": ((0.5, 0.5),), "modifier": "shift"})
+        expected = origin + ((before - origin) @ direction) * direction  # the ray's point nearest the start
+        client.wait_for(lambda c: np.allclose(rep.start, expected, atol=1e-9), 5.0)
+        client.wait_for(lambda c: np.allclose(c.nodes[START]["position"], expected, atol=1e-6), 5.0)
+        assert 0.01 < np.linalg.norm(expected - before) < 0.03
+        client.set("Speed", 3.0)
+        client.wait_for(lambda c: rep.speed == 3.0, 5.0)
+        client.click("Reproduce")
+        client.wait_for(lambda c: rep.playing, 10.0)
+        assert rep.wait_played(30.0)
+        item = rep.items[rep.current]
+        assert np.allclose(item.positions[0], expected)
+        # Scrub to 0.5 s: the robot shows that step.
+        client.set("Time", 0.5)
+        k = int(round(0.5 / (item.t[1] - item.t[0])))
+        client.wait_for(lambda c: rep.played and rep.played[-1][0] == k, 5.0)
+        assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[k]) < 1e-3
+
+
 # -- HOAP-3 feeding: two landmarks (plate, mouth) moved after teaching ---------------------------
 
 PLATE_UP = np.array([0.0, 0.0, 0.06])    # the spoon starts above the plate

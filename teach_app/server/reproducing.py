@@ -460,10 +460,10 @@ class Reproducing:
                 self._release()
                 self.app.modeling.highlight(None)
                 self._update_record(item)
+                self._emit("time")
                 with self._cond:
                     self._playing = False
                     self._cond.notify_all()
-                self._emit("time")
                 self._emit("state")
 
     def _update_record(self, item: Played) -> None:

@@ -83,7 +83,8 @@ class PlaybackPanel:
             item = rep.items[rep.current]
             if what == "list":
                 self.time.max = float(item.t[-1])
-            self.time.value = float(item.t[min(rep.k, item.n - 1)])
+            if what in ("list", "time"):  # only then: never overwrite a scrub the user just made
+                self.time.value = float(item.t[min(rep.k, item.n - 1)])
             err = float(np.max(item.ik_error[item.q_valid])) if item.q_valid.any() else 0.0
             pushes = f", {len(item.perturb)} pushes" if item.perturb else ""
             self.status.content = (f"**{item.name}**: {item.t[-1]:.2f} s, "
