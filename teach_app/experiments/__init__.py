@@ -7,7 +7,8 @@ through the IK, and prints its table. Options::
 
     --out DIR        write DIR/results.json, DIR/report.html and the SVG figures
     --quick          a reduced size (fewer demonstrations, reproductions, candidate K)
-    --session PATH   also save the generated session (with its models) to PATH
+    --seed N         another seed (the teacher's variability, new starts or layouts)
+    --session PATH   also save the generated full session (default seed, with its models) to PATH
 
 The shipped sessions ``sessions/wam_strokes.h5`` and ``sessions/hoap3_feeding.h5`` are what
 :func:`build_shipped_session` makes (``--session`` of a full run writes the same file).
@@ -71,22 +72,29 @@ def write_shipped_session(name: str, path: str | Path) -> Path:
     return path
 
 
-def run_experiment(name: str, *, quick: bool = False, out: str | Path | None = None) -> tuple[dict, dict, str]:
+def run_experiment(name: str, *, quick: bool = False, out: str | Path | None = None, seed: int | None = None
+                   ) -> tuple[dict, dict, str]:
     """Run experiment ``name``; returns ``(results, artefacts, table text)`` and, with ``out``,
-    writes results.json, report.html and the SVG figures there."""
+    writes results.json, report.html and the SVG figures there. ``seed`` replaces the
+    experiment's default seed (the teacher's variability, the new starts or layouts)."""
     from teach_app.experiments import feeding, figures, strokes
     from teach_app.experiments.report import write_report
 
     t0 = time.perf_counter()
     if name == "strokes":
-        results, art = strokes.run(strokes.StrokesConfig.quick() if quick else strokes.StrokesConfig())
+        cfg = strokes.StrokesConfig.quick() if quick else strokes.StrokesConfig()
+        cfg.seed = cfg.seed if seed is None else int(seed)
+        results, art = strokes.run(cfg)
         table = strokes.table_text(results["impact"])
     elif name == "feeding":
-        results, art = feeding.run(feeding.FeedingConfig.quick() if quick else feeding.FeedingConfig())
+        cfg = feeding.FeedingConfig.quick() if quick else feeding.FeedingConfig()
+        cfg.seed = cfg.seed if seed is None else int(seed)
+        results, art = feeding.run(cfg)
         table = feeding.table_text(results)
     else:
         raise ValueError(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)}")
     results["quick"] = bool(quick)
+    results["seed"] = cfg.seed
     results["seconds"] = round(time.perf_counter() - t0, 2)
     if out is not None:
         out = Path(out)
@@ -148,13 +156,15 @@ def run(name: str, argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog=f"teach-app experiment {name}", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, help="folder for results.json, report.html and the SVG figures")
     parser.add_argument("--quick", action="store_true", help="reduced size (for tests)")
+    parser.add_argument("--seed", type=int, help="another seed for the teacher's variability and the new "
+                                                 "starts or layouts (default: the shipped session's)")
     parser.add_argument("--session", type=Path, help=f"also save the generated full session here "
                                                      f"(the shipped one is {SESSIONS_DIR}/<{'|'.join(SHIPPED.values())}>)")
     args = parser.parse_args(list(argv))
     if name not in EXPERIMENTS:
         print(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)}", file=sys.stderr)
         return 2
-    results, _, table = run_experiment(name, quick=args.quick, out=args.out)
+    results, _, table = run_experiment(name, quick=args.quick, out=args.out, seed=args.seed)
     print(table)
     print()
     for line in _summary(name, results):
