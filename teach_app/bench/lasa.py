@@ -25,6 +25,7 @@ VARIANTS: dict[str, dict] = {
     "paper": PAPER,
     "paper, emission weight 0.03": {**PAPER, "emission_weight": 0.03},
     "mean target, emission weight 1": {"emission_weight": 1.0},
+    "defaults without forward pull": {"forward_pull": False},
     "defaults + goal attractor": {"goal_attractor": True},
     "basic controller": {"controller": "basic"},
 }

@@ -19,11 +19,15 @@ from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regre
 from teach_app.model.hmm import HMM
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
-PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0}
+PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0,
+         "forward_pull": False}
 
 #: Default exponent on the position densities in the forward variable, chosen by measurement
 #: (README, "Paper's form vs the defaults").
 EMISSION_WEIGHT = 0.03
+
+#: Default of ``forward_pull`` (README, "Paper's form vs the defaults").
+FORWARD_PULL = True
 
 #: Added to the predicted state distribution so that a start point far from every state's
 #: successors still gets finite, normalisable weights (it then falls back to plain GMR).
@@ -156,6 +160,9 @@ class Reproducer:
         strays keeps its place in the sequence instead of jumping to the nearest state. Far
         from the demonstrations (and at the start, where chains of motion alternatives lie
         apart) the positions still decide. ``**PAPER`` restores the paper's form.
+    forward_pull : the position term never pulls back against the desired velocity: it keeps
+        the reproduction on the demonstrated path without holding it at the current states'
+        centres (a false resting point when the forward variable lags).
     goal_attractor : make the states where the demonstrations end (``HMM.finals``) stable
         attractors at their centre (METHOD.md section 3's "last state as an attractor").
     workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
@@ -165,6 +172,7 @@ class Reproducer:
                  controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
                  kv: float | None = None, position_target: str = "mean",
                  emission_weight: float = EMISSION_WEIGHT, goal_attractor: bool = False,
+                 forward_pull: bool = FORWARD_PULL,
                  workspace: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if controller not in ("extended", "basic"):
             raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
@@ -189,6 +197,7 @@ class Reproducer:
         if not 0.0 < emission_weight <= 1.0:
             raise ValueError(f"emission_weight must be in (0, 1], got {emission_weight}")
         self.emission_weight = float(emission_weight)
+        self.forward_pull = bool(forward_pull)
         self.kp_max = self._default_kp_max() if kp_max is None else float(kp_max)
         self._banks = [
             _StateBank.build(self.frames[name].model_to_world(m, self.pos_dims, self.vel_dims),
@@ -196,6 +205,10 @@ class Reproducer:
                              _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
                              self.emission_weight, self.dt if goal_attractor else None)
             for name, m in models.items()]
+        # The speed below which the desired velocity is taken as "stopping" (forward_pull):
+        # a fifth of the fastest state's mean speed.
+        first = next(iter(models.values()))
+        self._speed_ref = 0.2 * float(np.linalg.norm(first.means[:, self.vel_dims], axis=1).max()) + 1e-12
 
     def _default_kp_max(self) -> float:
         from teach_app.model.analysis import max_stable_kp
@@ -244,7 +257,7 @@ class Reproducer:
                 kp = kp_max * fraction
                 kps[t] = kp
                 # Semi-implicit Euler: with kv = 1/dt and kp = 0 this is exactly the basic one.
-                dx = dx + dt * ((vel - dx) * kv + (pos - x) * kp[:, None])
+                dx = dx + dt * ((vel - dx) * kv + self._correction(pos - x, vel) * kp[:, None])
             x = x + dt * dx
         if extended:
             kps[n_steps] = kp_max * fraction
@@ -252,6 +265,17 @@ class Reproducer:
         if single:
             out = Rollout(out.x[0], out.dx[0], out.h[0], out.kp[0])
         return out
+
+    def _correction(self, err: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """The position error the gain acts on: all of it, or with ``forward_pull`` without the
+        part that pulls back against the desired velocity (faded out as that velocity goes
+        to zero, where the whole pull is needed to stop on the goal)."""
+        if not self.forward_pull:
+            return err
+        speed2 = np.einsum("bp,bp->b", vel, vel)
+        along = np.einsum("bp,bp->b", err, vel) / np.maximum(speed2, 1e-300)
+        fade = speed2 / (speed2 + self._speed_ref**2)
+        return err - (fade * np.minimum(along, 0.0))[:, None] * vel
 
     def _single_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None]):
         bank = self._banks[0]
