@@ -9,6 +9,7 @@ import signal
 import numpy as np
 import pytest
 
+from teach_app.poses import matrix_to_quat, quat_multiply
 from teach_app.session import load_session
 from teach_app.testing import HeadlessClient, running_app
 
@@ -23,16 +24,20 @@ def demo_path(p0: np.ndarray, i: int, n: int = 21) -> np.ndarray:
     return start + (end - start) * (3 * u**2 - 2 * u**3) + np.sin(np.pi * u) * [0.0, 0.0, 0.08 + 0.01 * i]
 
 
-def teach(app, n_demos: int = 4) -> None:
+def teach(app, n_demos: int = 4, turn: float = 0.0) -> None:
     """Record ``n_demos`` demonstrations with real-time scripted drags of the racket gizmo
-    (the hand is first brought to each start with recording off, as a person would)."""
+    (the hand is first brought to each start with recording off, as a person would); the
+    racket turns by ``turn`` rad about the vertical during each."""
     p0 = app.reached["racket"][:3, 3].copy()
+    q0 = matrix_to_quat(app.reached["racket"][:3, :3])
     for i in range(n_demos):
         path = demo_path(p0, i)
+        angles = np.linspace(0.0, turn, len(path))
+        wxyz = quat_multiply(np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], 1), q0)
         app.set_record_drags(False)
-        app.drag_effector("racket", np.linspace(app.reached["racket"][:3, 3], path[0], 4), realtime=True)
+        app.drag_effector("racket", np.linspace(app.reached["racket"][:3, 3], path[0], 4), wxyz[0], realtime=True)
         app.set_record_drags(True)
-        app.drag_effector("racket", path, realtime=True)
+        app.drag_effector("racket", path, wxyz, realtime=True)
     assert len(app.session.demonstrations) == n_demos
 
 

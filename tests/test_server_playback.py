@@ -243,23 +243,37 @@ def test_the_reproduction_follows_the_moved_landmarks(fed):
 
 
 def test_an_orientation_model_reproduces_poses(tmp_path):
-    """The WAM example session's model has the racket's orientation (P = 6): the reproduction
-    is a pose trajectory with unit quaternions and the IK follows position and face normal."""
+    """With "Learn orientation" the WAM's model has the racket's orientation (P = 6): the
+    reproduction is a pose trajectory with unit quaternions and the IK follows position and
+    face normal."""
     rig = load_rig("wam")
-    with running_app(robot="wam", sessions_dir=tmp_path) as app:
-        assert app.modeling.wait(60.0)
+    with running_app(robot="wam", new=True, sessions_dir=tmp_path) as app:
+        with HeadlessClient(app.url) as client:
+            client.set("Learn orientation", True)
+            client.wait_for(lambda c: app.modeling.orientation, 5.0)
+        teach(app, turn=0.5)
+        assert app.modeling.wait(30.0)
         result = app.modeling.results["ball"]
         assert len(result.settings["pos_dims"]) == 6 and result.settings["reference"] is not None
+        # Bring the hand back to where the first demonstration started (recording off).
+        first = app.session.demonstrations[0].poses["racket"][0]
+        app.set_record_drags(False)
+        app.drag_effector("racket", first[None, :3], first[3:], realtime=True)
+        hand = app.reached["racket"].copy()
         i = app.reproducing.reproduce(play=False)
         item = app.reproducing.items[i]
         assert item.x.shape[1] == 6 and item.base is not None
         stored = app.session.reproductions[i]
         assert stored.x.shape == (item.n, 7)
         assert np.allclose(np.linalg.norm(stored.x[:, 3:], axis=1), 1.0)
-        # It starts at the hand's orientation and position now.
-        hand = app.reached["racket"]
+        # It starts at the start point with the hand's orientation now, and turns as taught.
         assert np.allclose(stored.x[0, :3], app.reproducing.start)
         assert abs(abs(stored.x[0, 3:] @ matrix_to_pose(hand)[3:]) - 1.0) < 1e-9
+        def turn(q: np.ndarray) -> float:  # rad between the first and last orientation
+            return 2 * np.arccos(min(1.0, abs(q[0] @ q[-1])))
+
+        taught = np.mean([turn(d.poses["racket"][:, 3:]) for d in app.session.demonstrations])
+        assert taught > 0.1 and abs(turn(stored.x[:, 3:]) - taught) < 0.5 * taught
         reachable = item.ik_error < 1e-4
         assert reachable.mean() > 0.9
         assert np.median(item.ik_angle_error[reachable]) < 0.02

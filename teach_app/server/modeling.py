@@ -58,6 +58,7 @@ class Modeling:
     Attributes:
         by_bic: choose K by BIC (else ``n_states``).
         n_states: the "States" slider's K.
+        orientation: learn the effector's orientation too (rotation vectors, P = 6).
         results: ``{frame: FitResult}`` shown now (may be a provisional preview).
         final: the shown results are the final ones for the current demonstrations.
         progress: the last progress dict of the running fit (None when idle).
@@ -68,6 +69,7 @@ class Modeling:
         self.app = app
         self.by_bic = True
         self.n_states = 5
+        self.orientation = False
         self.results: dict[str, FitResult] = {}
         self.final = False
         self.progress: dict[str, Any] | None = None
@@ -105,7 +107,7 @@ class Modeling:
             if not force and self._adopt_stored():
                 return None
             settings: dict[str, Any] = {"n_states": None if self.by_bic else int(self.n_states),
-                                        "candidates": list(CANDIDATES)}
+                                        "candidates": list(CANDIDATES), "orientation": self.orientation}
             shown = next((r for r in self.results.values() if r.ok), None)
             if self.by_bic and shown is not None:
                 settings["preview_states"] = shown.n_states  # a quick model while BIC searches
@@ -117,8 +119,12 @@ class Modeling:
         self._emit("progress")
         return self._job
 
-    def set_k(self, *, by_bic: bool | None = None, n_states: int | None = None) -> None:
-        """Change how K is chosen; refits when that changes the model."""
+    def set_k(self, *, by_bic: bool | None = None, n_states: int | None = None,
+              orientation: bool | None = None) -> None:
+        """Change how K is chosen (or whether the orientation is learned); refits when that
+        changes the model."""
+        if orientation is not None:
+            self.orientation = bool(orientation)
         if by_bic is not None:
             self.by_bic = bool(by_bic)
         if n_states is not None:
@@ -166,7 +172,7 @@ class Modeling:
     def _data_key(self) -> tuple:
         session = self.app.session
         demos = tuple((d.uid, d.n_samples) for d in session.enabled_demonstrations())
-        return id(session), demos, self.by_bic, None if self.by_bic else self.n_states
+        return id(session), demos, self.by_bic, None if self.by_bic else self.n_states, self.orientation
 
     def _adopt_stored(self) -> bool:
         """Show the session's stored models if they were fitted on exactly these demonstrations."""
@@ -181,6 +187,9 @@ class Modeling:
             if r.settings.get("demonstrations") != names or (chosen == "bic") != self.by_bic \
                     or (not self.by_bic and r.n_states != self.n_states):
                 return False
+        # A stored model keeps its own choice of orientation (the checkbox follows it).
+        self.orientation = any(bool(r.settings.get("orientation")) for r in results.values())
+        self._key = self._data_key()
         self._show(results, final=True, message=self._describe(results))
         return True
 

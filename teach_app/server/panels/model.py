@@ -33,6 +33,8 @@ class ModelPanel:
             self.states = gui.add_slider("States", min=1, max=max(CANDIDATES), step=1,
                                          initial_value=modeling.n_states, disabled=modeling.by_bic,
                                          hint="K when 'Choose states by BIC' is off.")
+            self.orientation = gui.add_checkbox("Learn orientation", modeling.orientation,
+                                                hint="Also learn the hand's orientation (e.g. the racket's face).")
             self.fit = gui.add_button("Fit model", hint="Fit again now (fits also run by themselves).")
             self.bar = gui.add_progress_bar(0.0, visible=False, animated=True)
             self.status = gui.add_markdown(modeling.message)
@@ -44,6 +46,8 @@ class ModelPanel:
             self.poles = gui.add_html("")
         self.by_bic.on_update(self._on_by_bic)
         self.states.on_update(self._on_states)
+        self.orientation.on_update(
+            lambda e: e.client is not None and modeling.set_k(orientation=bool(self.orientation.value)))
         self.fit.on_click(lambda e: modeling.fit(force=True))
         self.frame.on_update(lambda e: e.client is not None and self._draw_frame())
         modeling.on_update(self._on_modeling)
@@ -67,6 +71,7 @@ class ModelPanel:
         elif what == "model":
             self._draw_progress()
             self.status.content = self.modeling.message
+            self.orientation.value = self.modeling.orientation
             frames = tuple(self.modeling.results) or ("-",)
             if tuple(self.frame.options) != frames:
                 self.frame.options = frames
