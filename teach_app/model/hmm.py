@@ -29,8 +29,10 @@ class HMM:
     max_iter : maximum number of Baum-Welch iterations.
     tol : stop when the log-likelihood gain *per sample* falls below this (unit-free).
     reg : ``reg * diag(var(data))`` is added to every covariance at every M-step; 0 allows none.
-    init : "kbins" (cut every demonstration in K equal time segments), "kmeans", or
-        "params" (continue from the current parameters, e.g. those of :meth:`from_params`).
+    init : "kbins" (demonstrations are grouped by shape, one group per motion alternative; each
+        group gets its own chain of states and every demonstration is cut in equal time
+        segments along it), "kmeans", or "params" (continue from the current parameters, e.g.
+        those of :meth:`from_params`).
     left_to_right : keep hard zeros below the diagonal and beyond the next state
         (no motion alternatives then); the default starts left-to-right but ergodic.
     random_state : seed for k-means and for re-seeding empty states.
