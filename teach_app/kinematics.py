@@ -124,7 +124,7 @@ class _Effector:
         for kind in list(self.tasks):
             if kind not in kinds:
                 solver.remove_task(self.tasks.pop(kind))
-        for kind in kinds:
+        for kind in sorted(kinds):  # a fixed task order: the same targets give the same bits
             if kind not in self.tasks:
                 self.tasks[kind] = self._create(solver, kind)
 
