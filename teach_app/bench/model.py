@@ -101,7 +101,7 @@ def bench_reproduction(demos: list[np.ndarray]) -> list[dict]:
         from gmr import GMM
 
         ref = GMM(8, priors=model.priors, means=model.means, covariances=model.covs)
-        query = timeit(lambda: ref.predict(np.arange(p), x0[None]), repeat=5, number=20) / 20
+        query = timeit(lambda: ref.predict(np.arange(p), x0[None]), repeat=5, number=20)
         rows[0].update({"reference ms": query * 1e3, "speed-up": query / single})
         rows[1].update({"reference ms": query * 16000 * 1e3, "speed-up": query * 16000 / batch})
     except ImportError:
