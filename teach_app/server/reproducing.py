@@ -17,22 +17,21 @@ gizmo handlers run on the app's drag worker and only store the pushed position.
 
 from __future__ import annotations
 
-import tempfile
+import re
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from teach_app.kinematics import Rig, load_rig
-from teach_app.model import DMP, Reproducer, TaskFrame
+from teach_app.model import Reproducer
+from teach_app.poses import matrix_to_pose, matrix_to_quat
 from teach_app.server.drags import GizmoEvent
-from teach_app.session import Reproduction, SessionError, write_reproduction_csv
-from teach_app.poses import matrix_to_pose, matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix
-from teach_app.training_data import frame_data, frame_effector, orientations, rotation_vectors, session_frames
+from teach_app.server.reproduction import Played, dmp_positions, task_frames
+from teach_app.session import SessionError
+from teach_app.training_data import frame_effector, rotation_vectors, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -41,95 +40,6 @@ START = "/gizmos/start"
 #: A reproduction lasts this many times the demonstrations' mean duration.
 DURATION_FACTOR = 2.0
 _COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 242), (253, 126, 20), (34, 139, 230))
-
-
-def task_frames(models: dict[str, Any], poses: dict[str, np.ndarray]) -> tuple[dict[str, TaskFrame], np.ndarray | None]:
-    """Each frame's :class:`TaskFrame` for a reproduction with the landmarks at ``poses``
-    (frame -> ``(4, 4)`` world pose), and the base quaternion of the orientation coordinates
-    (None for position models).
-
-    Orientation models (P = 6) hold rotation vectors relative to ``q_landmark q_ref`` of their
-    frame (:mod:`teach_app.training_data`). All frames are expressed relative to the first
-    frame's base ``C``: frame f's block is rotated by ``D = C^-1 q_landmark q_ref`` and shifted by
-    ``log D`` (exact for one frame, first order in the rotation vector for the others).
-    """
-    p = len(next(iter(models.values())).settings["pos_dims"])
-    if p == 3:
-        return {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in poses.items()}, None
-    if p != 6:
-        raise ValueError(f"playback needs position (P = 3) or position + orientation (P = 6) models, not P = {p}")
-    bases = {f: quat_multiply(matrix_to_quat(poses[f][:3, :3]), np.asarray(r.settings["reference"], dtype=float))
-             for f, r in models.items()}
-    base = next(iter(bases.values()))
-    frames = {}
-    for f, m in poses.items():
-        d = quat_multiply(quat_conjugate(base), bases[f])
-        rotation = np.zeros((6, 6))
-        rotation[:3, :3], rotation[3:, 3:] = m[:3, :3], quat_to_matrix(d)
-        frames[f] = TaskFrame(np.concatenate([m[:3, 3], rotation_vectors(d[None], np.array([1.0, 0, 0, 0]))[0]]),
-                              rotation)
-    return frames, base
-
-
-@dataclass
-class Played:
-    """One reproduction in the playback list.
-
-    ``t (T,)`` s; ``x (T, P)`` the rollout in world coordinates: positions (m), and with an
-    orientation model (P = 6) rotation vectors relative to ``base`` (rad); ``h (T, K)`` forward
-    variable of the first frame; ``q (T, J)`` joint angles in ``joint_names`` order, valid
-    where ``q_valid``; ``ik_error (T,)`` m and ``ik_angle_error (T,)`` rad (the rig's mode:
-    the racket's face normal). ``perturb`` holds the pushes so far (step ->
-    displacement) of the rollout from ``x0``.
-    """
-
-    name: str
-    t: np.ndarray
-    x: np.ndarray
-    h: np.ndarray | None
-    q: np.ndarray
-    q_valid: np.ndarray
-    ik_error: np.ndarray
-    effector: str
-    joint_names: list[str]
-    x0: np.ndarray
-    controller: str
-    reproducer: Reproducer | None = None
-    perturb: dict[int, np.ndarray] = field(default_factory=dict)
-    dmp_x: np.ndarray | None = None
-    settings: dict[str, Any] = field(default_factory=dict)
-    base: np.ndarray | None = None
-    ik_angle_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-    def __post_init__(self) -> None:
-        if len(self.ik_angle_error) != len(self.t):
-            self.ik_angle_error = np.zeros(len(self.t))
-
-    @property
-    def n(self) -> int:
-        return len(self.t)
-
-    @property
-    def positions(self) -> np.ndarray:
-        """``(T, 3)`` world positions of the effector, m."""
-        return self.x[:, :3]
-
-    def targets(self) -> np.ndarray:
-        """IK targets: ``(T, 3)`` positions, or ``(T, 4, 4)`` world poses with orientation."""
-        if self.base is None:
-            return self.positions
-        out = np.zeros((self.n, 4, 4))
-        out[:, :3, :3] = quat_to_matrix(orientations(self.x[:, 3:6], self.base))
-        out[:, :3, 3] = self.positions
-        out[:, 3, 3] = 1.0
-        return out
-
-    def record(self) -> Reproduction:
-        """For the session: ``x`` as world positions, plus unit quaternions (w, x, y, z) when
-        the model has an orientation."""
-        x = self.positions if self.base is None else np.hstack([self.positions, orientations(self.x[:, 3:6], self.base)])
-        return Reproduction(self.name, self.t, x, {j: self.q[:, i] for i, j in enumerate(self.joint_names)},
-                            x[0].copy(), self.settings)
 
 
 class Reproducing:
@@ -226,7 +136,7 @@ class Reproducing:
         out = reproducer.rollout(x0, n_steps)
         t = np.arange(n_steps + 1) * dt
         frame = next(iter(models))
-        dmp_x = self._dmp(session, frame, poses[frame], x0[:3], n_steps, first.n_states) if dmp else None
+        dmp_x = dmp_positions(session, frame, poses[frame], x0[:3], n_steps, first.n_states) if dmp else None
         rig = self._rig(robot)
         joint_names = list(rig.joint_names)
         q = np.zeros((len(t), len(joint_names)))
@@ -306,9 +216,12 @@ class Reproducing:
         missing = np.flatnonzero(~item.q_valid)
         if missing.size:
             self._solve(item, int(missing[0]), item.n, None)
-        with tempfile.TemporaryDirectory() as tmp:
-            path = write_reproduction_csv(item.record(), Path(tmp) / "r.csv", item.joint_names)
-            return path.read_bytes()
+        return item.csv_bytes()
+
+    def export(self, i: int, send: Callable[[str, bytes], None]) -> None:
+        """Queue ``send(file_name, csv_bytes)`` of reproduction ``i`` (what the button does)."""
+        name = re.sub(r"[^A-Za-z0-9_-]+", "_", self.items[i].name).strip("_") + ".csv"
+        self._executor.submit(lambda: send(name, self.csv_bytes(i)))
 
     def close(self) -> None:
         with self._cond:
@@ -334,29 +247,8 @@ class Reproducing:
         return self._rigs[robot]
 
     def _solve(self, item: Played, k0: int, k1: int, q0: dict[str, float] | None) -> None:
-        """IK for steps ``k0..k1-1``, warm-started from ``q0`` (else the step before k0)."""
-        rig = self._rig(self.app.robot)
         with self._ik_lock:
-            if q0 is not None:
-                rig.reset(q0)
-            elif k0 > 0 and item.q_valid[k0 - 1]:
-                rig.reset(dict(zip(item.joint_names, item.q[k0 - 1])))
-            targets = item.targets()
-            for k in range(k0, k1):
-                result = rig.solve({item.effector: targets[k]})
-                item.q[k] = [result.q[j] for j in item.joint_names]
-                item.ik_error[k] = result.errors[item.effector]
-                item.ik_angle_error[k] = result.angle_errors[item.effector]
-                item.q_valid[k] = True
-
-    def _dmp(self, session: Any, frame: str, pose: np.ndarray, x0: np.ndarray, n_steps: int,
-             n_kernels: int) -> np.ndarray:
-        """A DMP learned in ``frame`` (at ``pose (4, 4)`` now) from the same demonstrations'
-        positions, from the same start ``x0 (3,)``."""
-        data = frame_data(session, frame)
-        tf = TaskFrame(pose[:3, 3], pose[:3, :3])
-        dmp = DMP(max(n_kernels, 2)).fit([d[:, :3] for d in data.demos], data.dt)
-        return tf.to_world(dmp.rollout(tf.to_local(x0), n_steps).x)
+            item.solve(self._rig(self.app.robot), k0, k1, q0)
 
     def _draw(self, i: int) -> None:
         scene = self.app.server.scene

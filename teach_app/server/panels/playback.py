@@ -7,7 +7,6 @@ Callbacks only queue work on :class:`~teach_app.server.reproducing.Reproducing`.
 
 from __future__ import annotations
 
-import re
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -64,13 +63,11 @@ class PlaybackPanel:
             self._safe(lambda: self.rep.play(names.index(self.items.value), from_start=True))
 
     def _on_export(self, event: viser.GuiEvent) -> None:
-        rep, client = self.rep, event.client
-        if client is None or rep.current is None:
+        client = event.client
+        if client is None or self.rep.current is None:
             self.status.content = "No reproduction to export yet: press Reproduce."
             return
-        i = rep.current
-        name = re.sub(r"[^A-Za-z0-9_-]+", "_", rep.items[i].name).strip("_") + ".csv"
-        rep._executor.submit(lambda: client.send_file_download(name, rep.csv_bytes(i)))
+        self.rep.export(self.rep.current, client.send_file_download)
 
     def _on_rep(self, what: str) -> None:
         rep = self.rep
