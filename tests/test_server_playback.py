@@ -79,11 +79,11 @@ def _reached_end_error(app, i: int) -> float:
     return float(np.linalg.norm(app.reproducing.items[i].positions[-1] - _ends(app).mean(0)))
 
 
-@pytest.mark.xfail(strict=True, reason="Reproducer (lead's defaults of 900f5f7) itself: from the demonstrations' "
-                   "mean start the extended controller comes to rest (end speed 0.5 mm/s) 3.1 cm from the "
-                   "demonstrations' common end; the basic one ends 7.3 cm away; the final state's centre is 1.7 cm "
-                   "from that end; goal_attractor=True gives 2.2-2.4 cm. Measured on these 4 scripted 1 s WAM "
-                   "reaches, K=8 by BIC, rollout of 2x the demonstration duration.")
+@pytest.mark.xfail(strict=True, reason="Reproducer itself (defaults of 18c773a, forward_pull): from the "
+                   "demonstrations' mean start the extended reproduction ends 3.9 cm from the demonstrations' "
+                   "common end after 2x their duration, still moving at 2 cm/s (900f5f7: at rest 3.1 cm away); "
+                   "basic: 7.3 cm; the final state's centre is 1.7 cm from that end. 4 scripted 1 s WAM reaches, "
+                   "K=8 by BIC.")
 def test_the_reproduction_ends_where_the_demonstrations_end(taught):
     app = taught
     with HeadlessClient(app.url) as client:
@@ -233,10 +233,10 @@ def test_two_moved_landmarks_are_used_where_they_are_now(fed):
     assert np.linalg.norm(end - _moved_mouth_target(app)) < 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="Reproducer's fusion of the two frames (lead's defaults of 900f5f7): with "
-                   "plate +4 cm y and mouth (+3, -3, +1) cm after teaching, the fused extended reproduction "
-                   "ends 5.7 cm from the moved mouth target after 2 s (9.6 cm at rest after 4 s), nearer the "
-                   "mouth's old place (3.5 cm); the mouth frame's model alone ends 1.4 cm from it.")
+@pytest.mark.xfail(strict=True, reason="Reproducer's fusion of two frames (defaults of 18c773a): with the plate "
+                   "+4 cm y and the mouth (+3, -3, +1) cm after teaching, the fused extended reproduction ends 13 cm "
+                   "from the moved mouth target after 2 s and keeps moving (0.5 m/s after 8 s; 900f5f7: 5.7 cm); "
+                   "the mouth frame's model alone, carried by the moved mouth, ends 0.9 cm from it.")
 def test_the_reproduction_follows_the_moved_landmarks(fed):
     app, item = fed
     assert np.linalg.norm(item.positions[-1] - _moved_mouth_target(app)) < 0.02
