@@ -134,15 +134,21 @@ def test_failures_are_shown_in_the_panel_and_learning_recovers(tmp_path):
             p0 = app.reached["racket"][:3, 3]
             app.drag_effector("racket", p0 + np.linspace(0, 1, 11)[:, None] * [0.0, 0.1, 0.05], realtime=True)
             client.wait_for(lambda c: GAUSSIANS in c.nodes and app.modeling.final, 30.0)
-            # The worker process dies (killed, out of memory): the fit says so, the app lives on.
-            os.kill(app.modeling._learner.ping(), signal.SIGKILL)
+            # The worker process dies (killed, out of memory) during a long fit: the fit says so,
+            # the app lives on.
+            app.modeling.hmm_options = {"tol": 0.0, "max_iter": 100_000}
+            pid = app.modeling._learner.ping()
             client.click("Fit model")
+            client.wait_for(lambda c: (app.modeling.progress or {}).get("iteration", 0) > 1, 30.0)
+            os.kill(pid, signal.SIGKILL)
             client.wait_for(lambda c: app.modeling.final and not app.modeling.results["ball"].ok, 30.0)
             assert "learning process stopped" in app.modeling.results["ball"].error
             client.wait_for(lambda c: _panel_says(c, "learning process stopped") and GAUSSIANS not in c.nodes, 5.0)
             assert "ball" not in app.session.models
+            app.modeling.hmm_options = {}
             client.click("Fit model")  # a fresh worker
             client.wait_for(lambda c: app.modeling.final and app.modeling.results["ball"].ok, 30.0)
+            assert app.modeling._learner.ping() != pid
             client.wait_for(lambda c: GAUSSIANS in c.nodes, 5.0)
             # Nothing enabled: no model, and the panel says what to do.
             app.set_demonstration_enabled(0, False)

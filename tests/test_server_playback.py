@@ -21,7 +21,7 @@ GIZMO = "/gizmos/wam/racket"
 @pytest.fixture(scope="module")
 def taught(tmp_path_factory):
     with running_app(robot="wam", new=True, sessions_dir=tmp_path_factory.mktemp("playback")) as app:
-        teach(app)
+        teach(app, turn=0.5)  # the racket turns as it reaches (used once the orientation is learned)
         assert app.modeling.wait(30.0) and app.modeling.results["ball"].ok
         yield app
 
@@ -242,40 +242,41 @@ def test_the_reproduction_follows_the_moved_landmarks(fed):
     assert np.linalg.norm(item.positions[-1] - _moved_mouth_target(app)) < 0.02
 
 
-def test_an_orientation_model_reproduces_poses(tmp_path):
+def test_an_orientation_model_reproduces_poses(taught):
     """With "Learn orientation" the WAM's model has the racket's orientation (P = 6): the
     reproduction is a pose trajectory with unit quaternions and the IK follows position and
     face normal."""
     rig = load_rig("wam")
-    with running_app(robot="wam", new=True, sessions_dir=tmp_path) as app:
-        with HeadlessClient(app.url) as client:
-            client.set("Learn orientation", True)
-            client.wait_for(lambda c: app.modeling.orientation, 5.0)
-        teach(app, turn=0.5)
-        assert app.modeling.wait(30.0)
-        result = app.modeling.results["ball"]
-        assert len(result.settings["pos_dims"]) == 6 and result.settings["reference"] is not None
-        # Bring the hand back to where the first demonstration started (recording off).
-        first = app.session.demonstrations[0].poses["racket"][0]
-        app.set_record_drags(False)
-        app.drag_effector("racket", first[None, :3], first[3:], realtime=True)
-        hand = app.reached["racket"].copy()
-        i = app.reproducing.reproduce(play=False)
-        item = app.reproducing.items[i]
-        assert item.x.shape[1] == 6 and item.base is not None
-        stored = app.session.reproductions[i]
-        assert stored.x.shape == (item.n, 7)
-        assert np.allclose(np.linalg.norm(stored.x[:, 3:], axis=1), 1.0)
-        # It starts at the start point with the hand's orientation now, and turns as taught.
-        assert np.allclose(stored.x[0, :3], app.reproducing.start)
-        assert abs(abs(stored.x[0, 3:] @ matrix_to_pose(hand)[3:]) - 1.0) < 1e-9
-        def turn(q: np.ndarray) -> float:  # rad between the first and last orientation
-            return 2 * np.arccos(min(1.0, abs(q[0] @ q[-1])))
+    app = taught
+    with HeadlessClient(app.url) as client:
+        client.set("Learn orientation", True)
+        client.wait_for(lambda c: app.modeling.orientation and app.modeling.final
+                        and len(app.modeling.results["ball"].settings["pos_dims"]) == 6, 30.0)
+    result = app.modeling.results["ball"]
+    assert len(result.settings["pos_dims"]) == 6 and result.settings["reference"] is not None
+    # Bring the hand back to where the first demonstration started (recording off).
+    first = app.session.demonstrations[0].poses["racket"][0]
+    app.set_record_drags(False)
+    app.drag_effector("racket", first[None, :3], first[3:], realtime=True)
+    hand = app.reached["racket"].copy()
+    app.reproducing.set_start(first[:3])
+    i = app.reproducing.reproduce(controller="extended", play=False)
+    item = app.reproducing.items[i]
+    assert item.x.shape[1] == 6 and item.base is not None
+    stored = app.session.reproductions[i]
+    assert stored.x.shape == (item.n, 7)
+    assert np.allclose(np.linalg.norm(stored.x[:, 3:], axis=1), 1.0)
+    # It starts at the start point with the hand's orientation now, and turns as taught.
+    assert np.allclose(stored.x[0, :3], app.reproducing.start)
+    assert abs(abs(stored.x[0, 3:] @ matrix_to_pose(hand)[3:]) - 1.0) < 1e-9
 
-        taught = np.mean([turn(d.poses["racket"][:, 3:]) for d in app.session.demonstrations])
-        assert taught > 0.1 and abs(turn(stored.x[:, 3:]) - taught) < 0.5 * taught
-        reachable = item.ik_error < 1e-4
-        assert reachable.mean() > 0.9
-        assert np.median(item.ik_angle_error[reachable]) < 0.02
-        fk = np.array([rig.fk(dict(zip(item.joint_names, q)))["racket"][:3, 3] for q in item.q])
-        assert np.max(np.linalg.norm(fk - item.positions, axis=1)[reachable]) < 1e-3
+    def turn(q: np.ndarray) -> float:  # rad between the first and last orientation
+        return 2 * np.arccos(min(1.0, abs(q[0] @ q[-1])))
+
+    demonstrated = np.mean([turn(d.poses["racket"][:, 3:]) for d in app.session.demonstrations])
+    assert demonstrated > 0.1 and abs(turn(stored.x[:, 3:]) - demonstrated) < 0.5 * demonstrated
+    reachable = item.ik_error < 1e-4
+    assert reachable.mean() > 0.9
+    assert np.median(item.ik_angle_error[reachable]) < 0.02
+    fk = np.array([rig.fk(dict(zip(item.joint_names, q)))["racket"][:3, 3] for q in item.q])
+    assert np.max(np.linalg.norm(fk - item.positions, axis=1)[reachable]) < 1e-3

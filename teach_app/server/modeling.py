@@ -59,6 +59,7 @@ class Modeling:
         by_bic: choose K by BIC (else ``n_states``).
         n_states: the "States" slider's K.
         orientation: learn the effector's orientation too (rotation vectors, P = 6).
+        hmm_options: extra :data:`teach_app.learning.HMM_OPTIONS` for every fit (e.g. ``max_iter``).
         results: ``{frame: FitResult}`` shown now (may be a provisional preview).
         final: the shown results are the final ones for the current demonstrations.
         progress: the last progress dict of the running fit (None when idle).
@@ -70,6 +71,7 @@ class Modeling:
         self.by_bic = True
         self.n_states = 5
         self.orientation = False
+        self.hmm_options: dict[str, Any] = {}
         self.results: dict[str, FitResult] = {}
         self.final = False
         self.progress: dict[str, Any] | None = None
@@ -100,14 +102,16 @@ class Modeling:
             key = self._data_key()
             if not force and key == self._key:
                 return None
-            self._key = key
+            previous, self._key = self._key, key
             if not session.enabled_demonstrations():
                 self._show({}, final=True, message="No model yet: record demonstrations (or enable some).")
                 return None
-            if not force and self._adopt_stored():
+            opened = previous is None or previous[0] != id(session)
+            if not force and opened and self._adopt_stored():  # a session just opened
                 return None
             settings: dict[str, Any] = {"n_states": None if self.by_bic else int(self.n_states),
-                                        "candidates": list(CANDIDATES), "orientation": self.orientation}
+                                        "candidates": list(CANDIDATES), "orientation": self.orientation,
+                                        **self.hmm_options}
             shown = next((r for r in self.results.values() if r.ok), None)
             if self.by_bic and shown is not None:
                 settings["preview_states"] = shown.n_states  # a quick model while BIC searches
