@@ -151,7 +151,7 @@ class Reproducing:
             item.name = f"Reproduction {i + 1} ({controller})"
             self.items.append(item)
             try:
-                session.add_reproduction(item.record())
+                item.stored = session.add_reproduction(item.record())
             except SessionError as exc:
                 self.error = f"Reproduction not stored in the session: {exc}"
             self._draw(i)
@@ -363,10 +363,10 @@ class Reproducing:
         if not item.perturb or not item.q_valid.all():
             return
         with self.app._lock:
-            i = self.items.index(item)
             reps = self.app.session.reproductions
-            if i < len(reps) and reps[i].name == item.name:
-                reps[i] = item.record().checked(self.app.robot)
+            at = [j for j, r in enumerate(reps) if r is item.stored]
+            if at:
+                item.stored = reps[at[0]] = item.record().checked(self.app.robot)
 
     def _on_app_change(self) -> None:
         app = self.app

@@ -80,6 +80,7 @@ class Played:
     settings: dict[str, Any] = field(default_factory=dict)
     base: np.ndarray | None = None
     ik_angle_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    stored: Reproduction | None = None  # its record in the session
 
     def __post_init__(self) -> None:
         if len(self.ik_angle_error) != len(self.t):
