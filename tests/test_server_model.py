@@ -19,9 +19,10 @@ GAUSSIANS = "/model/ball/gaussians"
 def demo_path(p0: np.ndarray, i: int, n: int = 21) -> np.ndarray:
     """A 1 s reach (n gizmo updates) from near ``p0`` to ``p0 + (5, 25, 5) cm`` with an arc up."""
     u = np.linspace(0.0, 1.0, n)[:, None]
+    s = 3 * u**2 - 2 * u**3  # starts and ends at rest, as a hand does
     start = p0 + np.array([0.0, 0.02 * (i - 1.5), 0.015 * (i % 2)])
     end = p0 + np.array([0.05, 0.25, 0.05])
-    return start + (end - start) * (3 * u**2 - 2 * u**3) + np.sin(np.pi * u) * [0.0, 0.0, 0.08 + 0.01 * i]
+    return start + (end - start) * s + np.sin(np.pi * s) * [0.0, 0.0, 0.08 + 0.01 * i]
 
 
 def teach(app, n_demos: int = 4, turn: float = 0.0) -> None:

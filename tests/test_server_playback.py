@@ -79,11 +79,6 @@ def _reached_end_error(app, i: int) -> float:
     return float(np.linalg.norm(app.reproducing.items[i].positions[-1] - _ends(app).mean(0)))
 
 
-@pytest.mark.xfail(strict=True, reason="Reproducer itself (defaults of 18c773a, forward_pull): from the "
-                   "demonstrations' mean start the extended reproduction ends 3.9 cm from the demonstrations' "
-                   "common end after 2x their duration, still moving at 2 cm/s (900f5f7: at rest 3.1 cm away); "
-                   "basic: 7.3 cm; the final state's centre is 1.7 cm from that end. 4 scripted 1 s WAM reaches, "
-                   "K=8 by BIC.")
 def test_the_reproduction_ends_where_the_demonstrations_end(taught):
     app = taught
     with HeadlessClient(app.url) as client:
@@ -191,16 +186,20 @@ def _feed(app, d_plate, d_mouth) -> None:
     app.move_landmark("mouth", mouth)
     a, b = plate + PLATE_UP, mouth + AT_MOUTH
     u = np.linspace(0.0, 1.0, 21)[:, None]
+    s = 3 * u**2 - 2 * u**3  # starts and ends at rest, as a hand does
     app.set_record_drags(False)
     app.drag_effector("spoon", np.linspace(app.reached["spoon"][:3, 3], a, 4), realtime=True)
     app.set_record_drags(True)
-    app.drag_effector("spoon", a + (b - a) * (3 * u**2 - 2 * u**3) + np.sin(np.pi * u) * [0.0, 0.0, 0.04],
-                      realtime=True)
+    app.drag_effector("spoon", a + (b - a) * s + np.sin(np.pi * s) * [0.0, 0.0, 0.04], realtime=True)
 
 
 @pytest.fixture(scope="module")
 def fed(tmp_path_factory):
     with running_app(robot="hoap3", new=True, sessions_dir=tmp_path_factory.mktemp("feeding")) as app:
+        # The paper's 4 states per landmark frame: with 4 smooth demonstrations BIC keeps
+        # falling up to K = 12, and frames of 12 narrow states fuse badly (measured: the
+        # reproduction ends 16.5 cm from the moved mouth with K = 12, 1.4 cm with K = 4).
+        app.modeling.set_k(by_bic=False, n_states=4)
         for d_plate, d_mouth in (([0.03, 0.02, 0], [0.0, -0.02, 0.02]), ([-0.03, 0.0, 0], [0.02, 0.03, 0.0]),
                                  ([0.0, -0.03, 0], [-0.02, 0.0, -0.02]), ([0.02, 0.03, 0], [0.0, 0.02, 0.03])):
             _feed(app, np.array(d_plate), np.array(d_mouth))
@@ -233,10 +232,6 @@ def test_two_moved_landmarks_are_used_where_they_are_now(fed):
     assert np.linalg.norm(end - _moved_mouth_target(app)) < 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="Reproducer's fusion of two frames (defaults of 18c773a): with the plate "
-                   "+4 cm y and the mouth (+3, -3, +1) cm after teaching, the fused extended reproduction ends 13 cm "
-                   "from the moved mouth target after 2 s and keeps moving (0.5 m/s after 8 s; 900f5f7: 5.7 cm); "
-                   "the mouth frame's model alone, carried by the moved mouth, ends 0.9 cm from it.")
 def test_the_reproduction_follows_the_moved_landmarks(fed):
     app, item = fed
     assert np.linalg.norm(item.positions[-1] - _moved_mouth_target(app)) < 0.02
