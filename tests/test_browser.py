@@ -100,8 +100,16 @@ def test_page_loads_renders_and_a_mouse_drag_records_a_demonstration(tmp_path):
             assert demo.source == "drag" and demo.n_samples > 20
             assert np.allclose(np.diff(demo.t), 0.01, atol=1e-9)
             time.sleep(0.8)  # the "Recorded" toast arrives after the demonstration
-            for close in page.locator(".mantine-Notification-root button").all():
-                close.click()  # the README screenshot shows the scene, not the toasts
+            # The README screenshot shows the scene, not the toasts. Closing one re-indexes the rest,
+            # so always close the first one left (a toast may also close by itself meanwhile).
+            toasts = page.locator(".mantine-Notification-root button")
+            for _ in range(10):
+                if toasts.count() == 0:
+                    break
+                try:
+                    toasts.first.click(timeout=2000)
+                except sync_api.TimeoutError:  # it closed by itself between count() and click()
+                    pass
             time.sleep(0.5)
             page.screenshot(path=str(tmp_path / SCREENSHOT.name))
             if UPDATE_SCREENSHOT or not SCREENSHOT.is_file():  # don't rewrite a tracked file each run

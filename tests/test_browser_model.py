@@ -57,8 +57,16 @@ def test_the_page_shows_the_model_the_state_graph_and_a_reproduction(tmp_path):
             assert shot.std(axis=(0, 1)).max() > 10.0, "the 3D canvas is blank"
             box = graph.bounding_box()
             assert box is not None and box["width"] > 100 and box["height"] > 100
-            for close in page.locator(".mantine-Notification-root button").all():
-                close.click()  # the README screenshot shows the scene, not the toasts
+            # The README screenshot shows the scene, not the toasts. Closing one re-indexes the rest,
+            # so always close the first one left (a toast may also close by itself meanwhile).
+            toasts = page.locator(".mantine-Notification-root button")
+            for _ in range(10):
+                if toasts.count() == 0:
+                    break
+                try:
+                    toasts.first.click(timeout=2000)
+                except sync_api.TimeoutError:  # it closed by itself between count() and click()
+                    pass
             time.sleep(0.5)
             page.screenshot(path=str(tmp_path / SCREENSHOT.name))
             if UPDATE_SCREENSHOT or not SCREENSHOT.is_file():
