@@ -42,6 +42,19 @@ def _project(camera, point: np.ndarray, width: float, height: float) -> np.ndarr
     return np.array([0.5 * width + f * (rel @ right) / z, 0.5 * height + f * (rel @ down) / z])
 
 
+def close_toasts(page, sync_api) -> None:
+    """Close every notification toast. Closing one re-indexes the rest, so always close the
+    first one left (a toast may also close by itself between ``count()`` and ``click()``)."""
+    toasts = page.locator(".mantine-Notification-root button")
+    for _ in range(10):
+        if toasts.count() == 0:
+            return
+        try:
+            toasts.first.click(timeout=2000)
+        except sync_api.TimeoutError:
+            pass
+
+
 def _wait(condition, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
@@ -100,16 +113,7 @@ def test_page_loads_renders_and_a_mouse_drag_records_a_demonstration(tmp_path):
             assert demo.source == "drag" and demo.n_samples > 20
             assert np.allclose(np.diff(demo.t), 0.01, atol=1e-9)
             time.sleep(0.8)  # the "Recorded" toast arrives after the demonstration
-            # The README screenshot shows the scene, not the toasts. Closing one re-indexes the rest,
-            # so always close the first one left (a toast may also close by itself meanwhile).
-            toasts = page.locator(".mantine-Notification-root button")
-            for _ in range(10):
-                if toasts.count() == 0:
-                    break
-                try:
-                    toasts.first.click(timeout=2000)
-                except sync_api.TimeoutError:  # it closed by itself between count() and click()
-                    pass
+            close_toasts(page, sync_api)  # the README screenshot shows the scene, not the toasts
             time.sleep(0.5)
             page.screenshot(path=str(tmp_path / SCREENSHOT.name))
             if UPDATE_SCREENSHOT or not SCREENSHOT.is_file():  # don't rewrite a tracked file each run

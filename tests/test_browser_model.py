@@ -15,7 +15,7 @@ import pytest
 
 from teach_app import STATIC_DIR
 from teach_app.testing import running_app
-from test_browser import CHROMIUM, FLAGS, UPDATE_SCREENSHOT, _wait
+from test_browser import CHROMIUM, FLAGS, UPDATE_SCREENSHOT, _wait, close_toasts
 
 SCREENSHOT = STATIC_DIR / "screenshot_model.png"
 
@@ -57,16 +57,7 @@ def test_the_page_shows_the_model_the_state_graph_and_a_reproduction(tmp_path):
             assert shot.std(axis=(0, 1)).max() > 10.0, "the 3D canvas is blank"
             box = graph.bounding_box()
             assert box is not None and box["width"] > 100 and box["height"] > 100
-            # The README screenshot shows the scene, not the toasts. Closing one re-indexes the rest,
-            # so always close the first one left (a toast may also close by itself meanwhile).
-            toasts = page.locator(".mantine-Notification-root button")
-            for _ in range(10):
-                if toasts.count() == 0:
-                    break
-                try:
-                    toasts.first.click(timeout=2000)
-                except sync_api.TimeoutError:  # it closed by itself between count() and click()
-                    pass
+            close_toasts(page, sync_api)  # the README screenshot shows the scene, not the toasts
             time.sleep(0.5)
             page.screenshot(path=str(tmp_path / SCREENSHOT.name))
             if UPDATE_SCREENSHOT or not SCREENSHOT.is_file():

@@ -20,16 +20,12 @@ def min_jerk(n: int) -> np.ndarray:
 
 
 def through(points: np.ndarray, n: int) -> np.ndarray:
-    """A smooth path ``(n, P)`` through ``points (J, P)`` (quadratic/cubic Bezier-like blend),
-    timed by :func:`min_jerk`."""
+    """A smooth path ``(n, P)`` from ``points[0]`` through ``points[1]`` (at half time) to
+    ``points[2]``: a quadratic Bezier timed by :func:`min_jerk`."""
+    a, v, c = points
     s = min_jerk(n)[:, None]
-    if len(points) == 3:
-        a, v, c = points
-        # Control point chosen so that the curve passes through v at s = 1/2.
-        ctrl = 2 * v - 0.5 * (a + c)
-        return (1 - s) ** 2 * a + 2 * s * (1 - s) * ctrl + s**2 * c
-    a, c = points[0], points[-1]
-    return a + s * (c - a)
+    ctrl = 2 * v - 0.5 * (a + c)  # the control point that puts the curve on v at s = 1/2
+    return (1 - s) ** 2 * a + 2 * s * (1 - s) * ctrl + s**2 * c
 
 
 def with_velocity(x: np.ndarray, dt: float = DT) -> np.ndarray:

@@ -146,7 +146,8 @@ class Reproducer:
         (each model is learned on data expressed in its frame).
     pos_dims, vel_dims : which model dimensions are the position and the velocity (P each).
     dt : control period in seconds.
-    controller : "extended" (the paper's eq. 3-5, default) or "basic" (Euler on GMR velocity).
+    controller : "extended" (the acceleration controller of the paper's eq. 3-5, default; its
+        position target and gains are the options below) or "basic" (Euler on GMR velocity).
     kp_max : largest position gain (1/s^2). Default: with ``position_target="mean"``, ``1/dt^2``
         (half the gain at which the discrete position loop ``1 - dt^2 kP`` leaves the unit
         circle); with "conditional", half the largest gain for which every state's

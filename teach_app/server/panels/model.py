@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from teach_app.model import Reproducer, pole_table
+from teach_app.model import PAPER, Reproducer, pole_table
 from teach_app.server.graph import state_graph_svg
 from teach_app.server.modeling import CANDIDATES, state_color
 from teach_app.server.plots import line_chart_svg, pole_table_html
@@ -124,7 +124,9 @@ class ModelPanel:
     def _pole_html(self, r: FitResult) -> str:
         pos, vel, dt = r.settings["pos_dims"], r.settings["vel_dims"], float(r.settings["dt"])
         try:
-            kp = Reproducer(r.model(), pos_dims=pos, vel_dims=vel, dt=dt).kp_max
+            # The extended system of the table is the paper's (x_hat = E[x | dx]): its poles at
+            # the paper's default gain, not at the gain of the default (state-centre) target.
+            kp = Reproducer(r.model(), pos_dims=pos, vel_dims=vel, dt=dt, **PAPER).kp_max
             basic = pole_table(r.means, r.covs, pos, vel, system="basic")
             extended = pole_table(r.means, r.covs, pos, vel, system="extended", kp=kp, kv=1.0 / dt)
         except (ValueError, np.linalg.LinAlgError) as exc:
