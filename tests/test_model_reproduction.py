@@ -52,6 +52,26 @@ def test_batched_starts_equal_single_rollouts(reach_model):
     np.testing.assert_allclose(batch.x[2], rep.rollout(starts[2], 100).x, atol=1e-12)
 
 
+@pytest.mark.parametrize("forward_pull", [True, False])
+@pytest.mark.parametrize("scale", [1.0, 1000.0])  # in mm the log-densities need their shift
+def test_the_one_start_loop_computes_what_the_batched_step_does(reach_model, forward_pull, scale):
+    demos, _ = reach_model
+    model = HMM(6).fit([d * scale for d in demos])
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, forward_pull=forward_pull)
+    assert rep._lean is not None
+    sd = np.sqrt(np.diagonal(model.covs, axis1=1, axis2=2))[:, :2].max(0)
+    starts = [demos[0][0, :2] * scale, demos[2][0, :2] * scale + 2 * sd, model.means[:, :2].max(0) + 100 * sd]
+    for x0 in starts:
+        push = {120: np.array([0.05, -0.05]) * scale}
+        one = rep.rollout(x0, 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
+        ref = rep.rollout(x0[None], 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
+        np.testing.assert_allclose(one.x, ref.x[0], rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(one.h, ref.h[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(one.kp, ref.kp[0], rtol=1e-9, atol=1e-6)
+    assert Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **PAPER)._lean is None
+
+
 def test_bad_arguments_say_what_to_change(reach_model):
     _, model = reach_model
     with pytest.raises(ValueError, match="controller"):

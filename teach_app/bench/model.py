@@ -96,8 +96,12 @@ def bench_reproduction(demos: list[np.ndarray]) -> list[dict]:
     rep = Reproducer(model, pos_dims=range(p), vel_dims=range(p, 2 * p), dt=0.01)
     x0 = model.means[0, :p]
     single = timeit(lambda: rep.rollout(x0, 1000), repeat=5) / 1000
+    # The same step through the batched code path (a batch of one), which the paper's form,
+    # the basic controller and fused landmark frames use.
+    general = timeit(lambda: rep.rollout(x0[None], 1000), repeat=5) / 1000
     batch = timeit(lambda: rep.rollout(np.tile(x0, (16, 1)), 1000), repeat=5)
-    rows = [{"measure": f"reproduction step, 1 start (K=8, P={p})", "ours ms": single * 1e3},
+    rows = [{"measure": f"reproduction step, 1 start (K=8, P={p})", "ours ms": single * 1e3, "target speed-up": 100},
+            {"measure": "reproduction step, 1 start, batched code path", "ours ms": general * 1e3},
             {"measure": "reproduction, 16 starts x 1000 steps", "ours ms": batch * 1e3, "target ms": 50.0,
              "per start-step us": batch / 16000 * 1e6}]
     try:
@@ -106,7 +110,8 @@ def bench_reproduction(demos: list[np.ndarray]) -> list[dict]:
         ref = GMM(8, priors=model.priors, means=model.means, covariances=model.covs)
         query = timeit(lambda: ref.predict(np.arange(p), x0[None]), repeat=5, number=20)
         rows[0].update({"reference ms": query * 1e3, "speed-up": query / single})
-        rows[1].update({"reference ms": query * 16000 * 1e3, "speed-up": query * 16000 / batch})
+        rows[1].update({"reference ms": query * 1e3, "speed-up": query / general})
+        rows[2].update({"reference ms": query * 16000 * 1e3, "speed-up": query * 16000 / batch})
     except ImportError:
         rows[0]["reference ms"] = "gmr not installed"
     return rows

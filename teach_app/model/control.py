@@ -17,6 +17,7 @@ import numpy as np
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
 from teach_app.model.hmm import HMM
+from teach_app.model.lean_rollout import lean_layout, rollout_one
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
 PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0,
@@ -206,6 +207,8 @@ class Reproducer:
                              _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
                              self.emission_weight, self.dt if goal_attractor else None)
             for name, m in models.items()]
+        fits = (len(self._banks) == 1 and controller == "extended" and position_target == "mean" and kv is None)
+        self._lean = lean_layout(self._banks[0], _PRED_FLOOR) if fits else None
         # The speed below which the desired velocity is taken as "stopping" (forward_pull):
         # a fifth of the fastest state's mean speed.
         first = next(iter(models.values()))
@@ -238,6 +241,9 @@ class Reproducer:
             raise ValueError("start point contains NaN or inf")
         dx = np.zeros_like(x) if dx0 is None else np.broadcast_to(np.asarray(dx0, dtype=np.float64), x.shape).copy()
         perturb = {int(k): np.asarray(v, dtype=np.float64) for k, v in (perturb or {}).items()}
+        if single and self._lean is not None:
+            # Same arithmetic, a third of the numpy calls (the step's cost is their overhead).
+            return self._lean_rollout(x[0], dx[0], n_steps, perturb)
         xs, dxs = np.empty((n_steps + 1, b, p)), np.empty((n_steps + 1, b, p))
         hs_out = np.empty((n_steps + 1, b, len(self._banks[0].priors)))
         kps = np.zeros((n_steps + 1, b))
@@ -266,6 +272,13 @@ class Reproducer:
         if single:
             out = Rollout(out.x[0], out.dx[0], out.h[0], out.kp[0])
         return out
+
+    def _lean_rollout(self, x0: np.ndarray, dx0: np.ndarray, n_steps: int, perturb: dict) -> Rollout:
+        p = len(x0)
+        x, dx, h, kp = rollout_one(self._lean, x0, dx0, n_steps, dt=self.dt, kp_max=self.kp_max,
+                                   speed_ref=self._speed_ref if self.forward_pull else None,
+                                   perturb={t: v.reshape(p) for t, v in perturb.items()})
+        return Rollout(x, dx, h, kp)
 
     def _correction(self, err: np.ndarray, vel: np.ndarray) -> np.ndarray:
         """The position error the gain acts on: all of it, or with ``forward_pull`` without the
