@@ -170,6 +170,27 @@ def test_shift_click_picks_the_start_and_the_time_slider_scrubs(taught):
         assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[k]) < 1e-3
 
 
+def test_an_opened_session_lists_its_reproductions_and_plays_them(taught):
+    app = taught
+    rep = app.reproducing
+    rep.set_start(_starts(app).mean(0))
+    rep.reproduce(play=False)
+    names = [item.name for item in rep.items]
+    last = rep.items[-1].positions.copy()
+    app.save_session("replay")
+    assert app.open_session("replay")
+    with HeadlessClient(app.url) as client:
+        client.wait_for(lambda c: len(rep.items) == len(names) and f"/reproductions/{len(names) - 1}" in c.nodes, 10.0)
+        assert [item.name for item in rep.items] == names
+        item = rep.items[-1]
+        assert np.allclose(item.positions, last) and item.q_valid.all() and item.reproducer is None
+        rep.play(len(names) - 1, from_start=True)
+        assert rep.wait_played(30.0)
+        assert [k for k, _, _ in rep.played] == list(range(item.n))
+        # The robot plays the stored joint motion: it ends where the stored reproduction ends.
+        assert np.linalg.norm(app.reached["racket"][:3, 3] - last[-1]) < 2e-3
+
+
 # -- HOAP-3 feeding: two landmarks (plate, mouth) moved after teaching ---------------------------
 
 PLATE_UP = np.array([0.0, 0.0, 0.06])    # the spoon starts above the plate

@@ -143,7 +143,7 @@ class Reproducing:
         item = Played("", t, out.x, out.h, q, np.zeros(len(t), bool), np.zeros(len(t)), effector, joint_names,
                       x0, controller, reproducer, dmp_x=dmp_x,
                       settings={"controller": controller, "frames": list(models), "dt": dt,
-                                "orientation": base is not None,
+                                "orientation": base is not None, "effector": effector,
                                 "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()}}, base=base)
         self._solve(item, 0, len(t), q_now)
         with app._lock:
@@ -381,6 +381,7 @@ class Reproducing:
             self.items.clear()
             self.current = None
             self.start_moved = False
+            self._list_stored()
             self._emit("list")
         if self._gizmo is None:
             self._gizmo = app.server.scene.add_transform_controls(
@@ -389,6 +390,28 @@ class Reproducing:
             app.add_gizmo(self._gizmo, self._on_start_gizmo)
         if not self.start_moved:
             self._place_start()
+
+    def _list_stored(self) -> None:
+        """The session's stored reproductions, playable as they were recorded (their joint
+        motion; a push needs the model that made them, so they take none)."""
+        session = self.app.session
+        joint_names = list(self._rig(session.robot).joint_names)
+        for rec in session.reproductions:
+            if len(rec.t) < 2 or set(rec.joints) != set(joint_names):
+                continue  # no joint motion for this robot: nothing to play
+            effector = rec.settings.get("effector")
+            if effector is None:
+                try:
+                    effector = frame_effector(session, (rec.settings.get("frames") or session_frames(session))[0])
+                except (ValueError, IndexError, KeyError):
+                    effector = ""
+            n = len(rec.t)
+            item = Played(rec.name, rec.t, rec.x[:, :3], None, np.stack([rec.joints[j] for j in joint_names], axis=1),
+                          np.ones(n, bool), np.zeros(n), effector, joint_names,
+                          rec.x[0, :3].copy(), str(rec.settings.get("controller", "")),
+                          settings=dict(rec.settings), stored=rec)
+            self.items.append(item)
+            self._draw(len(self.items) - 1)
 
     def _place_start(self) -> None:
         """The start gizmo at the demonstrations' mean start point (until the user moves it)."""
