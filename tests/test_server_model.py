@@ -113,6 +113,28 @@ def test_with_bic_off_the_slider_k_is_used(taught):
                         30.0)
 
 
+def test_the_ellipsoids_follow_their_landmark_while_it_is_dragged(taught):
+    app = taught
+    name = "/landmarks/ball"
+    with HeadlessClient(app.url) as client:
+        client.wait_for(lambda c: GAUSSIANS in c.nodes and name in c.nodes and app.modeling.final, 30.0)
+        start = app.landmark_poses()["ball"][:3].copy()
+        owner = client.nodes[name].get("owner", "")
+        wxyz = tuple(map(float, client.nodes[name]["wxyz"]))
+        client.send({"type": "TransformControlsDragStartMessage", "name": name, "owner": owner})
+        try:
+            for step in (0.02, 0.04):
+                p = tuple(map(float, start + [0.0, step, 0.0]))
+                client.send({"type": "TransformControlsUpdateMessage", "name": name, "wxyz": wxyz,
+                             "position": p, "owner": owner})
+                # Mid-drag (no drag end yet), the model's frame is already there.
+                client.wait_for(lambda c: np.allclose(c.nodes["/model/ball"]["position"], p, atol=1e-6), 1.5)
+        finally:
+            client.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
+    app.move_landmark("ball", start)
+    assert np.allclose(app.landmark_poses()["ball"][:3], start)
+
+
 def test_a_saved_model_is_shown_when_the_session_opens(taught, tmp_path):
     app = taught
     app.modeling.wait(30.0)

@@ -73,6 +73,7 @@ class Demonstrating:
                     self._follow(key, ev)
                 else:
                     self.session.set_landmark(key, np.concatenate([ev.position, quat_normalise(ev.wxyz)]))
+                    self.modeling.follow(key)
             else:
                 if who in self._rejected:
                     self._rejected.discard(who)

@@ -153,6 +153,13 @@ class Modeling:
             return np.eye(4)
         return pose_to_matrix(self.app.landmark_poses()[frame])
 
+    def follow(self, frame: str) -> None:
+        """Move ``frame``'s ellipsoids with its landmark while the landmark is dragged (the
+        drag worker calls this; one transform message, the ellipsoids are children)."""
+        entry = self._nodes.get(frame)
+        if entry is not None:
+            set_pose(entry[0], self.landmark_matrix(frame))
+
     def highlight(self, state: int | None) -> None:
         """Light up ``state`` of the first frame's ellipsoids and graph (None: all plain)."""
         if state == self.active_state:
