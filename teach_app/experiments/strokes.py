@@ -3,7 +3,7 @@
 ``teach-app experiment strokes [--out DIR] [--quick]``: the scripted teacher demonstrates 4
 topspin and 4 drive strokes in random order (no labels); one HMM over racket position and
 orientation relative to the ball (``training_data(orientation=True)``), K by BIC, fitted with
-the app's own :func:`teach_app.learning.fit_frames`. Then reproductions from new random starts
+the app's own :func:`teach_app.fitting.fit_frames`. Then reproductions from new random starts
 near the two start regions, through :class:`teach_app.model.Reproducer` and the WAM's IK.
 
 Measured: the Table I analogue (racket position and velocity at the impact, i.e. where it
@@ -22,7 +22,7 @@ from teach_app.experiments.common import format_table, mean_std, pm, track, velo
 from teach_app.experiments.strokes_scene import (BALL, EFFECTOR, STROKES, StrokeStyle, build_session, racket_reference,
                                                  start_pose, stroke_path)
 from teach_app.kinematics import load_rig
-from teach_app.learning import FitResult, fit_frames
+from teach_app.fitting import FitResult, fit_frames
 from teach_app.model import HMM, PAPER, Reproducer, basic_poles, extended_poles
 from teach_app.model.analysis import discrete_matrices, state_systems
 from teach_app.poses import pose_to_matrix
