@@ -95,7 +95,14 @@ def kbins_labels(demos: Sequence[np.ndarray], k: int) -> np.ndarray:
 @dataclass
 class DemoSet:
     """``x (N, D)`` all samples in order, ``x0 = x - centre``, ``quad (N, D(D+1)/2)`` the
-    products ``x0_a x0_b`` for ``a <= b`` (indices ``upper``), and the sequences' ``batch``."""
+    products ``x0_a x0_b`` for ``a <= b`` (indices ``upper``), and the sequences' ``batch``.
+
+    ``features (N, D(D+1)/2 + D + 1)`` holds ``[quad, x0, 1]`` side by side (``quad`` and
+    ``x0`` are views of it): a density is then one matmul with per-state weights, and all
+    the M-step's moments (weights, first and second) one matmul with the responsibilities.
+    It is stored as ``feature_rows``, its transpose, contiguous: built and multiplied fastest
+    that way; ``features`` is a view.
+    """
 
     x: np.ndarray
     centre: np.ndarray
@@ -103,16 +110,28 @@ class DemoSet:
     quad: np.ndarray
     upper: tuple[np.ndarray, np.ndarray]
     batch: Batch
+    features: np.ndarray
+    feature_rows: np.ndarray
 
     @classmethod
     def pack(cls, demos: Sequence[np.ndarray], n_features: int | None = None) -> DemoSet:
         demos = check_demos(demos, n_features)
         x = np.concatenate(demos)
+        n, d = x.shape
         centre = x.mean(0)
-        x0 = x - centre
-        upper = np.triu_indices(x.shape[1])
-        return cls(x, centre, x0, x0[:, upper[0]] * x0[:, upper[1]], upper,
-                   Batch.from_lengths(np.array([len(d) for d in demos])))
+        upper = np.triu_indices(d)
+        n_quad = len(upper[0])
+        # Built feature by feature in (F, N) rows, contiguous: numpy is slow on short rows.
+        rows = np.empty((n_quad + d + 1, n))
+        x0 = np.subtract(x.T, centre[:, None], out=rows[n_quad:n_quad + d])
+        start = 0
+        for a in range(d):
+            np.multiply(x0[a], x0[a:], out=rows[start:start + d - a])
+            start += d - a
+        rows[-1] = 1.0
+        features = rows.T
+        return cls(x, centre, features[:, n_quad:n_quad + d], features[:, :n_quad], upper,
+                   Batch.from_lengths(np.array([len(d) for d in demos])), features, rows)
 
     @property
     def n_samples(self) -> int:
@@ -125,25 +144,39 @@ class DemoSet:
     def log_density(self, means: np.ndarray, prec: np.ndarray, log_det: np.ndarray) -> np.ndarray:
         """``log N(x_n; mu_k, Sigma_k)`` ``(N, K)`` from precision factors ``prec (K, D, D)``
         (``prec prec^T = Sigma^-1``) and their log-determinants ``(K,)``."""
-        d = self.x.shape[1]
+        k, d = means.shape
+        n_quad = len(self.upper[0])
         precision = prec @ np.swapaxes(prec, 1, 2)
         m0 = means - self.centre
         pm = np.einsum("kde,ke->kd", precision, m0)
-        # x0' P x0 over the upper triangle: off-diagonal products count twice.
-        weights = np.where(self.upper[0] == self.upper[1], 1.0, 2.0)
-        quad = self.quad @ (precision[:, self.upper[0], self.upper[1]] * weights).T
-        maha = quad - 2.0 * (self.x0 @ pm.T) + np.einsum("kd,kd->k", pm, m0)[None]
-        return -0.5 * np.maximum(maha, 0.0) + log_det[None] - 0.5 * d * np.log(2.0 * np.pi)
+        top = log_det - 0.5 * d * np.log(2.0 * np.pi)
+        # -maha / 2 + top = x0' P x0 (-1/2) + x0' P m0 - m0' P m0 / 2 + top; in x0' P x0 over
+        # the upper triangle the off-diagonal products count twice.
+        weights = np.empty((n_quad + d + 1, k))
+        weights[:n_quad] = (precision[:, self.upper[0], self.upper[1]]
+                            * np.where(self.upper[0] == self.upper[1], -0.5, -1.0)).T
+        weights[n_quad:n_quad + d] = pm.T
+        weights[-1] = top - 0.5 * np.einsum("kd,kd->k", pm, m0)
+        log_b = self.features @ weights
+        # A Mahalanobis distance rounded below zero: the density is at most its peak.
+        return np.minimum(log_b, top[None], out=log_b)
 
     def moments(self, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Weights ``(K,)``, means ``(K, D)`` and covariances ``(K, D, D)`` of the samples under
         responsibilities ``gamma (N, K)`` (states with no weight get zeros)."""
-        weight = gamma.sum(0)
-        safe = np.where(weight > 0, weight, 1.0)
-        m0 = (gamma.T @ self.x0) / safe[:, None]
-        upper = (gamma.T @ self.quad) / safe[:, None]
-        k, d = m0.shape
-        second = np.zeros((k, d, d))
-        second[:, self.upper[0], self.upper[1]] = upper
-        second[:, self.upper[1], self.upper[0]] = upper
-        return weight, m0 + self.centre, second - np.einsum("kd,ke->kde", m0, m0)
+        sums = (self.feature_rows @ gamma).T
+        n_quad = len(self.upper[0])
+        k, d = len(sums), self.x.shape[1]
+        weight = sums[:, -1]
+        sums /= np.where(weight > 0, weight, 1.0)[:, None]
+        m0 = sums[:, n_quad:n_quad + d]
+        second = sums[:, _symmetric_index(d)].reshape(k, d, d)
+        second -= m0[:, :, None] * m0[:, None, :]
+        return weight, m0 + self.centre, second
+
+
+def _symmetric_index(d: int) -> np.ndarray:
+    """For every ``(a, b)`` of a ``D x D`` matrix, the position of ``(min, max)`` in the
+    row-major upper triangle."""
+    a, b = np.minimum.outer(np.arange(d), np.arange(d)), np.maximum.outer(np.arange(d), np.arange(d))
+    return (a * (2 * d - a + 1) // 2 + b - a).ravel()

@@ -131,9 +131,11 @@ class HMM:
     def _em_step(self, data: DemoSet, reg_diag: np.ndarray) -> float:
         post = self._expect(data)
         weight, means, covs = data.moments(post.gamma)
-        covs = 0.5 * (covs + np.swapaxes(covs, 1, 2)) + np.diag(reg_diag)[None]
+        # The moments are symmetric by construction; only the diagonal gets the regularisation.
+        d = covs.shape[-1]
+        covs.reshape(len(covs), d * d)[:, ::d + 1] += reg_diag
         empty = weight < 1e-10 * data.n_samples
-        if np.any(empty):
+        if empty.any():
             means, covs = self._reseed(data.x, means, covs, empty, reg_diag)
         rows = post.xi_sum.sum(1, keepdims=True)
         self.trans = np.where(rows > 0, post.xi_sum / np.where(rows > 0, rows, 1.0), self.trans)
@@ -160,8 +162,8 @@ class HMM:
         ``callback(iteration, log_likelihood)`` is called after every iteration (progress bars).
         """
         data = self._pack(demos) if self.init == "params" else DemoSet.pack(demos)
-        distinct = len(np.unique(data.x, axis=0))
-        if self.n_states > distinct:
+        if self.n_states > _distinct_at_least(data.x, self.n_states):
+            distinct = len(np.unique(data.x, axis=0))
             raise ValueError(f"n_states={self.n_states} exceeds the {distinct} distinct samples of the "
                              "demonstrations: use fewer states or more demonstrations")
         reg_diag = self.reg * variances(data.x)
@@ -220,3 +222,15 @@ class HMM:
             counts += TRANS_FLOOR * np.maximum(counts.sum(1, keepdims=True), 1.0)
             first = first + TRANS_FLOOR * first.sum()
         return first / first.sum(), counts / counts.sum(1, keepdims=True)
+
+
+def _distinct_at_least(x: np.ndarray, wanted: int) -> int:
+    """The number of distinct rows of ``x``, or a lower bound of it that is at least ``wanted``.
+
+    Equal rows project to equal values, so the distinct values of one projection never
+    outnumber the distinct rows; they usually settle the question at a fraction of the cost
+    of sorting whole rows.
+    """
+    projected = x @ np.linspace(1.0, 2.0, x.shape[1])
+    bound = len(np.unique(projected))
+    return bound if bound >= wanted else len(np.unique(x, axis=0))
