@@ -19,6 +19,7 @@ import numpy as np
 #: this are set to zero: they cannot matter at float64 precision, and products of three of them
 #: would otherwise decay into subnormal numbers, which make every matmul ~10x slower.
 FLUSH = 1e-100
+_LOG_FLUSH = float(np.log(FLUSH))
 
 
 @dataclass
@@ -29,8 +30,9 @@ class Batch:
     samples, ``reverse (L, M)`` does the same with every sequence read backwards from its last
     sample; both hold ``N`` (one past the last row) past a sequence's end. ``valid (L, M)``.
     Derived: ``starts (M,)`` first row of every sequence, ``both (L, M, 2)`` the two indices
-    side by side (one gather fills both passes), ``rows (2, N)`` where every sample's forward
-    and backward values sit in the flattened ``(L, M, 2)`` recursion.
+    side by side (one gather fills both passes), ``rows (3, N)`` where every sample's forward
+    products, backward values and forward values sit in the recursion's flattened
+    ``(2, L, M, 2)`` stack of products and values.
     """
 
     lengths: np.ndarray
@@ -48,7 +50,11 @@ class Batch:
         m = len(lengths)
         seq = np.repeat(np.arange(m), lengths)
         step = np.arange(lengths.sum()) - self.starts[seq]
-        self.rows = np.stack([(step * m + seq) * 2, ((lengths[seq] - 1 - step) * m + seq) * 2 + 1])
+        forward = (step * m + seq) * 2
+        backward = ((lengths[seq] - 1 - step) * m + seq) * 2 + 1
+        # Rows of the flattened (2, L, M, 2) stack of products and values of both passes:
+        # the forward products, the backward values, the forward values.
+        self.rows = np.stack([forward, backward + 2 * m * len(self.index), forward + 2 * m * len(self.index)])
 
     @classmethod
     def from_lengths(cls, lengths: np.ndarray) -> Batch:
@@ -63,70 +69,109 @@ class Batch:
 
 
 #: Steps between renormalisations. A scale can only underflow within a block if each of its
-#: steps loses a factor of about 1e-15, which a detected fallback then handles.
-RENORMALISE_EVERY = 16
+#: steps loses a factor of about 1e-8, which a detected fallback then handles.
+RENORMALISE_EVERY = 32
 _LOW = 1e-250
-#: Rows are renormalised to sum to this rather than to one: an entry then has ~500 orders of
-#: magnitude below its row before it becomes a subnormal float (which makes every later
-#: matmul ~10x slower), and a backward row, which can grow by up to K per step, stays far
-#: from overflow.
-SCALE = 1e200
+#: Rows are renormalised to sum to this rather than to one, so that a forward row (at most
+#: this) times a backward row (which can grow by up to K per step) stays far from overflow,
+#: while a row can lose 250 orders of magnitude in a block before :data:`FLOOR` matters.
+SCALE = 1e100
+#: Added to every value at every step (through a constant column in the recursion's matrix):
+#: no value can then decay into a subnormal float, which would make every matmul and multiply
+#: touching it ~100x slower. Rows stay above ``SCALE * _LOW = 1e-150`` in a block that is
+#: not recomputed, so the floor is below 1e-48 of any row. It never revives a row that died.
+FLOOR = 1e-200
+#: ``np.dot`` without its ``__array_function__`` dispatch (NEP 18's ``_implementation``), a
+#: Python-level call that would cost about as much as the small product itself.
+_DOT = getattr(np.dot, "_implementation", np.dot)
 
 
-def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, groups: int = 1,
-             every: int = RENORMALISE_EVERY) -> tuple[np.ndarray, np.ndarray]:
-    """``v_t ~ (v_{t-1} @ trans) * b_t`` for every sequence, ``groups`` recursions side by side.
+def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
+    """Block-diagonal ``(G (K+1), G (K+1))``: per group ``[[A_g, 0], [floor / SCALE, 1]]``, so
+    that the constant last value (``SCALE``) of each group adds ``floor`` to all the others."""
+    groups, k = trans.shape[:2]
+    step = np.zeros((groups, k + 1, groups, k + 1))
+    g = np.arange(groups)
+    step[g, :k, g, :k] = trans
+    step[g, k, g, :k] = floor / SCALE
+    step[g, k, g, k] = 1.0
+    return step.reshape(groups * (k + 1), groups * (k + 1))
 
-    ``v0 (M, G K)``, ``trans (G K, G K)`` block diagonal (one ``K x K`` block per group),
-    ``b (L, M, G K) >= 0`` (time first; ``b[0]`` unused). One step of all groups and sequences
-    is then one 2-D ``dot`` and one multiply, the fewest numpy calls there can be. Returns
-    ``v (L, M, G K)``, each group's row renormalised to sum to :data:`SCALE` at the end of
-    every block of ``every`` steps, and ``log_scale (L, M, G)``: the log of what was divided
-    out at each step, so that the unnormalised value at step t is
+
+def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENORMALISE_EVERY
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """``v_t ~ (v_{t-1} @ A_g) * b_t`` for every sequence and every group ``g`` side by side.
+
+    ``v0 (M, G, K)``, ``trans (G, K, K)``, ``b (L, M, G, K + 1) >= 0`` with ``b[..., K] = 1``
+    (time first; ``b[0]`` unused). One step of all groups and sequences is one 2-D ``dot``
+    with the block-diagonal :func:`_step_matrix` and one multiply, the fewest numpy calls
+    there can be. Returns ``pv (2, L, M, G, K + 1)``: ``pv[1]`` the values ``v``, each row
+    renormalised to sum to :data:`SCALE` at the end of every block of ``every`` steps;
+    ``pv[0]`` the products before the multiplication by ``b_t`` (``pv[0, 0]`` is ``SCALE``);
+    the last column is the constant one. And ``log_scale (L, M, G)``: the log of what was
+    divided out at each step, so that the unnormalised value at step t is
     ``v_t exp(sum_{s <= t} log_scale_s)``. A block whose scale fell below ``_LOW`` where it had
-    not been zero is recomputed renormalising at every step, so only that block pays for it.
+    not been zero is recomputed renormalising at every step (without the floor), so only that
+    block pays for it.
     """
-    n_steps, m, width = b.shape
-    shape = (m, groups, width // groups)
-    v = np.empty(b.shape)
-    np.multiply(v0, SCALE, out=v[0])
+    n_steps, m, groups, k1 = b.shape
+    k, width = k1 - 1, groups * k1
+    step, plain = _step_matrix(trans, FLOOR), _step_matrix(trans, 0.0)
+    g = np.arange(groups)
+    sums = np.zeros((groups, k1, groups))
+    sums[g, :k, g] = 1.0 / SCALE  # row sums of every group's values, divided by SCALE
+    sums = sums.reshape(width, groups)
+    pv = np.empty((2, n_steps, m, groups, k1))
+    products, values = pv[0], pv[1, ..., :k]
+    products[0] = SCALE
+    pv[1, ..., k] = SCALE
+    np.multiply(v0, SCALE, out=values[0])
     divisor = np.ones((n_steps, m, groups))
     divisor[0] = 1.0 / SCALE
-    # Row sums of every group, divided by SCALE, in one dot.
-    sums = np.kron(np.eye(groups), np.full((width // groups, 1), 1.0 / SCALE))
+    inverse = np.empty((m, groups, 1))
     tiny = np.finfo(float).tiny
     # Views made once: `v[t]` in the loop would build new ones at every step.
-    vs, bs, ds = list(v), list(b), list(divisor)
-    dot, mul = np.dot, np.multiply
+    flat = pv.reshape(2, n_steps, m, width)
+    ps, vs, bs = list(flat[0]), list(flat[1]), list(b.reshape(n_steps, m, width))
+    dot, mul = _DOT, np.multiply
     stepwise = None  # logs of the step-by-step renormalisations of redone blocks
     with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
         start, last = 0, n_steps - 1
         while start < last:
             stop = min(start + every, last)
-            for prev, cur, bt in zip(vs[start:stop], vs[start + 1:stop + 1], bs[start + 1:stop + 1]):
-                dot(prev, trans, out=cur)
-                mul(cur, bt, out=cur)
-            cur, total = vs[stop], ds[stop]
-            dot(cur, sums, out=total)
-            if total.min() < _LOW and np.any((total < _LOW) & (vs[start].reshape(shape).sum(-1) > 0)):
-                stepwise = np.zeros(divisor.shape) if stepwise is None else stepwise
-                for t in range(start + 1, stop + 1):
-                    dot(vs[t - 1], trans, out=vs[t])
-                    mul(vs[t], bs[t], out=vs[t])
-                    stepwise[t] = _renormalise(vs[t].reshape(shape))
-                stepwise[stop] -= np.log(SCALE)
-                total[...] = 1.0
-                cur *= SCALE
-            else:
-                # A zero row stays zero (divided by `tiny`, not by 0).
-                np.maximum(total, tiny, out=total)
-                mul(cur.reshape(shape), 1.0 / total[..., None], out=cur.reshape(shape))
-                np.putmask(cur, cur < FLUSH * SCALE, 0.0)
+            for prev, pt, cur, bt in zip(vs[start:stop], ps[start + 1:stop + 1], vs[start + 1:stop + 1],
+                                         bs[start + 1:stop + 1]):
+                dot(prev, step, pt)  # positional `out`: keyword parsing costs per step
+                mul(pt, bt, cur)
+            total = divisor[stop]
+            dot(vs[stop], sums, total)
+            if total.min() < _LOW:
+                alive = dot(vs[start], sums) > 0
+                if np.any((total < _LOW) & alive):
+                    stepwise = np.zeros(divisor.shape) if stepwise is None else stepwise
+                    for t in range(start + 1, stop + 1):
+                        dot(vs[t - 1], plain, ps[t])
+                        mul(ps[t], bs[t], vs[t])
+                        stepwise[t] = _renormalise(values[t])
+                    stepwise[stop] -= np.log(SCALE)
+                    total[...] = 1.0
+                    values[stop] *= SCALE
+                    start = stop
+                    continue
+                # A row that had died stays dead: only the floor was left in it.
+                dead = ~alive
+                values[start + 1:stop + 1][:, dead] = 0.0
+                products[start + 1:stop + 1][:, dead] = 0.0
+                total[dead] = 0.0
+            # A zero row stays zero (divided by `tiny`, not by 0).
+            np.maximum(total, tiny, out=total)
+            np.divide(1.0, total[..., None], out=inverse)
+            mul(values[stop], inverse, values[stop])
             start = stop
         log_scale = np.log(divisor)
     if stepwise is not None:
         log_scale += stepwise
-    return v, log_scale
+    return pv, log_scale
 
 
 def _renormalise(row: np.ndarray, total: np.ndarray | None = None) -> np.ndarray:
@@ -152,15 +197,17 @@ class Posteriors:
 
 
 def _scaled_emissions(log_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``b (N + 1, K)`` with the best state at 1 for every sample, and a last row of ones for
-    the padding past each sequence's end; the log offsets ``(N,)`` removed to get there."""
-    # Reduced over the long axis: numpy is ~40x slower reducing a short last axis.
-    offset = np.ascontiguousarray(log_b.T).max(0)
-    b = np.empty((len(log_b) + 1, log_b.shape[1]))
-    np.subtract(log_b, offset[:, None], out=b[:-1])
-    np.exp(b[:-1], out=b[:-1])
-    b[-1] = 1.0
-    np.putmask(b, b < FLUSH, 0.0)
+    """``b (N + 1, K + 1)`` with the best state at 1 for every sample, a last row of ones for
+    the padding past each sequence's end and a last column of ones (the recursion's constant
+    column); the log offsets ``(N,)`` removed to get there."""
+    # State-major while it works: numpy is many times slower on a short last axis.
+    scaled = np.ascontiguousarray(log_b.T)
+    offset = scaled.max(0)
+    scaled -= offset
+    np.putmask(scaled, scaled < _LOG_FLUSH, -np.inf)
+    np.exp(scaled, out=scaled)
+    b = np.ones((len(log_b) + 1, log_b.shape[1] + 1))
+    b[:-1, :-1] = scaled.T
     return b, offset
 
 
@@ -184,11 +231,13 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     """Forward variables ``(L, M, K)`` (each step's row summing to one) and the log-likelihood
     of every sequence ``(M,)`` for emission log-densities ``log_b (N, K)`` of ``batch``."""
     b, offset = _scaled_emissions(log_b)
-    bt = b[batch.index]
-    alpha, log_scale = _recurse(priors * bt[0], _flushed(trans), bt)
+    k = log_b.shape[1]
+    bt = np.take(b, batch.index, axis=0)[:, :, None]
+    pv, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], bt)
+    alpha = pv[1, :, :, 0, :k]
     log_lik = _log_likelihood(alpha, log_scale[..., 0], offset, batch)
     with np.errstate(invalid="ignore"):
-        alpha /= (alpha @ np.ones(alpha.shape[-1]))[..., None]
+        alpha = alpha / (alpha @ np.ones(k))[..., None]
     return alpha, log_lik
 
 
@@ -198,34 +247,38 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     n, k = log_b.shape
     # Backward, on every sequence reversed (all start at their last sample), for
     # u_t = beta_t * b_t: u_t = (u_{t+1} A^T) * b_t has the forward form with A^T, so both
-    # passes run side by side as one recursion with the block-diagonal matrix diag(A, A^T).
-    bt = b[batch.both].reshape(len(batch.index), len(batch.lengths), 2 * k)
-    v0 = bt[0].copy()
-    v0[:, :k] *= priors
+    # passes run side by side as one recursion (groups 0 and 1).
+    bt = np.take(b, batch.both, axis=0)
+    v0 = bt[0, :, :, :k].copy()
+    v0[:, 0] *= priors
     flushed = _flushed(trans)
-    block = np.zeros((2 * k, 2 * k))
-    block[:k, :k], block[k:, k:] = flushed, flushed.T
-    v, log_scale = _recurse(v0, block, bt, groups=2)
-    # Every sample's alpha and u, gathered straight into sample order.
-    alpha, u = v.reshape(-1, k)[batch.rows]
+    pv, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), bt)
+    # Straight into sample order: every sample's predicted_t = alpha_{t-1} A (priors at a
+    # sequence's start), u_t, and alpha_t. The constant column comes along (contiguous rows
+    # are much faster to work on) as a state of zero weight.
+    predicted, u, alpha = np.take(pv.reshape(-1, k + 1), batch.rows, axis=0)
+    predicted[:, k] = 0.0
+    u[:, k] = 0.0
+    predicted[batch.starts, :k] = priors
 
     tiny = np.finfo(float).tiny
     # gamma_t ~ predicted_t * b_t * beta_t = predicted_t * u_t, and
     # xi_t(i, j) ~ alpha_{t-1}(i) a_ij b_t(j) beta_t(j) = alpha_{t-1}(i) a_ij u_t(j),
     # both normalised by the same sum at every t (the renormalisations cancel). In sample
     # order the previous step of a sample is the row before it, except at a sequence's start.
-    # alpha and u sum to about SCALE: predicted takes it out through the matrix.
-    predicted = np.empty_like(alpha)
-    np.dot(alpha[:-1], flushed * (1.0 / SCALE), out=predicted[1:])
-    predicted[batch.starts] = priors
     gamma = predicted * u
-    scale = 1.0 / np.maximum(gamma @ np.ones(k), tiny)
+    scale = 1.0 / np.maximum(gamma @ np.ones(k + 1), tiny)
     gamma *= scale[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
     np.putmask(gamma, gamma < FLUSH, 0.0)
-    u *= scale[:, None]
+    # u * scale is about 1 / SCALE: brought back to about one. Where it is below 1e-250, its
+    # xi terms are below 1e-250 (alpha is at most SCALE): dropped, as subnormals would make
+    # the matmul crawl.
+    u *= (scale * SCALE)[:, None]
+    np.putmask(u, u < 1e-250, 0.0)
     u[batch.starts] = 0.0
-    xi_sum = trans * (alpha[:-1].T @ u[1:]) * (1.0 / SCALE)
-    log_lik = _log_likelihood(v[..., :k], log_scale[..., 0], offset, batch)
+    xi_sum = trans * (alpha[:-1].T @ u[1:])[:k, :k] * (1.0 / SCALE)
+    gamma = gamma[:, :k]
+    log_lik = _log_likelihood(pv[1, :, :, 0, :k], log_scale[..., 0], offset, batch)
     return Posteriors(gamma, xi_sum, gamma[batch.starts], gamma[batch.starts + batch.lengths - 1], log_lik)
