@@ -182,3 +182,92 @@ def test_block_whose_scale_underflows_is_recomputed_step_by_step(monkeypatch):
     ref = reference(model)
     expected = ref.score(seq, [len(seq)])
     assert abs(ours - expected) <= 1e-8 * abs(expected)
+
+
+def _log_space_reference(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, lengths) -> tuple:
+    """Plain per-sequence forward-backward in log space: gamma (N, K), xi summed (K, K), log L (M,)."""
+    from scipy.special import logsumexp
+
+    with np.errstate(divide="ignore"):
+        log_a, log_pi = np.log(trans), np.log(priors)
+    gammas, xi, lls, start = [], np.zeros_like(trans), [], 0
+    for n in lengths:
+        lb = log_b[start:start + n]
+        start += n
+        la, lbeta = np.empty_like(lb), np.zeros_like(lb)
+        la[0] = log_pi + lb[0]
+        for t in range(1, n):
+            la[t] = logsumexp(la[t - 1][:, None] + log_a, axis=0) + lb[t]
+        for t in range(n - 2, -1, -1):
+            lbeta[t] = logsumexp(log_a + (lb[t + 1] + lbeta[t + 1])[None], axis=1)
+        ll = logsumexp(la[-1])
+        gammas.append(np.exp(la + lbeta - ll))
+        for t in range(1, n):
+            xi += np.exp(la[t - 1][:, None] + log_a + (lb[t] + lbeta[t])[None] - ll)
+        lls.append(ll)
+    return np.concatenate(gammas), xi, np.array(lls)
+
+
+@pytest.mark.parametrize("left_to_right", [False, True])
+def test_batched_recursion_equals_plain_log_space_pass(left_to_right):
+    # Lengths around the renormalisation blocks (32 steps), shorter ones, and a single sample;
+    # emissions spread over 150 nats so that values decay far below their rows (the floor).
+    from teach_app.model.forward_backward import RENORMALISE_EVERY, Batch, forward, forward_backward
+
+    rng = np.random.default_rng(11)
+    k = 5
+    lengths = [1, 2, RENORMALISE_EVERY - 1, RENORMALISE_EVERY, RENORMALISE_EVERY + 1,
+               2 * RENORMALISE_EVERY + 3, 150]
+    log_b = -150.0 * rng.random((sum(lengths), k)) ** 3
+    trans = rng.random((k, k)) + np.eye(k) * 3
+    priors = rng.random(k)
+    if left_to_right:
+        trans *= np.eye(k) + np.eye(k, k=1)
+        priors = np.eye(k)[0]
+    trans /= trans.sum(1, keepdims=True)
+    priors /= priors.sum()
+    batch = Batch.from_lengths(np.array(lengths))
+    post = forward_backward(log_b, priors, trans, batch)
+    gamma, xi, ll = _log_space_reference(log_b, priors, trans, lengths)
+    np.testing.assert_allclose(post.log_likelihood, ll, rtol=1e-12)
+    np.testing.assert_allclose(post.gamma, gamma, rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(post.xi_sum, xi, rtol=1e-10, atol=1e-12)
+    if left_to_right:
+        assert np.all(post.xi_sum[trans == 0] == 0)
+    alpha, ll_forward = forward(log_b, priors, trans, batch)
+    np.testing.assert_allclose(ll_forward, ll, rtol=1e-12)
+    np.testing.assert_allclose(alpha.sum(-1)[batch.valid], 1.0, rtol=1e-12)
+
+
+def test_impossible_sequence_stays_impossible_and_leaves_the_others_exact():
+    # Left-to-right from state 0; the second sequence starts where only state 2 has any
+    # density: it has probability zero (the floor must not revive it), the others are exact.
+    from teach_app.model.forward_backward import Batch, forward, forward_backward
+
+    rng = np.random.default_rng(12)
+    k, lengths = 3, [40, 70, 5]
+    log_b = -20.0 * rng.random((sum(lengths), k))
+    log_b[40:45, :2] = -np.inf
+    trans = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [0.0, 0.0, 1.0]])
+    priors = np.eye(k)[0]
+    batch = Batch.from_lengths(np.array(lengths))
+    post = forward_backward(log_b, priors, trans, batch)
+    _, ll = forward(log_b, priors, trans, batch)
+    assert ll[1] == -np.inf and post.log_likelihood[1] == -np.inf
+    assert np.all(post.gamma[40:110] == 0)
+    keep = np.r_[0:40, 110:115]
+    gamma, xi, ref_ll = _log_space_reference(log_b[keep], priors, trans, [40, 5])
+    np.testing.assert_allclose(post.xi_sum, xi, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(post.log_likelihood[[0, 2]], ref_ll, rtol=1e-12)
+    np.testing.assert_allclose(ll[[0, 2]], ref_ll, rtol=1e-12)
+    np.testing.assert_allclose(post.gamma[keep], gamma, rtol=1e-10, atol=1e-13)
+
+
+def test_distinct_sample_bound_falls_back_to_exact_count():
+    from teach_app.model.hmm import _distinct_at_least
+
+    # (2, 0) and (0, 1) project to the same value: the bound says 1, the exact count says 2.
+    x = np.array([[2.0, 0.0], [0.0, 1.0], [2.0, 0.0]])
+    assert _distinct_at_least(x, 2) == 2
+    assert _distinct_at_least(x, 3) == 2
+    assert _distinct_at_least(np.arange(12.0).reshape(6, 2), 4) >= 4

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
@@ -43,7 +44,10 @@ def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> l
 def variances(x: np.ndarray) -> np.ndarray:
     """Per-dimension variance of the data ``(D,)``, a constant coordinate floored relative to the
     others so that regularisation never leaves a zero on the diagonal."""
-    var = x.var(0)
+    return _floored(x.var(0))
+
+
+def _floored(var: np.ndarray) -> np.ndarray:
     top = var.max()
     if top <= 0:
         raise ValueError("every coordinate of the demonstrations is constant: nothing to learn")
@@ -118,7 +122,7 @@ class DemoSet:
         demos = check_demos(demos, n_features)
         x = np.concatenate(demos)
         n, d = x.shape
-        centre = x.mean(0)
+        centre = np.full(n, 1.0 / n) @ x  # a matvec: numpy's mean over a long axis 0 is slow
         upper = np.triu_indices(d)
         n_quad = len(upper[0])
         # Built feature by feature in (F, N) rows, contiguous: numpy is slow on short rows.
@@ -137,13 +141,22 @@ class DemoSet:
     def n_samples(self) -> int:
         return len(self.x)
 
+    def variances(self) -> np.ndarray:
+        """:func:`variances` of the samples, from the features' means (one matvec)."""
+        d = self.x.shape[1]
+        means = self.feature_rows @ np.full(self.n_samples, 1.0 / self.n_samples)
+        a = np.arange(d)
+        return _floored(means[a * (2 * d - a + 1) // 2] - means[len(self.upper[0]) + a] ** 2)
+
     def split(self, rows: np.ndarray) -> list[np.ndarray]:
         """Rows in sample order -> one array per demonstration."""
         return np.split(rows, np.cumsum(self.batch.lengths)[:-1])
 
     def log_density(self, means: np.ndarray, prec: np.ndarray, log_det: np.ndarray) -> np.ndarray:
         """``log N(x_n; mu_k, Sigma_k)`` ``(N, K)`` from precision factors ``prec (K, D, D)``
-        (``prec prec^T = Sigma^-1``) and their log-determinants ``(K,)``."""
+        (``prec prec^T = Sigma^-1``) and their log-determinants ``(K,)``.
+
+        Computed state-major: the result is the transpose of a contiguous ``(K, N)`` array."""
         k, d = means.shape
         n_quad = len(self.upper[0])
         precision = prec @ np.swapaxes(prec, 1, 2)
@@ -152,14 +165,13 @@ class DemoSet:
         top = log_det - 0.5 * d * np.log(2.0 * np.pi)
         # -maha / 2 + top = x0' P x0 (-1/2) + x0' P m0 - m0' P m0 / 2 + top; in x0' P x0 over
         # the upper triangle the off-diagonal products count twice.
-        weights = np.empty((n_quad + d + 1, k))
-        weights[:n_quad] = (precision[:, self.upper[0], self.upper[1]]
-                            * np.where(self.upper[0] == self.upper[1], -0.5, -1.0)).T
-        weights[n_quad:n_quad + d] = pm.T
-        weights[-1] = top - 0.5 * np.einsum("kd,kd->k", pm, m0)
-        log_b = self.features @ weights
+        weights = np.empty((k, n_quad + d + 1))
+        np.multiply(precision.reshape(k, d * d)[:, _upper_flat(d)], _upper_weights(d), out=weights[:, :n_quad])
+        weights[:, n_quad:n_quad + d] = pm
+        weights[:, -1] = top - 0.5 * np.einsum("kd,kd->k", pm, m0)
+        log_b = weights @ self.feature_rows
         # A Mahalanobis distance rounded below zero: the density is at most its peak.
-        return np.minimum(log_b, top[None], out=log_b)
+        return np.minimum(log_b, top[:, None], out=log_b).T
 
     def moments(self, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Weights ``(K,)``, means ``(K, D)`` and covariances ``(K, D, D)`` of the samples under
@@ -175,6 +187,21 @@ class DemoSet:
         return weight, m0 + self.centre, second
 
 
+@cache
+def _upper_flat(d: int) -> np.ndarray:
+    """Positions of the row-major upper triangle in a flattened ``D x D`` matrix."""
+    a, b = np.triu_indices(d)
+    return a * d + b
+
+
+@cache
+def _upper_weights(d: int) -> np.ndarray:
+    """-1/2 on the diagonal, -1 off it: ``-x' P x / 2`` from the upper triangle of ``P``."""
+    a, b = np.triu_indices(d)
+    return np.where(a == b, -0.5, -1.0)
+
+
+@cache
 def _symmetric_index(d: int) -> np.ndarray:
     """For every ``(a, b)`` of a ``D x D`` matrix, the position of ``(min, max)`` in the
     row-major upper triangle."""

@@ -20,6 +20,7 @@ import numpy as np
 #: would otherwise decay into subnormal numbers, which make every matmul ~10x slower.
 FLUSH = 1e-100
 _LOG_FLUSH = float(np.log(FLUSH))
+_TINY = float(np.finfo(float).tiny)
 
 
 @dataclass
@@ -71,7 +72,7 @@ class Batch:
 #: Steps between renormalisations. A scale can only underflow within a block if each of its
 #: steps loses a factor of about 1e-8, which a detected fallback then handles.
 RENORMALISE_EVERY = 32
-_LOW = 1e-250
+_LOW = 1e-200
 #: Rows are renormalised to sum to this rather than to one, so that a forward row (at most
 #: this) times a backward row (which can grow by up to K per step) stays far from overflow,
 #: while a row can lose 250 orders of magnitude in a block before :data:`FLOOR` matters.
@@ -129,7 +130,8 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
     divisor = np.ones((n_steps, m, groups))
     divisor[0] = 1.0 / SCALE
     inverse = np.empty((m, groups, 1))
-    tiny = np.finfo(float).tiny
+    tiny = _TINY
+    stops = [0]
     # Views made once: `v[t]` in the loop would build new ones at every step.
     flat = pv.reshape(2, n_steps, m, width)
     ps, vs, bs = list(flat[0]), list(flat[1]), list(b.reshape(n_steps, m, width))
@@ -167,8 +169,10 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
             np.maximum(total, tiny, out=total)
             np.divide(1.0, total[..., None], out=inverse)
             mul(values[stop], inverse, values[stop])
+            stops.append(stop)
             start = stop
-        log_scale = np.log(divisor)
+    log_scale = np.zeros(divisor.shape)
+    log_scale[stops] = np.log(divisor[stops])
     if stepwise is not None:
         log_scale += stepwise
     return pv, log_scale
@@ -178,8 +182,10 @@ def _renormalise(row: np.ndarray, total: np.ndarray | None = None) -> np.ndarray
     """Divide ``row (..., K)`` by its sums in place; returns their logs."""
     total = row.sum(-1) if total is None else total
     row /= np.where(total > 0, total, 1.0)[..., None]
-    # What is negligible against its row would otherwise decay into subnormal floats.
-    np.putmask(row, row < FLUSH, 0.0)
+    # Only what would be a subnormal float one step later: a value far below its row can still
+    # take over when later samples favour its state (a left-to-right chain meeting samples of
+    # an earlier state), so it is kept as long as it is representable.
+    np.putmask(row, row < 1e-290, 0.0)
     return np.log(total)
 
 
@@ -200,10 +206,11 @@ def _scaled_emissions(log_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``b (N + 1, K + 1)`` with the best state at 1 for every sample, a last row of ones for
     the padding past each sequence's end and a last column of ones (the recursion's constant
     column); the log offsets ``(N,)`` removed to get there."""
-    # State-major while it works: numpy is many times slower on a short last axis.
-    scaled = np.ascontiguousarray(log_b.T)
-    offset = scaled.max(0)
-    scaled -= offset
+    # State-major while it works: numpy is many times slower on a short last axis (the
+    # HMM's densities already come state-major).
+    by_state = np.ascontiguousarray(log_b.T)
+    offset = by_state.max(0)
+    scaled = by_state - offset
     np.putmask(scaled, scaled < _LOG_FLUSH, -np.inf)
     np.exp(scaled, out=scaled)
     b = np.ones((len(log_b) + 1, log_b.shape[1] + 1))
@@ -220,9 +227,9 @@ def _log_likelihood(v: np.ndarray, log_scale: np.ndarray, offset: np.ndarray, ba
     emissions' offsets. ``v (L, M, K)`` and ``log_scale (L, M)`` of the forward pass."""
     m = np.arange(len(batch.lengths))
     end = batch.lengths - 1
-    kept = np.cumsum(log_scale, axis=0)[end, m]
+    kept = np.where(batch.valid, log_scale, 0.0).sum(0)
     with np.errstate(divide="ignore"):
-        left = np.log(v[end, m].sum(-1))
+        left = np.log(v[end, m] @ np.ones(v.shape[-1]))
     return kept + left + np.add.reduceat(offset, batch.starts)
 
 
@@ -257,28 +264,25 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     # sequence's start), u_t, and alpha_t. The constant column comes along (contiguous rows
     # are much faster to work on) as a state of zero weight.
     predicted, u, alpha = np.take(pv.reshape(-1, k + 1), batch.rows, axis=0)
-    predicted[:, k] = 0.0
     u[:, k] = 0.0
     predicted[batch.starts, :k] = priors
 
-    tiny = np.finfo(float).tiny
-    # gamma_t ~ predicted_t * b_t * beta_t = predicted_t * u_t, and
-    # xi_t(i, j) ~ alpha_{t-1}(i) a_ij b_t(j) beta_t(j) = alpha_{t-1}(i) a_ij u_t(j),
-    # both normalised by the same sum at every t (the renormalisations cancel). In sample
-    # order the previous step of a sample is the row before it, except at a sequence's start.
+    tiny = _TINY
+    # gamma_t ~ predicted_t * b_t * beta_t = predicted_t * u_t, normalised at every t (the
+    # renormalisations cancel), and xi_t(i, j) ~ alpha_{t-1}(i) a_ij u_t(j) with the same
+    # normaliser: alpha_{t-1}(i) a_ij gamma_t(j) / predicted_t(j). That form keeps every
+    # factor between 1e-200 and 1e200 (predicted carries the floor), where u_t / normaliser
+    # can overflow or fall into subnormals. In sample order the previous step of a sample is
+    # the row before it, except at a sequence's start.
     gamma = predicted * u
-    scale = 1.0 / np.maximum(gamma @ np.ones(k + 1), tiny)
-    gamma *= scale[:, None]
+    gamma *= (1.0 / np.maximum(gamma @ np.ones(k + 1), tiny))[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
     np.putmask(gamma, gamma < FLUSH, 0.0)
-    # u * scale is about 1 / SCALE: brought back to about one. Where it is below 1e-250, its
-    # xi terms are below 1e-250 (alpha is at most SCALE): dropped, as subnormals would make
-    # the matmul crawl.
-    u *= (scale * SCALE)[:, None]
-    np.putmask(u, u < 1e-250, 0.0)
-    u[batch.starts] = 0.0
-    xi_sum = trans * (alpha[:-1].T @ u[1:])[:k, :k] * (1.0 / SCALE)
+    # Where nothing was predicted (a dead row, a zero prior) gamma is zero too.
+    ratio = gamma / np.maximum(predicted, tiny, out=predicted)
+    ratio[batch.starts] = 0.0
+    xi_sum = trans * (alpha[:-1].T @ ratio[1:])[:k, :k]
     gamma = gamma[:, :k]
     log_lik = _log_likelihood(pv[1, :, :, 0, :k], log_scale[..., 0], offset, batch)
     return Posteriors(gamma, xi_sum, gamma[batch.starts], gamma[batch.starts + batch.lengths - 1], log_lik)
