@@ -12,6 +12,7 @@ every step, so no sequence length or distance underflows.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cache
 
 import numpy as np
 
@@ -31,9 +32,8 @@ class Batch:
     samples, ``reverse (L, M)`` does the same with every sequence read backwards from its last
     sample; both hold ``N`` (one past the last row) past a sequence's end. ``valid (L, M)``.
     Derived: ``starts (M,)`` first row of every sequence, ``both (L, M, 2)`` the two indices
-    side by side (one gather fills both passes), ``rows (3, N)`` where every sample's forward
-    products, backward values and forward values sit in the recursion's flattened
-    ``(2, L, M, 2)`` stack of products and values.
+    side by side (one gather fills both passes), ``rows (2, N)`` where every sample's forward
+    and backward values sit in the recursion's flattened ``(L, M, 2)``.
     """
 
     lengths: np.ndarray
@@ -51,11 +51,8 @@ class Batch:
         m = len(lengths)
         seq = np.repeat(np.arange(m), lengths)
         step = np.arange(lengths.sum()) - self.starts[seq]
-        forward = (step * m + seq) * 2
-        backward = ((lengths[seq] - 1 - step) * m + seq) * 2 + 1
-        # Rows of the flattened (2, L, M, 2) stack of products and values of both passes:
-        # the forward products, the backward values, the forward values.
-        self.rows = np.stack([forward, backward + 2 * m * len(self.index), forward + 2 * m * len(self.index)])
+        # Where every sample's forward and backward values sit in the recursion's (L, M, 2).
+        self.rows = np.stack([(step * m + seq) * 2, ((lengths[seq] - 1 - step) * m + seq) * 2 + 1])
 
     @classmethod
     def from_lengths(cls, lengths: np.ndarray) -> Batch:
@@ -100,82 +97,103 @@ def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
 
 
 def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENORMALISE_EVERY
-             ) -> tuple[np.ndarray, np.ndarray]:
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``v_t ~ (v_{t-1} @ A_g) * b_t`` for every sequence and every group ``g`` side by side.
 
     ``v0 (M, G, K)``, ``trans (G, K, K)``, ``b (L, M, G, K + 1) >= 0`` with ``b[..., K] = 1``
-    (time first; ``b[0]`` unused). One step of all groups and sequences is one 2-D ``dot``
-    with the block-diagonal :func:`_step_matrix` and one multiply, the fewest numpy calls
-    there can be. Returns ``pv (2, L, M, G, K + 1)``: ``pv[1]`` the values ``v``, each row
-    renormalised to sum to :data:`SCALE` at the end of every block of ``every`` steps;
-    ``pv[0]`` the products before the multiplication by ``b_t`` (``pv[0, 0]`` is ``SCALE``);
-    the last column is the constant one. And ``log_scale (L, M, G)``: the log of what was
-    divided out at each step, so that the unnormalised value at step t is
-    ``v_t exp(sum_{s <= t} log_scale_s)``. A block whose scale fell below ``_LOW`` where it had
-    not been zero is recomputed renormalising at every step (without the floor), so only that
-    block pays for it.
+    (time first; ``b[0]`` unused), overwritten with the values (one array fewer to walk
+    through). One step of all groups and sequences is one 2-D ``dot`` with the
+    block-diagonal :func:`_step_matrix` and one multiply, the fewest numpy calls there can be.
+    Returns ``p, v (L, M, G, K + 1)``: ``v`` (the array ``b``) the values, each row
+    renormalised to sum to :data:`SCALE` at the end of every block of ``every`` steps, ``p``
+    the products before the multiplication by ``b_t`` (``p[0]`` is ``SCALE``), the last
+    column the constant one; and ``log_scale (L, M, G)``: the log of what was divided out at
+    each step, so that the unnormalised value at step t is ``v_t exp(sum_{s <= t} log_scale_s)``.
+    A block whose scale fell below ``_LOW`` where it had not been zero is recomputed
+    renormalising at every step (without the floor), so only that block pays for it.
     """
     n_steps, m, groups, k1 = b.shape
     k, width = k1 - 1, groups * k1
-    step, plain = _step_matrix(trans, FLOOR), _step_matrix(trans, 0.0)
-    g = np.arange(groups)
-    sums = np.zeros((groups, k1, groups))
-    sums[g, :k, g] = 1.0 / SCALE  # row sums of every group's values, divided by SCALE
-    sums = sums.reshape(width, groups)
-    pv = np.empty((2, n_steps, m, groups, k1))
-    products, values = pv[0], pv[1, ..., :k]
-    products[0] = SCALE
-    pv[1, ..., k] = SCALE
+    step = _step_matrix(trans, FLOOR)
+    sums = _group_sums(groups, k)
+    p, v = np.empty(b.shape), b
+    values = v[..., :k]
+    p[0] = SCALE
+    v[0, ..., k] = SCALE
     np.multiply(v0, SCALE, out=values[0])
     divisor = np.ones((n_steps, m, groups))
     divisor[0] = 1.0 / SCALE
     inverse = np.empty((m, groups, 1))
-    tiny = _TINY
     stops = [0]
     # Views made once: `v[t]` in the loop would build new ones at every step.
-    flat = pv.reshape(2, n_steps, m, width)
-    ps, vs, bs = list(flat[0]), list(flat[1]), list(b.reshape(n_steps, m, width))
+    ps, vs = list(p.reshape(n_steps, m, width)), list(v.reshape(n_steps, m, width))
     dot, mul = _DOT, np.multiply
     stepwise = None  # logs of the step-by-step renormalisations of redone blocks
-    with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
-        start, last = 0, n_steps - 1
-        while start < last:
-            stop = min(start + every, last)
-            for prev, pt, cur, bt in zip(vs[start:stop], ps[start + 1:stop + 1], vs[start + 1:stop + 1],
-                                         bs[start + 1:stop + 1]):
-                dot(prev, step, pt)  # positional `out`: keyword parsing costs per step
-                mul(pt, bt, cur)
-            total = divisor[stop]
-            dot(vs[stop], sums, total)
-            if total.min() < _LOW:
-                alive = dot(vs[start], sums) > 0
-                if np.any((total < _LOW) & alive):
-                    stepwise = np.zeros(divisor.shape) if stepwise is None else stepwise
-                    for t in range(start + 1, stop + 1):
-                        dot(vs[t - 1], plain, ps[t])
-                        mul(ps[t], bs[t], vs[t])
-                        stepwise[t] = _renormalise(values[t])
-                    stepwise[stop] -= np.log(SCALE)
-                    total[...] = 1.0
-                    values[stop] *= SCALE
-                    start = stop
-                    continue
-                # A row that had died stays dead: only the floor was left in it.
-                dead = ~alive
-                values[start + 1:stop + 1][:, dead] = 0.0
-                products[start + 1:stop + 1][:, dead] = 0.0
-                total[dead] = 0.0
-            # A zero row stays zero (divided by `tiny`, not by 0).
-            np.maximum(total, tiny, out=total)
-            np.divide(1.0, total[..., None], out=inverse)
-            mul(values[stop], inverse, values[stop])
-            stops.append(stop)
-            start = stop
+    start, last = 0, n_steps - 1
+    while start < last:
+        stop = min(start + every, last)
+        for prev, pt, cur in zip(vs[start:stop], ps[start + 1:stop + 1], vs[start + 1:stop + 1]):
+            dot(prev, step, pt)  # positional `out`: keyword parsing costs per step
+            mul(pt, cur, cur)  # cur held b_t
+        total = divisor[stop]
+        dot(vs[stop], sums, total)
+        if total.min() < _LOW:
+            alive = dot(vs[start], sums) > 0
+            if np.any((total < _LOW) & alive):
+                stepwise = _redo(p, v, start, stop, trans, stepwise)
+                total[...] = 1.0
+                stops.append(stop)
+                start = stop
+                continue
+            # A row that had died stays dead: only the floor was left in it.
+            dead = ~alive
+            values[start + 1:stop + 1][:, dead] = 0.0
+            p[start + 1:stop + 1, ..., :k][:, dead] = 0.0
+            total[dead] = 0.0
+        # A zero row stays zero (divided by `tiny`, not by 0).
+        np.maximum(total, _TINY, out=total)
+        np.divide(1.0, total[..., None], out=inverse)
+        mul(values[stop], inverse, values[stop])
+        stops.append(stop)
+        start = stop
     log_scale = np.zeros(divisor.shape)
-    log_scale[stops] = np.log(divisor[stops])
+    with np.errstate(divide="ignore"):
+        log_scale[stops] = np.log(divisor[stops])
     if stepwise is not None:
         log_scale += stepwise
-    return pv, log_scale
+    return p, v, log_scale
+
+
+def _redo(p: np.ndarray, v: np.ndarray, start: int, stop: int, trans: np.ndarray,
+          stepwise: np.ndarray | None) -> np.ndarray:
+    """Recompute steps ``start + 1 .. stop`` of :func:`_recurse` renormalising at every step,
+    without the floor; returns the logs of the renormalisations (``(L, M, G)``, accumulated)."""
+    k = v.shape[-1] - 1
+    stepwise = np.zeros(v.shape[:-1]) if stepwise is None else stepwise
+    with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
+        # b_t back from v_t = p_t b_t (p_t carries the floor, so it is never zero): to the
+        # last bit or two, in a block that is being redone anyway.
+        b = v[start + 1:stop + 1] / p[start + 1:stop + 1]
+        plain = _step_matrix(trans, 0.0)
+        shape = (v.shape[1], -1)
+        for t in range(start + 1, stop + 1):
+            _DOT(v[t - 1].reshape(shape), plain, p[t].reshape(shape))
+            np.multiply(p[t], b[t - start - 1], out=v[t])
+            stepwise[t] = _renormalise(v[t, ..., :k])
+        stepwise[stop] -= np.log(SCALE)
+        v[stop, ..., :k] *= SCALE
+    return stepwise
+
+
+@cache
+def _group_sums(groups: int, k: int) -> np.ndarray:
+    """``(G (K+1), G)``: every group's sum of values, divided by :data:`SCALE`, in one dot."""
+    g = np.arange(groups)
+    sums = np.zeros((groups, k + 1, groups))
+    sums[g, :k, g] = 1.0 / SCALE
+    sums = sums.reshape(groups * (k + 1), groups)
+    sums.flags.writeable = False
+    return sums
 
 
 def _renormalise(row: np.ndarray, total: np.ndarray | None = None) -> np.ndarray:
@@ -225,12 +243,13 @@ def _flushed(trans: np.ndarray) -> np.ndarray:
 def _log_likelihood(v: np.ndarray, log_scale: np.ndarray, offset: np.ndarray, batch: Batch) -> np.ndarray:
     """Per sequence: what was divided out up to its last step, plus what is left there, plus the
     emissions' offsets. ``v (L, M, K)`` and ``log_scale (L, M)`` of the forward pass."""
-    m = np.arange(len(batch.lengths))
-    end = batch.lengths - 1
-    kept = np.where(batch.valid, log_scale, 0.0).sum(0)
-    with np.errstate(divide="ignore"):
-        left = np.log(v[end, m] @ np.ones(v.shape[-1]))
-    return kept + left + np.add.reduceat(offset, batch.starts)
+    left = v[batch.lengths - 1, np.arange(len(batch.lengths))] @ np.ones(v.shape[-1])
+    if left.min() > 0:
+        left = np.log(left)
+    else:
+        with np.errstate(divide="ignore"):
+            left = np.log(left)
+    return np.where(batch.valid, log_scale, 0.0).sum(0) + left + np.add.reduceat(offset, batch.starts)
 
 
 def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Batch
@@ -240,8 +259,8 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     b, offset = _scaled_emissions(log_b)
     k = log_b.shape[1]
     bt = np.take(b, batch.index, axis=0)[:, :, None]
-    pv, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], bt)
-    alpha = pv[1, :, :, 0, :k]
+    _, v, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], bt)
+    alpha = v[:, :, 0, :k]
     log_lik = _log_likelihood(alpha, log_scale[..., 0], offset, batch)
     with np.errstate(invalid="ignore"):
         alpha = alpha / (alpha @ np.ones(k))[..., None]
@@ -259,11 +278,12 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     v0 = bt[0, :, :, :k].copy()
     v0[:, 0] *= priors
     flushed = _flushed(trans)
-    pv, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), bt)
+    p, v, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), bt)
     # Straight into sample order: every sample's predicted_t = alpha_{t-1} A (priors at a
     # sequence's start), u_t, and alpha_t. The constant column comes along (contiguous rows
     # are much faster to work on) as a state of zero weight.
-    predicted, u, alpha = np.take(pv.reshape(-1, k + 1), batch.rows, axis=0)
+    predicted = np.take(p.reshape(-1, k + 1), batch.rows[0], axis=0)
+    u, alpha = np.take(v.reshape(-1, k + 1), batch.rows[::-1], axis=0)
     u[:, k] = 0.0
     predicted[batch.starts, :k] = priors
 
@@ -284,5 +304,5 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     ratio[batch.starts] = 0.0
     xi_sum = trans * (alpha[:-1].T @ ratio[1:])[:k, :k]
     gamma = gamma[:, :k]
-    log_lik = _log_likelihood(pv[1, :, :, 0, :k], log_scale[..., 0], offset, batch)
+    log_lik = _log_likelihood(v[:, :, 0, :k], log_scale[..., 0], offset, batch)
     return Posteriors(gamma, xi_sum, gamma[batch.starts], gamma[batch.starts + batch.lengths - 1], log_lik)
