@@ -31,7 +31,8 @@ def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> l
     for i, d in enumerate(out):
         if d.ndim != 2 or d.shape[0] < 1 or d.shape[1] < 1:
             raise ValueError(f"demonstration {i} has shape {d.shape}; expected (T, D) with T >= 1")
-        if not np.all(np.isfinite(d)):
+        # One sum settles it almost always (it is only inf or NaN if a value is, or it overflows).
+        if not np.isfinite(d.sum()) and not np.all(np.isfinite(d)):
             raise ValueError(f"demonstration {i} contains NaN or inf: remove or interpolate those samples")
     dims = {d.shape[1] for d in out}
     if len(dims) != 1:
@@ -123,7 +124,7 @@ class DemoSet:
         x = np.concatenate(demos)
         n, d = x.shape
         centre = np.full(n, 1.0 / n) @ x  # a matvec: numpy's mean over a long axis 0 is slow
-        upper = np.triu_indices(d)
+        upper = _upper(d)
         n_quad = len(upper[0])
         # Built feature by feature in (F, N) rows, contiguous: numpy is slow on short rows.
         rows = np.empty((n_quad + d + 1, n))
@@ -185,6 +186,13 @@ class DemoSet:
         second = sums[:, _symmetric_index(d)].reshape(k, d, d)
         second -= m0[:, :, None] * m0[:, None, :]
         return weight, m0 + self.centre, second
+
+
+@cache
+def _upper(d: int) -> tuple[np.ndarray, np.ndarray]:
+    a, b = np.triu_indices(d)
+    a.flags.writeable = b.flags.writeable = False
+    return a, b
 
 
 @cache

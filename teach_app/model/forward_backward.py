@@ -43,6 +43,7 @@ class Batch:
     starts: np.ndarray = field(init=False, repr=False)
     both: np.ndarray = field(init=False, repr=False)
     rows: np.ndarray = field(init=False, repr=False)
+    _workspace: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         lengths = np.asarray(self.lengths, dtype=np.int64)
@@ -53,6 +54,19 @@ class Batch:
         step = np.arange(lengths.sum()) - self.starts[seq]
         # Where every sample's forward and backward values sit in the recursion's (L, M, 2).
         self.rows = np.stack([(step * m + seq) * 2, ((lengths[seq] - 1 - step) * m + seq) * 2 + 1])
+
+    def workspace(self, groups: int, width: int) -> tuple[np.ndarray, np.ndarray, list, list]:
+        """Two ``(L, M, groups, width)`` buffers for :func:`_recurse` and lists of their
+        per-step ``(M, groups * width)`` views, made once per batch and shape: Baum-Welch runs
+        the same recursion every iteration, and building 2 L views costs as much as ~L/4 steps.
+        What a caller keeps from them must be copied before the next call."""
+        key = (groups, width)
+        if key not in self._workspace:
+            shape = (len(self.index), len(self.lengths), groups, width)
+            p, v = np.empty(shape), np.empty(shape)
+            flat = (len(self.index), len(self.lengths), groups * width)
+            self._workspace[key] = (p, v, list(p.reshape(flat)), list(v.reshape(flat)))
+        return self._workspace[key]
 
     @classmethod
     def from_lengths(cls, lengths: np.ndarray) -> Batch:
@@ -96,8 +110,8 @@ def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
     return step.reshape(groups * (k + 1), groups * (k + 1))
 
 
-def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENORMALISE_EVERY
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENORMALISE_EVERY,
+             workspace: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``v_t ~ (v_{t-1} @ A_g) * b_t`` for every sequence and every group ``g`` side by side.
 
     ``v0 (M, G, K)``, ``trans (G, K, K)``, ``b (L, M, G, K + 1) >= 0`` with ``b[..., K] = 1``
@@ -111,12 +125,18 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
     each step, so that the unnormalised value at step t is ``v_t exp(sum_{s <= t} log_scale_s)``.
     A block whose scale fell below ``_LOW`` where it had not been zero is recomputed
     renormalising at every step (without the floor), so only that block pays for it.
+    ``workspace``: :meth:`Batch.workspace` whose second buffer is ``b``, for its views.
     """
     n_steps, m, groups, k1 = b.shape
     k, width = k1 - 1, groups * k1
     step = _step_matrix(trans, FLOOR)
     sums = _group_sums(groups, k)
-    p, v = np.empty(b.shape), b
+    if workspace is None:
+        p, v = np.empty(b.shape), b
+        # Views made once: `v[t]` in the loop would build new ones at every step.
+        ps, vs = list(p.reshape(n_steps, m, width)), list(v.reshape(n_steps, m, width))
+    else:
+        p, v, ps, vs = workspace
     values = v[..., :k]
     p[0] = SCALE
     v[0, ..., k] = SCALE
@@ -125,8 +145,6 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
     divisor[0] = 1.0 / SCALE
     inverse = np.empty((m, groups, 1))
     stops = [0]
-    # Views made once: `v[t]` in the loop would build new ones at every step.
-    ps, vs = list(p.reshape(n_steps, m, width)), list(v.reshape(n_steps, m, width))
     dot, mul = _DOT, np.multiply
     stepwise = None  # logs of the step-by-step renormalisations of redone blocks
     start, last = 0, n_steps - 1
@@ -258,8 +276,9 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     of every sequence ``(M,)`` for emission log-densities ``log_b (N, K)`` of ``batch``."""
     b, offset = _scaled_emissions(log_b)
     k = log_b.shape[1]
-    bt = np.take(b, batch.index, axis=0)[:, :, None]
-    _, v, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], bt)
+    work = batch.workspace(1, k + 1)
+    bt = np.take(b, batch.index[..., None], axis=0, out=work[1])
+    _, v, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], bt, workspace=work)
     alpha = v[:, :, 0, :k]
     log_lik = _log_likelihood(alpha, log_scale[..., 0], offset, batch)
     with np.errstate(invalid="ignore"):
@@ -274,11 +293,12 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     # Backward, on every sequence reversed (all start at their last sample), for
     # u_t = beta_t * b_t: u_t = (u_{t+1} A^T) * b_t has the forward form with A^T, so both
     # passes run side by side as one recursion (groups 0 and 1).
-    bt = np.take(b, batch.both, axis=0)
+    work = batch.workspace(2, k + 1)
+    bt = np.take(b, batch.both, axis=0, out=work[1])
     v0 = bt[0, :, :, :k].copy()
     v0[:, 0] *= priors
     flushed = _flushed(trans)
-    p, v, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), bt)
+    p, v, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), bt, workspace=work)
     # Straight into sample order: every sample's predicted_t = alpha_{t-1} A (priors at a
     # sequence's start), u_t, and alpha_t. The constant column comes along (contiguous rows
     # are much faster to work on) as a state of zero weight.
