@@ -65,8 +65,10 @@ def test_the_one_start_loop_computes_what_the_batched_step_does(reach_model, for
         push = {120: np.array([0.05, -0.05]) * scale}
         one = rep.rollout(x0, 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
         ref = rep.rollout(x0[None], 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
+        # From 100 sd away the start offset is let go at the fastest allowed rate, at speeds
+        # ~10x the demonstrations': compare dx relative to its size there.
         np.testing.assert_allclose(one.x, ref.x[0], rtol=0, atol=1e-9 * scale)
-        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=1e-7, atol=1e-8 * scale)
         np.testing.assert_allclose(one.h, ref.h[0], rtol=0, atol=1e-9)
         np.testing.assert_allclose(one.kp, ref.kp[0], rtol=1e-9, atol=1e-6)
     assert Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **PAPER)._lean is None
@@ -141,6 +143,7 @@ def test_the_papers_form_stays_available(reach_model):
     demos, model = reach_model
     rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **PAPER)
     assert rep.position_target == "conditional" and rep.emission_weight == 1.0
+    assert not rep.start_offset and rep.frame_gain == "min"
     assert 0 < rep.kp_max < 1.0 / DT**2
     assert np.all(np.isfinite(rep.rollout(demos[0][0, :2], 200).x))
 
@@ -160,3 +163,23 @@ def test_perturbation_is_recovered_by_the_hmm_but_not_by_the_dmp(reach_model):
     hit = dmp.rollout(x0, 300, perturb=push)
     np.testing.assert_allclose(hit.s, free.s)
     assert np.abs(hit.x[100:200] - free.x[100:200]).max() > 0.03
+
+
+def test_a_start_offset_is_carried_and_let_go_at_the_goal(reach_model):
+    """A start moved 3 cm across the motion keeps its offset through the motion's middle (as the
+    demonstrations do) and still ends on the goal; without the start offset it has joined the
+    states' centres by then."""
+    demos, model = reach_model
+    goal = np.mean([d[-1, :2] for d in demos], 0)
+    x0 = demos[0][0, :2]
+    direction = demos[0][10, :2] - x0
+    across = np.array([-direction[1], direction[0]]) / np.linalg.norm(direction)
+    shifted = x0 + 0.03 * across
+    ref = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT).rollout(x0, 300)
+    for start_offset in (True, False):
+        rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, start_offset=start_offset)
+        ro = rep.rollout(shifted, 300)
+        middle = np.median((ro.x[50:100] - ref.x[50:100]) @ across)
+        assert np.linalg.norm(ro.x[-1] - goal) < 0.02, start_offset
+        # With it, the offset is still more than half there mid-motion; without, it is gone.
+        assert (middle > 0.015) if start_offset else (abs(middle) < 0.008), (start_offset, middle)

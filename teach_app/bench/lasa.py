@@ -23,6 +23,7 @@ from teach_app.model import (HMM, PAPER, Reproducer, direction_error, dtw_distan
 VARIANTS: dict[str, dict] = {
     "defaults": {},
     "paper": PAPER,
+    "defaults without start offset (emission weight 0.03)": {"start_offset": False, "emission_weight": 0.03},
     "paper, emission weight 0.03": {**PAPER, "emission_weight": 0.03},
     "mean target, emission weight 1": {"emission_weight": 1.0},
     "defaults without forward pull": {"forward_pull": False},

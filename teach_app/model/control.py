@@ -18,14 +18,23 @@ from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
 from teach_app.model.hmm import HMM
 from teach_app.model.lean_rollout import lean_layout, rollout_one
+from teach_app.model.start_offset import StartFrame, goal_distances
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
 PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0,
-         "forward_pull": False}
+         "forward_pull": False, "start_offset": False, "frame_gain": "min"}
 
 #: Default exponent on the position densities in the forward variable, chosen by measurement
-#: (README, "Paper's form vs the defaults").
-EMISSION_WEIGHT = 0.03
+#: (README, "Paper's form vs the defaults"): with one model (positions seen through the start
+#: offset, so on the demonstrations' distribution) and per frame when fusing landmark frames
+#: (under a new layout a frame sees positions off its demonstrations wherever it does not
+#: constrain the motion, so its densities must weigh little).
+EMISSION_WEIGHT = 0.1
+EMISSION_WEIGHT_FRAMES = 0.03
+
+#: Defaults of ``start_offset`` and ``frame_gain`` (README, "Paper's form vs the defaults").
+START_OFFSET = True
+FRAME_GAIN = "max"
 
 #: Default of ``forward_pull`` (README, "Paper's form vs the defaults").
 FORWARD_PULL = True
@@ -165,6 +174,14 @@ class Reproducer:
     forward_pull : the position term never pulls back against the desired velocity: it keeps
         the reproduction on the demonstrated path without holding it at the current states'
         centres (a false resting point when the forward variable lags).
+    start_offset : (one model) reproduce in a frame that carries the start point's offset from
+        the model's start (the forward variable's state centres at the start) and lets it go
+        as the reproduction approaches the goal (the centre of the state that ends the start's
+        chain), in proportion to the remaining distance: the demonstrations' own variability
+        is such an offset that shrinks to the goal. GMR and the forward variable see the
+        position minus the remaining offset; the frame's own velocity is added.
+    frame_gain : (landmark frames) the gain follows the frame that explains the position worst
+        ("max", default) or best ("min").
     goal_attractor : make the states where the demonstrations end (``HMM.finals``) stable
         attractors at their centre (METHOD.md section 3's "last state as an attractor").
     workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
@@ -173,13 +190,16 @@ class Reproducer:
     def __init__(self, model: HMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
                  controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
                  kv: float | None = None, position_target: str = "mean",
-                 emission_weight: float = EMISSION_WEIGHT, goal_attractor: bool = False,
-                 forward_pull: bool = FORWARD_PULL,
+                 emission_weight: float | None = None, goal_attractor: bool = False,
+                 forward_pull: bool = FORWARD_PULL, start_offset: bool = START_OFFSET,
+                 frame_gain: str = FRAME_GAIN,
                  workspace: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if controller not in ("extended", "basic"):
             raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
         if position_target not in ("conditional", "mean"):
             raise ValueError(f"position_target must be 'conditional' or 'mean', got {position_target!r}")
+        if frame_gain not in ("max", "min"):
+            raise ValueError(f"frame_gain must be 'max' or 'min', got {frame_gain!r}")
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.pos_dims, self.vel_dims = [int(i) for i in pos_dims], [int(i) for i in vel_dims]
@@ -196,10 +216,13 @@ class Reproducer:
                                  f"models {sorted(models)}, frames {sorted(frames or {})}")
         self.models = models
         self.frames = dict(frames)
+        if emission_weight is None:
+            emission_weight = EMISSION_WEIGHT if len(models) == 1 else EMISSION_WEIGHT_FRAMES
         if not 0.0 < emission_weight <= 1.0:
             raise ValueError(f"emission_weight must be in (0, 1], got {emission_weight}")
         self.emission_weight = float(emission_weight)
         self.forward_pull = bool(forward_pull)
+        self.start_offset, self.frame_gain = bool(start_offset), frame_gain
         self.kp_max = self._default_kp_max() if kp_max is None else float(kp_max)
         self._banks = [
             _StateBank.build(self.frames[name].model_to_world(m, self.pos_dims, self.vel_dims),
@@ -207,11 +230,17 @@ class Reproducer:
                              _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
                              self.emission_weight, self.dt if goal_attractor else None)
             for name, m in models.items()]
+        self._offset = self.start_offset and len(self._banks) == 1
+        bank, first = self._banks[0], next(iter(models.values()))
+        if self._offset:
+            self._to_goal = goal_distances(bank.mu_x, bank.trans, getattr(first, "finals", None))
+            # The offset is let go no faster than the forward variable leaves a state (a far start
+            # would otherwise drop it in a few steps, at a huge frame velocity).
+            self._max_drop = float(np.mean(1.0 - np.diag(bank.trans)))
         fits = (len(self._banks) == 1 and controller == "extended" and position_target == "mean" and kv is None)
-        self._lean = lean_layout(self._banks[0], _PRED_FLOOR) if fits else None
+        self._lean = lean_layout(bank, _PRED_FLOOR, self._to_goal if self._offset else None) if fits else None
         # The speed below which the desired velocity is taken as "stopping" (forward_pull):
         # a fifth of the fastest state's mean speed.
-        first = next(iter(models.values()))
         self._speed_ref = 0.2 * float(np.linalg.norm(first.means[:, self.vel_dims], axis=1).max()) + 1e-12
 
     def _default_kp_max(self) -> float:
@@ -249,12 +278,13 @@ class Reproducer:
         kps = np.zeros((n_steps + 1, b))
         step = self._single_step if len(self._banks) == 1 else self._fused_step
         hs: list[np.ndarray | None] = [None] * len(self._banks)
+        start = StartFrame.at(self._banks[0], x, self._to_goal) if self._offset else None
         extended = self.controller == "extended"
         dt, kv, kp_max = self.dt, self.kv, self.kp_max
         for t in range(n_steps + 1):
             if t in perturb:
                 x = x + perturb[t]
-            vel, pos, fraction, hs = step(x, dx, hs)
+            vel, pos, fraction, hs = step(x, dx, hs, start)
             if not extended:
                 dx = vel
             xs[t], dxs[t], hs_out[t] = x, dx, hs[0]
@@ -275,9 +305,13 @@ class Reproducer:
 
     def _lean_rollout(self, x0: np.ndarray, dx0: np.ndarray, n_steps: int, perturb: dict) -> Rollout:
         p = len(x0)
+        offset = {}
+        if self._offset:
+            f = StartFrame.at(self._banks[0], x0[None], self._to_goal)
+            offset = dict(delta=f.delta[0], inv_r0=float(f.inv_r0[0]), max_drop=self._max_drop)
         x, dx, h, kp = rollout_one(self._lean, x0, dx0, n_steps, dt=self.dt, kp_max=self.kp_max,
                                    speed_ref=self._speed_ref if self.forward_pull else None,
-                                   perturb={t: v.reshape(p) for t, v in perturb.items()})
+                                   perturb={t: v.reshape(p) for t, v in perturb.items()}, **offset)
         return Rollout(x, dx, h, kp)
 
     def _correction(self, err: np.ndarray, vel: np.ndarray) -> np.ndarray:
@@ -291,11 +325,22 @@ class Reproducer:
         fade = speed2 / (speed2 + self._speed_ref**2)
         return err - (fade * np.minimum(along, 0.0))[:, None] * vel
 
-    def _single_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None]):
+    def _single_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None], start: StartFrame | None = None):
         bank = self._banks[0]
-        h, state_vel, like = bank.weights(x, hs[0])
+        h, state_vel, like = bank.weights(x if start is None else x - start.shift, hs[0])
         vel = np.matmul(h[:, None, :], state_vel)[:, 0]
         pos = np.matmul(h[:, None, :], self._state_positions(bank, dx))[:, 0]
+        if start is not None:
+            # The offset left is the share of the distance to the goal still to go under the
+            # forward variable, never growing back; the frame's own motion adds its velocity.
+            left = h @ self._to_goal
+            left *= start.inv_r0
+            np.minimum(start.s, left, out=left)
+            np.maximum(left, start.s - self._max_drop, out=left)
+            vel += ((left - start.s) / self.dt)[:, None] * start.delta
+            start.s = left
+            start.shift = left[:, None] * start.delta
+            pos += start.shift
         return vel, pos, _gain_fraction(bank, like), [h]
 
     def _state_positions(self, bank: _StateBank, dx: np.ndarray) -> np.ndarray:
@@ -303,9 +348,10 @@ class Reproducer:
             return (dx @ bank.w_dx + bank.c_dx).reshape(len(dx), -1, dx.shape[1])
         return np.broadcast_to(bank.mu_x, (len(dx),) + bank.mu_x.shape)
 
-    def _fused_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None]):
+    def _fused_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None], start: None = None):
         """Every frame's GMR as a Gaussian in the world, fused by a product of Gaussians. The gain
-        follows the frame that explains the position best (the smallest fraction)."""
+        follows the frame that explains the position worst (``frame_gain="max"``: any frame's
+        constraint missed pulls back) or best ("min")."""
         vel_means, vel_covs, pos_means, pos_covs, fractions, new_h = [], [], [], [], [], []
         for bank, h_prev in zip(self._banks, hs):
             h, state_vel, like = bank.weights(x, h_prev)
@@ -320,7 +366,8 @@ class Reproducer:
             new_h.append(h)
         vel, _ = product(np.stack(vel_means, 1), np.stack(vel_covs, 1))
         pos, _ = product(np.stack(pos_means, 1), np.stack(pos_covs, 1))
-        return vel, pos, np.min(fractions, axis=0), new_h
+        gain = np.max if self.frame_gain == "max" else np.min
+        return vel, pos, gain(fractions, axis=0), new_h
 
 
 def _goal_attractor(a: np.ndarray, b: np.ndarray, cov: np.ndarray, mu_x: np.ndarray, cov_x: np.ndarray,

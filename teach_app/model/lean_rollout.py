@@ -1,18 +1,21 @@
 """The rollout of one start point with the default controller, arranged for a minimum of numpy calls.
 
 A control step on one start point is a few dozen small vector operations, so its cost is the
-per-call overhead of numpy (~0.5 us each), not arithmetic. This loop computes exactly what
+per-call overhead of numpy (~0.5 us each), not arithmetic. This loop computes what
 :meth:`Reproducer.rollout` computes for one start point with the extended controller, the
-"mean" position target and ``kv = 1/dt`` (the defaults), in about a dozen calls per step:
+"mean" position target and ``kv = 1/dt`` (the defaults; with or without the start offset) in
+about a dozen calls per step:
 
-- one matmul gives, for every state, the whitened position ``z_k = L_k^T (x - mu_k)`` (whose
-  squared norm is the position log-density), the state's velocity estimate ``E[dx | x]``, its
-  centre and a constant 1, from ``[x, 1]``;
+- one matmul of ``[x, delta, 1, s]`` (position, start offset, constant, offset share) gives, for
+  every state, the whitened position ``z_k = L_k^T (x - s delta - mu_k)`` (whose squared norm is
+  the position log-density), the state's velocity estimate ``E[dx | x - s delta]``, its centre,
+  its distance to the goal, and ``(x - s delta) . delta``;
 - one matmul sums the weighted squared norms per state, with the log-normaliser;
-- one matmul of the unnormalised weights gives ``[sum h, sum h E[dx|x], sum h mu]``, so the
-  weights' sum comes with the weighted sums;
-- the controller's update of ``(dx, x)`` is linear in ``[vel, pos, x]`` with scalar
-  coefficients worked out in Python floats, so one (2, 3) @ (3, P) matmul applies it.
+- one matmul of the (unnormalised) forward variable gives its sum and the weighted sums of
+  everything per state, so normalising is a division of Python floats;
+- the controller's update of ``(dx, x)`` is linear in ``[V, P, x, delta]`` (the weighted sums
+  of the velocities and centres, the position, the offset) with scalar coefficients worked
+  out in Python floats, so one (2, 4) @ (4, P) matmul applies it.
 
 Nothing here is factorised or inverted: :func:`lean_layout` rearranges the precomputed bank.
 """
@@ -25,90 +28,120 @@ from dataclasses import dataclass
 import numpy as np
 
 #: Outside this range the weighted log-densities are shifted by their maximum before ``exp``
-#: (far start points); inside, the shift would cancel in the normalisation, and the weights'
-#: sum stays within [e^-5 * floor, e^20], whose reciprocal is finite.
+#: (far start points); inside, the shift would cancel in the normalisation.
 _EXP_LOW, _EXP_HIGH = -5.0, 20.0
-#: Beyond this the weighted sums are normalised before the controller's products of them.
-_SUM_RANGE = 1e100
+#: The forward variable is rescaled when its sum leaves this range (not at every step: the
+#: scale cancels in every ratio, and within it the prediction floor stays a normal float).
+_SUM_RANGE = 1e6
 
 
 @dataclass
 class LeanLayout:
-    """A state bank rearranged for :func:`rollout_one`.
+    """A state bank rearranged for :func:`rollout_one`; columns of ``w (2P + 2, C)``:
 
-    ``w (P+1, K P + 1 + K (2P + 1))`` maps ``[x, 1]`` to the whitened positions, a constant 1
-    and, per state, ``[1, E[dx | x] (P), mu^x (P)]``; ``s (K P + 1, K)`` sums the squared
-    whitened coordinates per state times ``-beta/2`` and adds ``beta log|...|`` (the
-    normaliser) through the constant; ``trans (K, K)`` is the transition matrix plus the
-    prediction floor (the forward variable's rows are rescaled, never normalised, and
-    ``h A + f sum(h) = (h (A + f))``).
+    ``[z_1 .. z_K (K P) | 1 | (x - s delta) . delta | per state: to_goal, 1, mu . delta,
+    E[dx | x] (P), mu (P)]``, rows ``[x (P), delta (P), 1, s]``; the rows and columns that
+    depend on the start offset ``delta`` are filled per rollout by :func:`_with_offset`.
+    ``s (K P + 1, K)`` sums the squared whitened coordinates per state times ``-beta/2`` and adds
+    ``beta log|...|`` (the normaliser) through the constant; ``trans (K, K)`` is the transition
+    matrix plus the prediction floor (``h (A + f) = h A + f sum(h)``: the floor relative to the
+    forward variable's sum, as in the batched step).
     """
 
     w: np.ndarray
     s: np.ndarray
     priors: np.ndarray
     trans: np.ndarray
+    mu_x: np.ndarray
     n_states: int
     n_pos: int
     beta: float
     l_max: float
     inv_range: float
 
+    @property
+    def _zp(self) -> int:
+        return self.n_states * self.n_pos + 1
 
-def lean_layout(bank, floor: float) -> LeanLayout:
-    """Rearrange a control bank (``control._StateBank``) for :func:`rollout_one`."""
+
+def lean_layout(bank, floor: float, to_goal: np.ndarray | None = None) -> LeanLayout:
+    """Rearrange a control bank (``control._StateBank``) for :func:`rollout_one`;
+    ``to_goal (K,)`` is each state's distance to its goal (start offset), else zeros."""
     k, p = bank.mu_x.shape
     w_x = bank.w_x.reshape(p, k, 2, p)
     c_x = bank.c_x.reshape(k, 2, p)
-    zp = k * p
-    w = np.zeros((p + 1, zp + 1 + k * (2 * p + 1)))
-    w[:p, :zp] = w_x[:, :, 0].reshape(p, zp)
-    w[p, :zp] = c_x[:, 0].reshape(zp)
-    w[p, zp] = 1.0
-    tail = np.zeros((p + 1, k, 2 * p + 1))
-    tail[p, :, 0] = 1.0
-    tail[:p, :, 1:p + 1] = w_x[:, :, 1]
-    tail[p, :, 1:p + 1] = c_x[:, 1]
-    tail[p, :, p + 1:] = bank.mu_x
-    w[:, zp + 1:] = tail.reshape(p + 1, -1)
+    zp = k * p + 1
+    one = 2 * p
+    w = np.zeros((2 * p + 2, zp + 1 + k * (2 * p + 3)))
+    w[:p, :zp - 1] = w_x[:, :, 0].reshape(p, zp - 1)
+    w[one, :zp - 1] = c_x[:, 0].reshape(zp - 1)
+    w[one, zp - 1] = 1.0
+    tail = np.zeros((2 * p + 2, k, 2 * p + 3))
+    tail[one, :, 0] = 0.0 if to_goal is None else to_goal
+    tail[one, :, 1] = 1.0
+    tail[:p, :, 3:p + 3] = w_x[:, :, 1]
+    tail[one, :, 3:p + 3] = c_x[:, 1]
+    tail[one, :, p + 3:] = bank.mu_x
+    w[:, zp + 1:] = tail.reshape(2 * p + 2, -1)
     beta = bank.emission_weight
-    s = np.zeros((zp + 1, k))
-    s[np.arange(zp), np.repeat(np.arange(k), p)] = -0.5 * beta
-    s[zp] = beta * bank.log_norm
-    return LeanLayout(w=w, s=s, priors=bank.priors + floor, trans=bank.trans + floor, n_states=k, n_pos=p,
-                      beta=beta, l_max=bank.l_max, inv_range=bank.inv_range)
+    s = np.zeros((zp, k))
+    s[np.arange(zp - 1), np.repeat(np.arange(k), p)] = -0.5 * beta
+    s[zp - 1] = beta * bank.log_norm
+    return LeanLayout(w=w, s=s, priors=bank.priors + floor, trans=bank.trans + floor, mu_x=bank.mu_x.copy(),
+                      n_states=k, n_pos=p, beta=beta, l_max=bank.l_max, inv_range=bank.inv_range)
+
+
+def _with_offset(lay: LeanLayout, delta: np.ndarray) -> np.ndarray:
+    """``w`` for a rollout with start offset ``delta (P,)``."""
+    k, p, zp = lay.n_states, lay.n_pos, lay._zp
+    w = lay.w.copy()
+    w[:p, zp] = delta
+    tail = w[:, zp + 1:].reshape(2 * p + 2, k, 2 * p + 3)
+    tail[2 * p, :, 2] = lay.mu_x @ delta
+    # GMR sees x - s delta: the share's row is minus delta through the position rows.
+    w[2 * p + 1] = -delta @ w[:p]
+    return w
 
 
 def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, *, dt: float, kp_max: float,
-                speed_ref: float | None, perturb: Mapping[int, np.ndarray]
+                speed_ref: float | None, perturb: Mapping[int, np.ndarray], delta: np.ndarray | None = None,
+                inv_r0: float = 0.0, max_drop: float = 0.0
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``x (n+1, P)``, ``dx (n+1, P)``, ``h (n+1, K)`` (normalised) and ``kp (n+1,)`` of one
     reproduction with the extended controller, mean target and ``kv = 1/dt``.
 
-    ``speed_ref`` is the forward pull's reference speed (None: no forward pull).
+    ``speed_ref`` is the forward pull's reference speed (None: no forward pull). With a start
+    offset ``delta (P,)`` (``start_offset.StartFrame``), ``inv_r0`` is 1 / the expected distance to
+    the goal at the start and ``max_drop`` the most the offset's share may fall per step.
     """
-    k, p = lay.n_states, lay.n_pos
-    zp = k * p + 1
-    # buf = [sum h | sum h vel (P) | sum h pos (P) | x (P) | 1]: [x, 1] feeds the first matmul,
-    # [vel, pos, x] the controller's, and the weighted sum lands in front of x.
-    buf = np.empty(3 * p + 2)
-    buf[2 * p + 1:3 * p + 1] = x0
-    buf[-1] = 1.0
-    xa, vpx, x_now = buf[2 * p + 1:], buf[1:3 * p + 1].reshape(3, p), buf[2 * p + 1:3 * p + 1]
-    head, vel = buf[:2 * p + 1], buf[1:p + 1]
+    k, p, zp = lay.n_states, lay.n_pos, lay._zp
+    offset = delta is not None
+    delta = np.zeros(p) if delta is None else np.asarray(delta, dtype=np.float64)
+    w = _with_offset(lay, delta) if offset else lay.w
+    dd = float(delta @ delta)
+    # buf = [sum h to_goal, sum h, P . delta | V (P) | P (P) | x (P) | delta (P) | 1 | s]: the
+    # first matmul reads [x, delta, 1, s], the controller's [V, P, x, delta], and the weighted
+    # sums land in front of them.
+    buf = np.empty(4 * p + 5)
+    head, rows = buf[:2 * p + 3], buf[3:4 * p + 3].reshape(4, p)
+    xa, x_now, vel = buf[2 * p + 3:], buf[2 * p + 3:3 * p + 3], buf[3:p + 3]
+    x_now[:] = x0
+    buf[3 * p + 3:4 * p + 3] = delta
+    buf[-2], buf[-1] = 1.0, 1.0
     state = np.empty((n_steps + 1, 2, p))    # [dx, x] per step
     state[0, 0], state[0, 1] = dx0, x0
     hs = np.empty((n_steps + 1, k))
     kps = [0.0] * (n_steps + 1)
-    coef = np.empty((2, 3))
-    w, s_mat, trans, beta = lay.w, lay.s, lay.trans, lay.beta
+    coef = np.empty((2, 4))
+    s_mat, trans, beta = lay.s, lay.trans, lay.beta
     l_max, inv_range = lay.l_max, lay.inv_range
     ref2 = None if speed_ref is None else speed_ref * speed_ref
     # Every intermediate has its buffer, every view of one is taken once, and np.dot(out=)
     # is used for its lower overhead than matmul's on vectors this small.
     s = np.empty(w.shape[1])
-    z, tail = s[:zp], s[zp:].reshape(k, 2 * p + 1)
+    z, tail = s[:zp], s[zp + 1:].reshape(k, 2 * p + 3)
     z2, log_n = np.empty(zp), np.empty(k)
+    share, c1 = 1.0, 0.0
     hs[0] = lay.priors
     for t in range(n_steps + 1):
         if t in perturb:
@@ -120,33 +153,47 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
         top = max(log_n.tolist())
         if not _EXP_LOW < top < _EXP_HIGH:
             log_n -= top
-        h = hs[t]
         if t:
-            np.dot(hs[t - 1], trans, out=h)
+            h_prev, h = h, hs[t]
+            np.dot(h_prev, trans, out=h)
+        else:
+            h = hs[0]
         h *= np.exp(log_n, out=log_n)
         np.dot(h, tail, out=head)
-        total = float(buf[0])
+        to_go, total, pd = buf[:3].tolist()
         fraction = min(max((l_max - top / beta) * inv_range, 0.0), 1.0)
         kp = kp_max * fraction
         kps[t] = kp
-        h *= 1.0 / total
         if not 1.0 / _SUM_RANGE < total < _SUM_RANGE:
-            head *= 1.0 / total
-            total = 1.0
+            h *= 1.0 / total
         if t == n_steps:
             break
+        inv_t = 1.0 / total
+        if offset:
+            # The share of the offset left follows the distance to the goal still to go, never
+            # growing back and falling at most max_drop per step; its change is a velocity.
+            xd = float(s[zp]) + share * dd  # x . delta
+            new = max(min(share, to_go * inv_t * inv_r0), share - max_drop)
+            c1, share = (new - share) / dt, new
+            buf[-1] = share
         g = dt * kp
-        # Coefficients on [sum h vel, sum h pos, x]; the pull's part against vel is removed.
         pull = 0.0
         if ref2 is not None:
-            vv, vp, vx = np.dot(vpx, vel).tolist()
-            along = (vp / total - vx) / total
+            # vel = V/T + c1 delta and err = P/T - x + s delta: their products from V's.
+            vv, vp, vx, vd = np.dot(rows, vel).tolist()
+            speed2 = vv * inv_t * inv_t
+            along = (vp * inv_t - vx + share * vd) * inv_t
+            if offset:
+                speed2 += c1 * (2.0 * vd * inv_t + c1 * dd)
+                along += c1 * (pd * inv_t - xd + share * dd)
             if along < 0.0:
-                pull = along / (vv / (total * total) + ref2)
-        a = (1.0 - g * pull) / total
-        coef[0, 0], coef[0, 1], coef[0, 2] = a, g / total, -g
-        coef[1, 0], coef[1, 1], coef[1, 2] = dt * a, dt * g / total, 1.0 - dt * g
+                pull = along / (speed2 + ref2)
+        a = 1.0 - g * pull
+        e = a * c1 + g * share if offset else 0.0
+        coef[0, 0], coef[0, 1], coef[0, 2], coef[0, 3] = a * inv_t, g * inv_t, -g, e
+        coef[1, 0], coef[1, 1], coef[1, 2], coef[1, 3] = dt * a * inv_t, dt * g * inv_t, 1.0 - dt * g, dt * e
         out = state[t + 1]
-        np.dot(coef, vpx, out=out)
+        np.dot(coef, rows, out=out)
         np.copyto(x_now, out[1])
+    hs /= hs.sum(1, keepdims=True)
     return state[:, 1], state[:, 0], hs, np.array(kps)
