@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teach_app.bench._synthetic import DT, alternatives, landmark_layout, reaching, two_landmarks
+from teach_app.bench._synthetic import DT, alternatives, reaching, two_landmarks
+from teach_app.bench.fidelity import landmark_cases, landmark_errors
 from teach_app.model import HMM, PAPER, Reproducer, TaskFrame, select_n_states
 from teach_app.model.dmp import DMP
 
@@ -116,18 +117,10 @@ def frame_demos(data, name):
 
 
 def test_two_landmarks_moved_the_reproduction_follows_them():
-    data = two_landmarks(6, seed=0)
-    models = {name: HMM(12).fit(frame_demos(data, name)) for name in "AB"}
-    rng = np.random.default_rng(5)
-    errors = []
-    for _ in range(4):
-        layout = landmark_layout(rng)
-        rep = Reproducer(models, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT,
-                         frames={n: TaskFrame(*layout[n]) for n in "AB"})
-        ro = rep.rollout(rng.normal(0, 0.01, 2), 400)
-        errors.append((np.linalg.norm(ro.x - layout["A"][0], axis=1).min(), np.linalg.norm(ro.x[-1] - layout["B"][0])))
-    errors = np.array(errors)
-    assert np.all(errors[:, 0] < 0.03) and np.all(errors[:, 1] < 0.02), errors
+    # Layouts within the demonstrated range (the bench's), K = 12 per frame.
+    models, inside, _ = landmark_cases()
+    to_a, to_b = landmark_errors(models[12], inside[:5], {})
+    assert np.all(to_a < 0.02) and np.all(to_b < 0.02), (to_a, to_b)
 
 
 def test_frames_must_match_models():
