@@ -2,11 +2,14 @@
 
 All sequences (padded to a common length) and both passes advance together: the backward pass
 runs on the reversed sequences in the same form as the forward one, side by side with it, so
-every time step is two numpy calls (a 2-D ``dot`` and a multiply) on one ``(M, 2K)`` block,
-whatever the number of demonstrations. The vectors are
-renormalised every few steps rather than every step, keeping the log of what was divided out
-(the log-likelihood); a block whose scale fell too low is recomputed with renormalisation at
-every step, so no sequence length or distance underflows.
+every time step is two numpy calls (a 2-D ``dot`` with a block-diagonal matrix and a
+multiply) on one ``(M, 2 (K + 1))`` block, whatever the number of demonstrations. The extra
+column per pass is a constant that adds a tiny floor to every value at every step, so that
+no value ever becomes a subnormal float (those make every later operation on them ~100x
+slower). Rows are renormalised every 32 steps rather than every step, keeping the log of
+what was divided out (the log-likelihood); a block whose scale fell too low is recomputed
+with renormalisation at every step and without the floor, so no sequence length or distance
+underflows and the floor never matters. Posteriors are then formed directly in sample order.
 """
 
 from __future__ import annotations
@@ -16,9 +19,9 @@ from functools import cache
 
 import numpy as np
 
-#: Entries of a row-normalised product, of a transition matrix or of a scaled emission below
-#: this are set to zero: they cannot matter at float64 precision, and products of three of them
-#: would otherwise decay into subnormal numbers, which make every matmul ~10x slower.
+#: Entries of a transition matrix, of a scaled emission (relative to the sample's best state)
+#: or of a posterior below this are set to zero: they cannot matter at float64 precision, and
+#: products of them would otherwise decay into subnormal numbers.
 FLUSH = 1e-100
 _LOG_FLUSH = float(np.log(FLUSH))
 _TINY = float(np.finfo(float).tiny)
@@ -80,18 +83,20 @@ class Batch:
         return cls(lengths, index, reverse, valid)
 
 
-#: Steps between renormalisations. A scale can only underflow within a block if each of its
-#: steps loses a factor of about 1e-8, which a detected fallback then handles.
+#: Steps between renormalisations. A block is only recomputed step by step if it lost more
+#: than ``_LOW``, about 1e-6 per step on average: rare on real data (none in a whole fit of
+#: the benchmark's or the tests' demonstrations), and then only that block pays for it.
 RENORMALISE_EVERY = 32
 _LOW = 1e-200
 #: Rows are renormalised to sum to this rather than to one, so that a forward row (at most
-#: this) times a backward row (which can grow by up to K per step) stays far from overflow,
-#: while a row can lose 250 orders of magnitude in a block before :data:`FLOOR` matters.
+#: this) times a backward row (which can grow by up to K per step, K^32 in a block) stays far
+#: from overflow, and a row that is not recomputed stays above ``SCALE * _LOW = 1e-100``.
 SCALE = 1e100
 #: Added to every value at every step (through a constant column in the recursion's matrix):
 #: no value can then decay into a subnormal float, which would make every matmul and multiply
-#: touching it ~100x slower. Rows stay above ``SCALE * _LOW = 1e-150`` in a block that is
-#: not recomputed, so the floor is below 1e-48 of any row. It never revives a row that died.
+#: touching it ~100x slower. Rows of a block that is not recomputed stay above 1e-100, so the
+#: floor is below 1e-98 of any row (the level :data:`FLUSH` already neglects); a recomputed
+#: block goes without it, and a row that died is kept at zero.
 FLOOR = 1e-200
 #: ``np.dot`` without its ``__array_function__`` dispatch (NEP 18's ``_implementation``), a
 #: Python-level call that would cost about as much as the small product itself.
