@@ -148,7 +148,6 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
     np.multiply(v0, SCALE, out=values[0])
     divisor = np.ones((n_steps, m, groups))
     divisor[0] = 1.0 / SCALE
-    inverse = np.empty((m, groups, 1))
     stops = [0]
     dot, mul = _DOT, np.multiply
     stepwise = None  # logs of the step-by-step renormalisations of redone blocks
@@ -173,10 +172,9 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
             values[start + 1:stop + 1][:, dead] = 0.0
             p[start + 1:stop + 1, ..., :k][:, dead] = 0.0
             total[dead] = 0.0
-        # A zero row stays zero (divided by `tiny`, not by 0).
-        np.maximum(total, _TINY, out=total)
-        np.divide(1.0, total[..., None], out=inverse)
-        mul(values[stop], inverse, values[stop])
+        # A zero row stays zero (divided by `tiny`, not by 0); other totals are above _LOW.
+        total += _TINY
+        np.divide(values[stop], total[..., None], out=values[stop])
         stops.append(stop)
         start = stop
     log_scale = np.zeros(divisor.shape)
@@ -320,7 +318,8 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     # can overflow or fall into subnormals. In sample order the previous step of a sample is
     # the row before it, except at a sequence's start.
     gamma = predicted * u
-    gamma *= (1.0 / np.maximum(gamma @ np.ones(k + 1), tiny))[:, None]
+    # (+ tiny: a dead row stays zero, and a sum above 1e-200 changes by less than 1e-107.)
+    gamma /= (gamma @ np.ones(k + 1) + tiny)[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
     np.putmask(gamma, gamma < FLUSH, 0.0)
