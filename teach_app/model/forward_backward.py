@@ -317,14 +317,15 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     # factor between 1e-200 and 1e200 (predicted carries the floor), where u_t / normaliser
     # can overflow or fall into subnormals. In sample order the previous step of a sample is
     # the row before it, except at a sequence's start.
-    gamma = predicted * u
+    # (In the gathered arrays' own memory: the working set stays within the cache.)
+    gamma = np.multiply(predicted, u, out=u)
     # (+ tiny: a dead row stays zero, and a sum above 1e-200 changes by less than 1e-107.)
     gamma /= (gamma @ np.ones(k + 1) + tiny)[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
     np.putmask(gamma, gamma < FLUSH, 0.0)
     # Where nothing was predicted (a dead row, a zero prior) gamma is zero too.
-    ratio = gamma / np.maximum(predicted, tiny, out=predicted)
+    ratio = np.divide(gamma, np.maximum(predicted, tiny, out=predicted), out=predicted)
     ratio[batch.starts] = 0.0
     xi_sum = trans * (alpha[:-1].T @ ratio[1:])[:k, :k]
     gamma = gamma[:, :k]
