@@ -114,7 +114,7 @@ class HMM:
     def posteriors(self, demos: Sequence[np.ndarray]) -> list[np.ndarray]:
         """State posteriors ``gamma`` of every demonstration, a list of ``(T_m, K)``."""
         data = self._pack(demos)
-        return data.split(self._expect(data).gamma)
+        return data.split(np.ascontiguousarray(self._expect(data).gamma))
 
     def bic(self, demos: Sequence[np.ndarray]) -> float:
         """``-2 log L + n_params log N`` with N the number of samples."""
