@@ -58,7 +58,7 @@ def test_strokes_quick_writes_results_table_and_figures(tmp_path, capsys):
     # The two strokes differ where it matters: the topspin rises through the ball, the drive is flat.
     assert r["impact"]["topspin"]["demonstration"]["velocity"]["mean"][2] > 0.3
     assert abs(r["impact"]["drive"]["demonstration"]["velocity"]["mean"][2]) < 0.15
-    assert {"default", "emission_weight=0.1", "paper"} <= set(r["variants"])
+    assert {"default", "no start offset", "paper"} <= set(r["variants"])
     assert set(r["chains"]["states"]) == {"topspin", "drive"}
     _check_files(tmp_path, ["strokes_trajectories.svg", "strokes_state_graph.svg", "strokes_poles.svg",
                             "strokes_bic.svg", "strokes_forward_variable.svg"])

@@ -27,9 +27,9 @@ from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
 from teach_app.training_data import FrameData, training_data
 
-#: Reproducer options measured: the defaults (whatever they are), emission weight 0.1, and
-#: the paper's exact form.
-VARIANTS = {"default": {}, "emission_weight=0.1": {"emission_weight": 0.1}, "paper": dict(PAPER)}
+#: Reproducer options measured: the defaults (whatever they are), the gain following the
+#: best-explaining frame (the previous default), and the paper's exact form.
+VARIANTS = {"default": {}, "frame_gain=min": {"frame_gain": "min"}, "paper": dict(PAPER)}
 #: The issue's target: the spoon passes within this of the plate and ends within it of the mouth.
 TARGET = 0.02
 N_STATES = 4

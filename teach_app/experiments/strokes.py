@@ -29,9 +29,9 @@ from teach_app.poses import pose_to_matrix
 from teach_app.session import Session
 from teach_app.training_data import FrameData, frame_data, orientations, rotation_vectors
 
-#: Reproducer options measured: the defaults (whatever they are), emission weight 0.1, and
-#: the paper's exact form.
-VARIANTS = {"default": {}, "emission_weight=0.1": {"emission_weight": 0.1}, "paper": dict(PAPER)}
+#: Reproducer options measured: the defaults (whatever they are), the previous defaults (no
+#: start offset, emission weight 0.03), and the paper's exact form.
+VARIANTS = {"default": {}, "no start offset": {"start_offset": False, "emission_weight": 0.03}, "paper": dict(PAPER)}
 #: A transition above this is an edge of the state graph (the paper's Fig. 5).
 EDGE = 0.1
 
