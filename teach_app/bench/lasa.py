@@ -25,7 +25,7 @@ VARIANTS: dict[str, dict] = {
     "paper": PAPER,
     "defaults without start offset (emission weight 0.03)": {"start_offset": False, "emission_weight": 0.03},
     "paper, emission weight 0.03": {**PAPER, "emission_weight": 0.03},
-    "mean target, emission weight 1": {"emission_weight": 1.0},
+    "defaults, emission weight 1": {"emission_weight": 1.0},
     "defaults without forward pull": {"forward_pull": False},
     "defaults + goal attractor": {"goal_attractor": True},
     "basic controller": {"controller": "basic"},

@@ -74,6 +74,10 @@ class _StateBank:
     l_min: float              # worst over the workspace
     inv_range: float          # 1 / (l_max - l_min)
     emission_weight: float = 1.0  # exponent on the position densities in the forward variable
+    trans_floored: np.ndarray | None = None  # trans + the prediction floor
+
+    def __post_init__(self) -> None:
+        self.trans_floored = self.trans + _PRED_FLOOR
 
     @classmethod
     def build(cls, model: HMM, pos: list[int], vel: list[int], l_range: tuple[float, float],
@@ -114,8 +118,8 @@ class _StateBank:
         if self.emission_weight != 1.0:
             log_n *= self.emission_weight
         like = np.exp(log_n, out=log_n)
-        h = np.repeat(self.priors[None], b, 0) if h_prev is None else h_prev @ self.trans
-        h += _PRED_FLOOR
+        # h_prev sums to one, so h_prev (A + f) = h_prev A + f: the floor comes with the product.
+        h = np.repeat(self.priors[None] + _PRED_FLOOR, b, 0) if h_prev is None else h_prev @ self.trans_floored
         h *= like
         h /= h.sum(1)[:, None]
         return h, s[:, :, 1], top
@@ -207,6 +211,7 @@ class Reproducer:
             raise ValueError("pos_dims and vel_dims must have the same length")
         self.dt, self.controller, self.position_target = float(dt), controller, position_target
         self.kv = 1.0 / self.dt if kv is None else float(kv)
+        self._kv_default = kv is None
         if isinstance(model, HMM):
             models, frames = {"world": model}, {"world": TaskFrame.identity(len(self.pos_dims))}
         else:
@@ -294,7 +299,12 @@ class Reproducer:
                 kp = kp_max * fraction
                 kps[t] = kp
                 # Semi-implicit Euler: with kv = 1/dt and kp = 0 this is exactly the basic one.
-                dx = dx + dt * ((vel - dx) * kv + self._correction(pos - x, vel) * kp[:, None])
+                correction = self._correction(pos - x, vel)
+                if self._kv_default:  # dx + dt (vel - dx) / dt = vel
+                    correction *= (dt * kp)[:, None]
+                    dx = vel + correction
+                else:
+                    dx = dx + dt * ((vel - dx) * kv + correction * kp[:, None])
             x = x + dt * dx
         if extended:
             kps[n_steps] = kp_max * fraction
@@ -320,16 +330,17 @@ class Reproducer:
         to zero, where the whole pull is needed to stop on the goal)."""
         if not self.forward_pull:
             return err
-        speed2 = np.einsum("bp,bp->b", vel, vel)
-        along = np.einsum("bp,bp->b", err, vel) / np.maximum(speed2, 1e-300)
-        fade = speed2 / (speed2 + self._speed_ref**2)
-        return err - (fade * np.minimum(along, 0.0))[:, None] * vel
+        # (err . vel / |vel|^2) * fade with fade = |vel|^2 / (|vel|^2 + ref^2):
+        pull = np.minimum(np.einsum("bp,bp->b", err, vel), 0.0)
+        pull /= np.einsum("bp,bp->b", vel, vel) + self._speed_ref**2
+        err -= pull[:, None] * vel
+        return err
 
     def _single_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None], start: StartFrame | None = None):
         bank = self._banks[0]
         h, state_vel, like = bank.weights(x if start is None else x - start.shift, hs[0])
         vel = np.matmul(h[:, None, :], state_vel)[:, 0]
-        pos = np.matmul(h[:, None, :], self._state_positions(bank, dx))[:, 0]
+        pos = h @ bank.mu_x if self.position_target == "mean" else np.matmul(h[:, None, :], self._state_positions(bank, dx))[:, 0]
         if start is not None:
             # The offset left is the share of the distance to the goal still to go under the
             # forward variable, never growing back; the frame's own motion adds its velocity.

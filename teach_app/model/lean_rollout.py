@@ -33,6 +33,10 @@ _EXP_LOW, _EXP_HIGH = -5.0, 20.0
 #: The forward variable is rescaled when its sum leaves this range (not at every step: the
 #: scale cancels in every ratio, and within it the prediction floor stays a normal float).
 _SUM_RANGE = 1e6
+#: ``np.dot`` and ``np.copyto`` without their ``__array_function__`` dispatch (NEP 18's
+#: ``_implementation``), which costs ~0.1 us a call: a sixth of a call on vectors this small.
+_DOT = getattr(np.dot, "_implementation", np.dot)
+_COPYTO = getattr(np.copyto, "_implementation", np.copyto)
 
 
 @dataclass
@@ -137,29 +141,31 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
     l_max, inv_range = lay.l_max, lay.inv_range
     ref2 = None if speed_ref is None else speed_ref * speed_ref
     # Every intermediate has its buffer, every view of one is taken once, and np.dot(out=)
-    # is used for its lower overhead than matmul's on vectors this small.
+    # is used for its lower overhead than matmul's on vectors this small (positional `out`:
+    # keyword parsing costs per call too).
     s = np.empty(w.shape[1])
     z, tail = s[:zp], s[zp + 1:].reshape(k, 2 * p + 3)
     z2, log_n = np.empty(zp), np.empty(k)
     share, c1 = 1.0, 0.0
     hs[0] = lay.priors
+    dot, copyto, mul, exp = _DOT, _COPYTO, np.multiply, np.exp
     for t in range(n_steps + 1):
         if t in perturb:
             x_now += perturb[t]
             state[t, 1] = x_now
-        np.dot(xa, w, out=s)
-        np.multiply(z, z, out=z2)
-        np.dot(z2, s_mat, out=log_n)
+        dot(xa, w, s)
+        mul(z, z, z2)
+        dot(z2, s_mat, log_n)
         top = max(log_n.tolist())
         if not _EXP_LOW < top < _EXP_HIGH:
             log_n -= top
         if t:
             h_prev, h = h, hs[t]
-            np.dot(h_prev, trans, out=h)
+            dot(h_prev, trans, h)
         else:
             h = hs[0]
-        h *= np.exp(log_n, out=log_n)
-        np.dot(h, tail, out=head)
+        h *= exp(log_n, log_n)
+        dot(h, tail, head)
         to_go, total, pd = buf[:3].tolist()
         fraction = min(max((l_max - top / beta) * inv_range, 0.0), 1.0)
         kp = kp_max * fraction
@@ -180,7 +186,7 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
         pull = 0.0
         if ref2 is not None:
             # vel = V/T + c1 delta and err = P/T - x + s delta: their products from V's.
-            vv, vp, vx, vd = np.dot(rows, vel).tolist()
+            vv, vp, vx, vd = dot(rows, vel).tolist()
             speed2 = vv * inv_t * inv_t
             along = (vp * inv_t - vx + share * vd) * inv_t
             if offset:
@@ -193,7 +199,7 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
         coef[0, 0], coef[0, 1], coef[0, 2], coef[0, 3] = a * inv_t, g * inv_t, -g, e
         coef[1, 0], coef[1, 1], coef[1, 2], coef[1, 3] = dt * a * inv_t, dt * g * inv_t, 1.0 - dt * g, dt * e
         out = state[t + 1]
-        np.dot(coef, rows, out=out)
-        np.copyto(x_now, out[1])
+        dot(coef, rows, out)
+        copyto(x_now, out[1])
     hs /= hs.sum(1, keepdims=True)
     return state[:, 1], state[:, 0], hs, np.array(kps)
