@@ -74,7 +74,7 @@ class Reproducing:
         self._dragging = False
         self._closed = False
         self._session_id: int | None = None
-        self._lines: list[Any] = []
+        self._lines: dict[str, Any] = {}  # scene node name -> its handle
         self._listeners: list[Callable[[str], None]] = []
         self._gizmo: Any = None
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teach-reproduce")
@@ -255,18 +255,19 @@ class Reproducing:
         item = self.items[i]
         color = _COLORS[i % len(_COLORS)]
         segments = np.stack([item.positions[:-1], item.positions[1:]], axis=1).astype(np.float32)
-        line = scene.add_line_segments(f"/reproductions/{i}", points=segments, colors=color, thickness=0.006)
-        self._lines.append(line)
+        name = f"/reproductions/{i}"
+        self._lines[name] = scene.add_line_segments(name, points=segments, colors=color, thickness=0.006)
         if item.dmp_x is not None:
             seg = np.stack([item.dmp_x[:-1], item.dmp_x[1:]], axis=1).astype(np.float32)
-            self._lines.append(scene.add_line_segments(f"/dmp/{i}", points=seg, colors=(120, 120, 120),
-                                                       thickness=0.004))
+            self._lines[f"/dmp/{i}"] = scene.add_line_segments(f"/dmp/{i}", points=seg, colors=(120, 120, 120),
+                                                               thickness=0.004)
 
     def _redraw(self, i: int) -> None:
         item = self.items[i]
         segments = np.stack([item.positions[:-1], item.positions[1:]], axis=1).astype(np.float32)
-        self.app.server.scene.add_line_segments(f"/reproductions/{i}", points=segments,
-                                                colors=_COLORS[i % len(_COLORS)], thickness=0.006)
+        name = f"/reproductions/{i}"  # the new node replaces the old one: keep its handle
+        self._lines[name] = self.app.server.scene.add_line_segments(name, points=segments,
+                                                                    colors=_COLORS[i % len(_COLORS)], thickness=0.006)
 
     def _effector_gizmo(self, item: Played) -> str | None:
         handle = self.app.scene.effector_gizmos.get(item.effector) if self.app.scene else None
@@ -375,7 +376,7 @@ class Reproducing:
         if id(app.session) != self._session_id:
             self._session_id = id(app.session)
             self.pause()
-            for line in self._lines:
+            for line in self._lines.values():
                 line.remove()
             self._lines.clear()
             self.items.clear()
