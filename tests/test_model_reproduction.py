@@ -176,3 +176,20 @@ def test_a_start_offset_is_carried_and_let_go_at_the_goal(reach_model):
         assert np.linalg.norm(ro.x[-1] - goal) < 0.02, start_offset
         # With it, the offset is still more than half there mid-motion; without, it is gone.
         assert (middle > 0.015) if start_offset else (abs(middle) < 0.008), (start_offset, middle)
+
+
+def test_each_state_heads_for_the_goal_of_its_own_chain():
+    from teach_app.model.start_offset import chain_ends, goal_distances
+
+    # Two left-to-right chains 0-1-2 and 3-4-5 (motion alternatives) ending in states 2 and 5.
+    trans = np.zeros((6, 6))
+    for a, b in ((0, 1), (1, 2), (3, 4), (4, 5)):
+        trans[a, a], trans[a, b] = 0.9, 0.1
+    trans[2, 2] = trans[5, 5] = 1.0
+    finals = np.array([0, 0, 0.5, 0, 0, 0.5])
+    np.testing.assert_array_equal(chain_ends(trans, finals), [2, 2, 2, 5, 5, 5])
+    mu = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 5.0], [1.0, 5.0], [2.0, 5.0]])
+    d = goal_distances(mu, trans, finals)
+    assert d[2] == 0 and d[5] == 0 and d[0] > d[1] > 0 and np.isclose(d[0], d[3])
+    # Unit-free: the same in millimetres.
+    np.testing.assert_allclose(goal_distances(1000 * mu, trans, finals), d)
