@@ -1,6 +1,8 @@
 """The ``teach-app`` command line.
 
 ``teach-app`` alone is ``teach-app serve``: the teaching server on http://127.0.0.1:8080.
+``fit``, ``reproduce`` and ``export`` work on session files without a browser
+(:mod:`teach_app.commands`).
 """
 
 from __future__ import annotations
@@ -26,8 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
     serve = sub.add_parser("serve", help="run the teaching server (the default)")
     _add_serve_arguments(serve)
+    from teach_app.commands import add_arguments
+
+    add_arguments(sub)
     bench = sub.add_parser("bench", help="run a benchmark and print a table and JSON")
-    bench.add_argument("name", help="benchmark name (model, lasa, ik, session, server, learning)")
+    bench.add_argument("name", help="benchmark name (model, lasa, fidelity, ik, session, server, learning)")
     bench.add_argument("args", nargs=argparse.REMAINDER, help="the benchmark's own options")
     experiment = sub.add_parser("experiment", help="run one of the paper's experiments")
     experiment.add_argument("name", choices=("strokes", "feeding"))
@@ -49,6 +54,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from teach_app import experiments
 
         return experiments.run(args.name, args.args)
+    if args.command in ("fit", "reproduce", "export"):
+        from teach_app import commands
+
+        return commands.run(args)
     if args.command == "serve":
         from teach_app.server import serve
 

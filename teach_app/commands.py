@@ -1,0 +1,171 @@
+"""Headless commands on session files: ``teach-app fit``, ``teach-app reproduce``, ``teach-app export``.
+
+The same steps as the teaching page, without a browser: :func:`fit_session` learns one HMM per
+landmark frame (K by BIC or fixed) and stores the models in the session; :func:`reproduce_session`
+reproduces from a start point with the landmarks where the session has them, turns the motion
+into joint angles by IK and adds it to the session; :func:`export_session` writes the
+demonstrations (CSV or NPZ) and the reproductions' joint trajectories (CSV). A session file is
+only written where ``--out`` says, atomically (the previous file becomes ``.bak``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from teach_app.fitting import FitResult, fit_frames
+from teach_app.kinematics import load_rig
+from teach_app.model import Reproducer
+from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix
+from teach_app.server.reproducing import DURATION_FACTOR
+from teach_app.server.reproduction import Played, task_frames
+from teach_app.session import (Session, SessionError, load_session, save_session, write_demonstration_csv,
+                               write_demonstrations_npz, write_reproduction_csv)
+from teach_app.training_data import WORLD, rotation_vectors
+
+
+def fit_session(session: Session, *, n_states: int | None = None, orientation: bool = False,
+                **hmm_options) -> dict[str, FitResult]:
+    """Fit every frame of ``session``'s enabled demonstrations and store the models that could
+    be fitted (``session.models``); returns ``{frame: FitResult}`` (failed ones say why)."""
+    results = fit_frames(session, n_states=n_states, orientation=orientation, **hmm_options)
+    for frame, result in results.items():
+        if result.ok:
+            session.set_model(frame, result.record())
+    return results
+
+
+def _landmark_matrix(session: Session, rig, frame: str) -> np.ndarray:
+    if frame == WORLD or frame not in rig.landmarks:
+        return np.eye(4)
+    pose = session.landmarks.get(frame)
+    return pose_to_matrix(pose) if pose is not None else rig.landmarks[frame].pose
+
+
+def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_steps: int | None = None,
+                      controller: str = "extended") -> Played:
+    """Reproduce from ``start (3,)`` (world, m; default the demonstrations' mean start) with the
+    session's models and landmark poses, with joint angles by IK; the result is added to
+    ``session.reproductions``. Raises ``ValueError`` saying what to do (no model, bad start)."""
+    models = {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
+    if not models:
+        raise ValueError("the session has no model: run `teach-app fit SESSION --out SESSION` first")
+    rig = load_rig(session.robot)
+    poses = {f: _landmark_matrix(session, rig, f) for f in models}
+    frames, base = task_frames(models, poses)
+    first = next(iter(models.values()))
+    settings = first.settings
+    pos, vel, dt, effector = settings["pos_dims"], settings["vel_dims"], float(settings["dt"]), settings["effector"]
+    demos = [d for d in session.enabled_demonstrations() if effector in d.poses]
+    if start is None:
+        if not demos:
+            raise ValueError(f"no enabled demonstration of effector {effector!r}: give a start point")
+        start = np.mean([d.poses[effector][0, :3] for d in demos], axis=0)
+    start = np.asarray(start, dtype=np.float64).reshape(-1)
+    if start.shape != (3,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"the start point must be 3 finite numbers (x, y, z in metres), got {start.tolist()}")
+    x0 = start
+    if base is not None:  # the hand's orientation at the first demonstration's start
+        if not demos:
+            raise ValueError("an orientation model needs a demonstration's start orientation")
+        x0 = np.concatenate([start, rotation_vectors(demos[0].poses[effector][:1, 3:], base)[0]])
+    if n_steps is None:
+        mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1)
+                            for r in models.values()])
+        n_steps = int(round(DURATION_FACTOR * mean_len))
+    if n_steps < 1:
+        raise ValueError(f"the number of steps must be at least 1, got {n_steps}")
+    reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=pos, vel_dims=vel, dt=dt,
+                            controller=controller, frames=frames)
+    out = reproducer.rollout(x0, n_steps)
+    t = np.arange(n_steps + 1) * dt
+    joint_names = list(rig.joint_names)
+    item = Played(f"Reproduction {len(session.reproductions) + 1} ({controller})", t, out.x, out.h,
+                  np.zeros((len(t), len(joint_names))), np.zeros(len(t), bool), np.zeros(len(t)), effector,
+                  joint_names, x0, controller,
+                  settings={"controller": controller, "frames": list(models), "dt": dt, "orientation": base is not None,
+                            "effector": effector, "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()},
+                            "source": "teach-app reproduce"}, base=base)
+    q0 = {j: float(demos[0].joints[j][0]) for j in joint_names if j in demos[0].joints} if demos else None
+    item.solve(rig, 0, len(t), q0 or dict(rig.ready_q))
+    item.stored = session.add_reproduction(item.record())
+    return item
+
+
+def export_session(session: Session, out_dir: str | Path, *, fmt: str = "csv") -> list[Path]:
+    """Write the demonstrations (one CSV each, or one NPZ) and every reproduction's joint
+    trajectory (CSV) into ``out_dir``; returns the files written."""
+    if fmt not in ("csv", "npz"):
+        raise ValueError(f"format must be 'csv' or 'npz', got {fmt!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    if fmt == "npz":
+        written.append(write_demonstrations_npz(session.demonstrations, out / "demonstrations.npz"))
+    else:
+        for i, demo in enumerate(session.demonstrations):
+            written.append(write_demonstration_csv(demo, out / f"demonstration_{i + 1:03d}.csv"))
+    for i, rep in enumerate(session.reproductions):
+        if rep.joints:
+            written.append(write_reproduction_csv(rep, out / f"reproduction_{i + 1:03d}_joints.csv"))
+    return written
+
+
+# -- the command line ---------------------------------------------------------------------------
+
+def add_arguments(sub) -> None:
+    """The ``fit``, ``reproduce`` and ``export`` sub-commands of ``teach-app``."""
+    fit = sub.add_parser("fit", help="learn one HMM per landmark frame of a session file")
+    fit.add_argument("session", help="session file (.h5)")
+    fit.add_argument("--states", type=int, default=None, help="number of states K (default: by BIC over 1..12)")
+    fit.add_argument("--orientation", action="store_true", help="also learn the hand's orientation")
+    fit.add_argument("--out", default=None, help="save the session with its models here (may be the same file)")
+    rep = sub.add_parser("reproduce", help="reproduce a session's motion from a start point, with IK")
+    rep.add_argument("session", help="session file (.h5) with models (see `teach-app fit`)")
+    rep.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+                     help="start point in the world, m (default: the demonstrations' mean start)")
+    rep.add_argument("--steps", type=int, default=None, help="control steps (default: twice the demonstrations' mean length)")
+    rep.add_argument("--controller", choices=("extended", "basic"), default="extended")
+    rep.add_argument("--csv", default=None, help="write the joint trajectory (time,<joint>...) here")
+    rep.add_argument("--out", default=None, help="save the session with the reproduction here")
+    exp = sub.add_parser("export", help="write a session's demonstrations and reproductions as CSV/NPZ")
+    exp.add_argument("session", help="session file (.h5)")
+    exp.add_argument("--out", required=True, help="folder to write into")
+    exp.add_argument("--format", choices=("csv", "npz"), default="csv")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a parsed ``fit``/``reproduce``/``export`` command; 2 with a message on bad input."""
+    try:
+        session = load_session(args.session)
+        if args.command == "fit":
+            results = fit_session(session, n_states=args.states, orientation=args.orientation)
+            for frame, r in results.items():
+                if r.ok:
+                    print(f"{frame}: K = {r.n_states} ({r.settings.get('chosen_by')}), BIC {r.bic[r.n_states]:.1f}, "
+                          f"{r.settings.get('n_iter')} EM iterations, {len(r.settings.get('demonstrations', []))} "
+                          "demonstrations")
+                else:
+                    print(f"{frame}: no model: {r.error}")
+            if not any(r.ok for r in results.values()):
+                return 2
+        elif args.command == "reproduce":
+            item = reproduce_session(session, None if args.start is None else np.array(args.start),
+                                     n_steps=args.steps, controller=args.controller)
+            reached = float(np.mean(item.ik_error < 1e-3))
+            print(f"{item.name}: {item.n} steps, {item.t[-1]:.2f} s, from {np.round(item.positions[0], 4).tolist()} "
+                  f"to {np.round(item.positions[-1], 4).tolist()} m; IK within 1 mm at {100 * reached:.0f}% of steps")
+            if args.csv:
+                print(f"joint trajectory: {write_reproduction_csv(item.stored, args.csv, item.joint_names)}")
+        else:
+            files = export_session(session, args.out, fmt=args.format)
+            print(f"wrote {len(files)} files to {args.out}")
+            return 0
+        if args.out:
+            print(f"saved {save_session(session, args.out)}")
+        return 0
+    except (SessionError, ValueError, OSError) as exc:
+        print(f"teach-app {args.command}: {exc}")
+        return 2

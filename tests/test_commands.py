@@ -1,0 +1,76 @@
+"""``teach-app fit / reproduce / export`` on real session files, without a browser."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+
+import numpy as np
+
+from teach_app import SESSIONS_DIR
+from teach_app.cli import main
+from teach_app.kinematics import load_rig
+from teach_app.poses import pose_to_matrix
+from teach_app.session import Session, load_session, read_demonstration_csv, save_session
+
+FEEDING = SESSIONS_DIR / "hoap3_feeding.h5"
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_fit_reproduce_export_round_trip(tmp_path, capsys):
+    before = _digest(FEEDING)
+    out = tmp_path / "fed.h5"
+    assert main(["fit", str(FEEDING), "--states", "4", "--out", str(out)]) == 0
+    assert "plate: K = 4" in capsys.readouterr().out
+    session = load_session(out)
+    assert {f: m.priors.shape for f, m in session.models.items()} == {"plate": (4,), "mouth": (4,)}
+
+    joints_csv = tmp_path / "joints.csv"
+    assert main(["reproduce", str(out), "--csv", str(joints_csv), "--out", str(out)]) == 0
+    assert "IK within 1 mm at 100% of steps" in capsys.readouterr().out
+    session = load_session(out)
+    assert len(session.reproductions) == 1
+    rep = session.reproductions[0]
+    rig = load_rig("hoap3")
+    rows = list(csv.reader(joints_csv.open()))
+    assert rows[0] == ["time", *rig.joint_names] and len(rows) == len(rep.t) + 1
+    q = np.array(rows[1:], dtype=float)
+    np.testing.assert_allclose(q[:, 0], rep.t)
+    # The robot's hand follows the reproduction, and the reproduction ends where the
+    # demonstrations end relative to the mouth, carried to the mouth's pose in the session.
+    fk = np.array([rig.fk(dict(zip(rig.joint_names, row)))["spoon"][:3, 3] for row in q[::25, 1:]])
+    assert np.max(np.linalg.norm(fk - rep.x[::25, :3], axis=1)) < 1e-3
+    ends = []
+    for d in session.enabled_demonstrations():
+        m = pose_to_matrix(d.landmarks["mouth"])
+        ends.append(m[:3, :3].T @ (d.poses["spoon"][-1, :3] - m[:3, 3]))
+    mouth = pose_to_matrix(session.landmarks["mouth"]) if "mouth" in session.landmarks else rig.landmarks["mouth"].pose
+    expected = mouth[:3, :3] @ np.mean(ends, axis=0) + mouth[:3, 3]
+    assert np.linalg.norm(rep.x[-1, :3] - expected) < 0.02
+
+    folder = tmp_path / "export"
+    assert main(["export", str(out), "--out", str(folder)]) == 0
+    files = sorted(p.name for p in folder.iterdir())
+    n = len(session.demonstrations)
+    assert files == [f"demonstration_{i + 1:03d}.csv" for i in range(n)] + ["reproduction_001_joints.csv"]
+    back = read_demonstration_csv(folder / "demonstration_001.csv", "hoap3")
+    np.testing.assert_array_equal(back.t, session.demonstrations[0].t)
+    np.testing.assert_array_equal(back.poses["spoon"], session.demonstrations[0].poses["spoon"])
+    assert _digest(FEEDING) == before  # the shipped session is only read
+
+
+def test_commands_say_what_is_wrong(tmp_path, capsys):
+    assert main(["reproduce", str(tmp_path / "missing.h5")]) == 2
+    assert "missing.h5" in capsys.readouterr().out
+    empty = save_session(Session.new("wam"), tmp_path / "empty.h5")
+    assert main(["reproduce", str(empty)]) == 2
+    assert "teach-app fit" in capsys.readouterr().out
+    assert main(["fit", str(empty)]) == 2
+    assert "no model" in capsys.readouterr().out
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not a session")
+    assert main(["export", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert "teach-app export:" in capsys.readouterr().out
