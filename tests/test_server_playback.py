@@ -219,7 +219,7 @@ def fed(tmp_path_factory):
     with running_app(robot="hoap3", new=True, sessions_dir=tmp_path_factory.mktemp("feeding")) as app:
         # The paper's 4 states per landmark frame: with 4 smooth demonstrations BIC keeps
         # falling up to K = 12, and frames of 12 narrow states fuse badly (measured: the
-        # reproduction ends 16.5 cm from the moved mouth with K = 12, 1.4 cm with K = 4).
+        # reproduction ends 16 cm from the moved mouth with K = 12, 1.4 cm with K = 4).
         app.modeling.set_k(by_bic=False, n_states=4)
         for d_plate, d_mouth in (([0.03, 0.02, 0], [0.0, -0.02, 0.02]), ([-0.03, 0.0, 0], [0.02, 0.03, 0.0]),
                                  ([0.0, -0.03, 0], [-0.02, 0.0, -0.02]), ([0.02, 0.03, 0], [0.0, 0.02, 0.03])):
