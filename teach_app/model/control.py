@@ -174,7 +174,9 @@ class Reproducer:
         more weight: a reproduction that starts at rest leaves its first state, and one that
         strays keeps its place in the sequence instead of jumping to the nearest state. Far
         from the demonstrations (and at the start, where chains of motion alternatives lie
-        apart) the positions still decide. ``**PAPER`` restores the paper's form.
+        apart) the positions still decide. Default (None): :data:`EMISSION_WEIGHT` with one
+        model, :data:`EMISSION_WEIGHT_FRAMES` per frame when landmark frames are fused.
+        ``**PAPER`` restores the paper's form.
     forward_pull : the position term never pulls back against the desired velocity: it keeps
         the reproduction on the demonstrated path without holding it at the current states'
         centres (a false resting point when the forward variable lags).
