@@ -17,13 +17,9 @@ import numpy as np
 
 from teach_app.fitting import FitResult, fit_frames
 from teach_app.kinematics import load_rig
-from teach_app.model import Reproducer
-from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix
-from teach_app.server.reproducing import DURATION_FACTOR
-from teach_app.server.reproduction import Played, task_frames
+from teach_app.server.reproduction import Played, frame_matrix, roll_out
 from teach_app.session import (Session, SessionError, load_session, save_session, write_demonstration_csv,
                                write_demonstrations_npz, write_reproduction_csv)
-from teach_app.training_data import WORLD, rotation_vectors
 
 
 def fit_session(session: Session, *, n_states: int | None = None, orientation: bool = False,
@@ -37,13 +33,6 @@ def fit_session(session: Session, *, n_states: int | None = None, orientation: b
     return results
 
 
-def _landmark_matrix(session: Session, rig, frame: str) -> np.ndarray:
-    if frame == WORLD or frame not in rig.landmarks:
-        return np.eye(4)
-    pose = session.landmarks.get(frame)
-    return pose_to_matrix(pose) if pose is not None else rig.landmarks[frame].pose
-
-
 def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_steps: int | None = None,
                       controller: str = "extended") -> Played:
     """Reproduce from ``start (3,)`` (world, m; default the demonstrations' mean start) with the
@@ -53,43 +42,20 @@ def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_st
     if not models:
         raise ValueError("the session has no model: run `teach-app fit SESSION --out SESSION` first")
     rig = load_rig(session.robot)
-    poses = {f: _landmark_matrix(session, rig, f) for f in models}
-    frames, base = task_frames(models, poses)
-    first = next(iter(models.values()))
-    settings = first.settings
-    pos, vel, dt, effector = settings["pos_dims"], settings["vel_dims"], float(settings["dt"]), settings["effector"]
+    effector = next(iter(models.values())).settings["effector"]
     demos = [d for d in session.enabled_demonstrations() if effector in d.poses]
     if start is None:
         if not demos:
             raise ValueError(f"no enabled demonstration of effector {effector!r}: give a start point")
         start = np.mean([d.poses[effector][0, :3] for d in demos], axis=0)
-    start = np.asarray(start, dtype=np.float64).reshape(-1)
-    if start.shape != (3,) or not np.all(np.isfinite(start)):
-        raise ValueError(f"the start point must be 3 finite numbers (x, y, z in metres), got {start.tolist()}")
-    x0 = start
-    if base is not None:  # the hand's orientation at the first demonstration's start
-        if not demos:
-            raise ValueError("an orientation model needs a demonstration's start orientation")
-        x0 = np.concatenate([start, rotation_vectors(demos[0].poses[effector][:1, 3:], base)[0]])
-    if n_steps is None:
-        mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1)
-                            for r in models.values()])
-        n_steps = int(round(DURATION_FACTOR * mean_len))
-    if n_steps < 1:
-        raise ValueError(f"the number of steps must be at least 1, got {n_steps}")
-    reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=pos, vel_dims=vel, dt=dt,
-                            controller=controller, frames=frames)
-    out = reproducer.rollout(x0, n_steps)
-    t = np.arange(n_steps + 1) * dt
-    joint_names = list(rig.joint_names)
-    item = Played(f"Reproduction {len(session.reproductions) + 1} ({controller})", t, out.x, out.h,
-                  np.zeros((len(t), len(joint_names))), np.zeros(len(t), bool), np.zeros(len(t)), effector,
-                  joint_names, x0, controller,
-                  settings={"controller": controller, "frames": list(models), "dt": dt, "orientation": base is not None,
-                            "effector": effector, "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()},
-                            "source": "teach-app reproduce"}, base=base)
-    q0 = {j: float(demos[0].joints[j][0]) for j in joint_names if j in demos[0].joints} if demos else None
-    item.solve(rig, 0, len(t), q0 or dict(rig.ready_q))
+    # The hand as it was at the first demonstration's start (orientation models need it).
+    hand = demos[0].poses[effector][0, 3:] if demos else None
+    item = roll_out(models, {f: frame_matrix(session, rig, f) for f in models}, start, rig.joint_names,
+                    hand=hand, controller=controller, n_steps=n_steps)
+    item.name = f"Reproduction {len(session.reproductions) + 1} ({controller})"
+    item.settings["source"] = "teach-app reproduce"
+    q0 = {j: float(demos[0].joints[j][0]) for j in item.joint_names if j in demos[0].joints} if demos else {}
+    item.solve(rig, 0, item.n, q0 or dict(rig.ready_q))
     item.stored = session.add_reproduction(item.record())
     return item
 

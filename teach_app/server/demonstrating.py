@@ -18,6 +18,7 @@ import numpy as np
 from teach_app.poses import matrix_to_pose, pose_to_matrix, quat_normalise
 from teach_app.recording import DemonstrationRecorder, RecordingError
 from teach_app.server.drags import GizmoEvent
+from teach_app.server.reproduction import frame_matrix
 from teach_app.server.scene import set_pose, draw_demonstrations
 from teach_app.session import SessionError
 
@@ -123,8 +124,7 @@ class Demonstrating:
                 set_pose(handle, self._landmark_matrix(name))
 
     def _landmark_matrix(self, name: str) -> np.ndarray:
-        pose = self.session.landmarks.get(name) if self.session is not None else None
-        return pose_to_matrix(pose) if pose is not None else self.rig.landmarks[name].pose
+        return frame_matrix(self.session, self.rig, name)
 
     def landmark_poses(self) -> dict[str, np.ndarray]:
         """Landmark name -> ``(7,)`` current world pose (moved, or the rig's default)."""

@@ -26,19 +26,16 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from teach_app.kinematics import Rig, load_rig
-from teach_app.model import Reproducer
-from teach_app.poses import matrix_to_pose, matrix_to_quat
+from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import GizmoEvent
-from teach_app.server.reproduction import Played, dmp_positions, task_frames
+from teach_app.server.reproduction import Played, dmp_positions, roll_out
 from teach_app.session import SessionError
-from teach_app.training_data import frame_effector, rotation_vectors, session_frames
+from teach_app.training_data import frame_effector, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
 START = "/gizmos/start"
-#: A reproduction lasts this many times the demonstrations' mean duration.
-DURATION_FACTOR = 2.0
 _COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 242), (253, 126, 20), (34, 139, 230))
 
 
@@ -120,32 +117,16 @@ class Reproducing:
             if self.start is None:
                 raise ValueError("no start point: drag the start gizmo")
             first = next(iter(models.values()))
-            pos, vel, dt = first.settings["pos_dims"], first.settings["vel_dims"], float(first.settings["dt"])
             poses = {f: app.modeling.landmark_matrix(f) for f in models}
-            frames, base = task_frames(models, poses)
-            effector = first.settings["effector"]
-            mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1)
-                                for r in models.values()])
-            session, robot, q_now = app.session, app.robot, dict(app.q)
-            x0 = self.start.copy()
-            if base is not None:  # the hand's orientation now, in the model's coordinates
-                x0 = np.concatenate([x0, rotation_vectors(matrix_to_quat(app.reached[effector][:3, :3])[None], base)[0]])
-        reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=pos, vel_dims=vel, dt=dt,
-                                controller=controller, frames=frames)
-        n_steps = int(round(DURATION_FACTOR * mean_len))
-        out = reproducer.rollout(x0, n_steps)
-        t = np.arange(n_steps + 1) * dt
-        frame = next(iter(models))
-        dmp_x = dmp_positions(session, frame, poses[frame], x0[:3], n_steps, first.n_states) if dmp else None
+            reached = app.reached.get(first.settings["effector"])
+            hand = None if reached is None else matrix_to_quat(reached[:3, :3])
+            session, robot, q_now, start = app.session, app.robot, dict(app.q), self.start.copy()
         rig = self._rig(robot)
-        joint_names = list(rig.joint_names)
-        q = np.zeros((len(t), len(joint_names)))
-        item = Played("", t, out.x, out.h, q, np.zeros(len(t), bool), np.zeros(len(t)), effector, joint_names,
-                      x0, controller, reproducer, dmp_x=dmp_x,
-                      settings={"controller": controller, "frames": list(models), "dt": dt,
-                                "orientation": base is not None, "effector": effector,
-                                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()}}, base=base)
-        self._solve(item, 0, len(t), q_now)
+        item = roll_out(models, poses, start, rig.joint_names, hand=hand, controller=controller)
+        if dmp:
+            frame = next(iter(models))
+            item.dmp_x = dmp_positions(session, frame, poses[frame], start, item.n - 1, first.n_states)
+        self._solve(item, 0, item.n, q_now)
         with app._lock:
             i = len(self.items)
             item.name = f"Reproduction {i + 1} ({controller})"

@@ -18,9 +18,21 @@ import numpy as np
 
 from teach_app.kinematics import Rig
 from teach_app.model import DMP, Reproducer, TaskFrame
-from teach_app.poses import matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix
+from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.session import Reproduction, write_reproduction_csv
-from teach_app.training_data import frame_data, orientations, rotation_vectors
+from teach_app.training_data import WORLD, frame_data, orientations, rotation_vectors
+
+#: A reproduction lasts this many times the demonstrations' mean duration.
+DURATION_FACTOR = 2.0
+
+
+def frame_matrix(session: Any, rig: Rig, frame: str) -> np.ndarray:
+    """``(4, 4)`` world pose of a model's frame now: its landmark's pose in the session (as
+    moved), else the rig's default; the identity for "world" (or a frame that is no landmark)."""
+    if frame == WORLD or frame not in rig.landmarks:
+        return np.eye(4)
+    pose = session.landmarks.get(frame) if session is not None else None
+    return pose_to_matrix(pose) if pose is not None else rig.landmarks[frame].pose
 
 
 def task_frames(models: dict[str, Any], poses: dict[str, np.ndarray]) -> tuple[dict[str, TaskFrame], np.ndarray | None]:
@@ -49,6 +61,41 @@ def task_frames(models: dict[str, Any], poses: dict[str, np.ndarray]) -> tuple[d
         frames[f] = TaskFrame(np.concatenate([m[:3, 3], rotation_vectors(d[None], np.array([1.0, 0, 0, 0]))[0]]),
                               rotation)
     return frames, base
+
+
+def roll_out(models: dict[str, Any], poses: dict[str, np.ndarray], start: np.ndarray, joint_names: list[str], *,
+             hand: np.ndarray | None = None, controller: str = "extended", n_steps: int | None = None) -> Played:
+    """A reproduction of ``models`` (frame -> ``FitResult``) with the landmarks at ``poses``
+    (frame -> ``(4, 4)``) from ``start (3,)`` (world, m), its joint angles still to solve
+    (:meth:`Played.solve`). ``hand (4,)``: the hand's orientation at the start (orientation
+    models need it). ``n_steps`` defaults to :data:`DURATION_FACTOR` times the demonstrations'
+    mean length. Raises ``ValueError`` saying what is wrong."""
+    start = np.asarray(start, dtype=np.float64).reshape(-1)
+    if start.shape != (3,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"the start point must be 3 finite numbers (x, y, z in metres), got {start.tolist()}")
+    frames, base = task_frames(models, poses)
+    first = next(iter(models.values())).settings
+    x0 = start
+    if base is not None:  # the hand's orientation, in the model's coordinates
+        if hand is None:
+            raise ValueError("an orientation model needs the hand's orientation at the start")
+        x0 = np.concatenate([start, rotation_vectors(np.asarray(hand, dtype=np.float64)[None], base)[0]])
+    if n_steps is None:
+        mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1) for r in models.values()])
+        n_steps = int(round(DURATION_FACTOR * mean_len))
+    if n_steps < 1:
+        raise ValueError(f"the number of steps must be at least 1, got {n_steps}")
+    dt = float(first["dt"])
+    reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=first["pos_dims"],
+                            vel_dims=first["vel_dims"], dt=dt, controller=controller, frames=frames)
+    out = reproducer.rollout(x0, n_steps)
+    n = n_steps + 1
+    return Played("", np.arange(n) * dt, out.x, out.h, np.zeros((n, len(joint_names))), np.zeros(n, bool),
+                  np.zeros(n), first["effector"], list(joint_names), x0, controller, reproducer,
+                  settings={"controller": controller, "frames": list(models), "dt": dt, "orientation": base is not None,
+                            "effector": first["effector"],
+                            "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()}},
+                  base=base)
 
 
 @dataclass
