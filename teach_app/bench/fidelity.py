@@ -58,10 +58,14 @@ def landmark_cases(seed: int = 5) -> tuple[dict, list[tuple[dict, np.ndarray]], 
     rng = np.random.default_rng(seed)
     drawn = [(landmark_layout(rng), rng.normal(0, 0.02, 2)) for _ in range(N_LAYOUTS)]
     inside = [case for case in drawn if _inside(case[0], lo, hi)]
-    while len(inside) < N_LAYOUTS:
+    for _ in range(1000 * N_LAYOUTS):
+        if len(inside) >= N_LAYOUTS:
+            break
         case = (landmark_layout(rng), rng.normal(0, 0.02, 2))
         if _inside(case[0], lo, hi):
             inside.append(case)
+    if len(inside) < N_LAYOUTS:
+        raise RuntimeError(f"fewer than {N_LAYOUTS} of {1000 * N_LAYOUTS} layouts fell within the demonstrated range")
     return models, inside[:N_LAYOUTS], drawn
 
 

@@ -10,7 +10,7 @@ when several landmark frames are fused.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -74,9 +74,13 @@ class _StateBank:
     l_min: float              # worst over the workspace
     inv_range: float          # 1 / (l_max - l_min)
     emission_weight: float = 1.0  # exponent on the position densities in the forward variable
-    trans_floored: np.ndarray | None = None  # trans + the prediction floor
+    # With the prediction floor: h (A + f) = h A + f for a normalised h, so the floor comes
+    # with the product.
+    priors_floored: np.ndarray = field(init=False)
+    trans_floored: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
+        self.priors_floored = self.priors + _PRED_FLOOR
         self.trans_floored = self.trans + _PRED_FLOOR
 
     @classmethod
@@ -118,8 +122,7 @@ class _StateBank:
         if self.emission_weight != 1.0:
             log_n *= self.emission_weight
         like = np.exp(log_n, out=log_n)
-        # h_prev sums to one, so h_prev (A + f) = h_prev A + f: the floor comes with the product.
-        h = np.repeat(self.priors[None] + _PRED_FLOOR, b, 0) if h_prev is None else h_prev @ self.trans_floored
+        h = np.repeat(self.priors_floored[None], b, 0) if h_prev is None else h_prev @ self.trans_floored
         h *= like
         h /= h.sum(1)[:, None]
         return h, s[:, :, 1], top
@@ -244,8 +247,8 @@ class Reproducer:
             # The offset is let go no faster than the forward variable leaves a state (a far start
             # would otherwise drop it in a few steps, at a huge frame velocity).
             self._max_drop = float(np.mean(1.0 - np.diag(bank.trans)))
-        fits = (len(self._banks) == 1 and controller == "extended" and position_target == "mean" and kv is None)
-        self._lean = lean_layout(bank, _PRED_FLOOR, self._to_goal if self._offset else None) if fits else None
+        fits = len(self._banks) == 1 and controller == "extended" and position_target == "mean" and self._kv_default
+        self._lean = lean_layout(bank, self._to_goal if self._offset else None) if fits else None
         # The speed below which the desired velocity is taken as "stopping" (forward_pull):
         # a fifth of the fastest state's mean speed.
         self._speed_ref = 0.2 * float(np.linalg.norm(first.means[:, self.vel_dims], axis=1).max()) + 1e-12

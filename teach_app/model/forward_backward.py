@@ -19,6 +19,8 @@ from functools import cache
 
 import numpy as np
 
+from teach_app.model.undispatched import dot as dot_undispatched
+
 #: Entries of a transition matrix, of a scaled emission (relative to the sample's best state)
 #: or of a posterior below this are set to zero: they cannot matter at float64 precision, and
 #: products of them would otherwise decay into subnormal numbers.
@@ -98,9 +100,6 @@ SCALE = 1e100
 #: floor is below 1e-98 of any row (the level :data:`FLUSH` already neglects); a recomputed
 #: block goes without it, and a row that died is kept at zero.
 FLOOR = 1e-200
-#: ``np.dot`` without its ``__array_function__`` dispatch (NEP 18's ``_implementation``), a
-#: Python-level call that would cost about as much as the small product itself.
-_DOT = getattr(np.dot, "_implementation", np.dot)
 
 
 def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
@@ -149,7 +148,7 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
     divisor = np.ones((n_steps, m, groups))
     divisor[0] = 1.0 / SCALE
     stops = [0]
-    dot, mul = _DOT, np.multiply
+    dot, mul = dot_undispatched, np.multiply
     stepwise = None  # logs of the step-by-step renormalisations of redone blocks
     start, last = 0, n_steps - 1
     while start < last:
@@ -198,7 +197,7 @@ def _redo(p: np.ndarray, v: np.ndarray, start: int, stop: int, trans: np.ndarray
         plain = _step_matrix(trans, 0.0)
         shape = (v.shape[1], -1)
         for t in range(start + 1, stop + 1):
-            _DOT(v[t - 1].reshape(shape), plain, p[t].reshape(shape))
+            dot_undispatched(v[t - 1].reshape(shape), plain, p[t].reshape(shape))
             np.multiply(p[t], b[t - start - 1], out=v[t])
             stepwise[t] = _renormalise(v[t, ..., :k])
         stepwise[stop] -= np.log(SCALE)

@@ -27,16 +27,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teach_app.model import undispatched
+
 #: Outside this range the weighted log-densities are shifted by their maximum before ``exp``
 #: (far start points); inside, the shift would cancel in the normalisation.
 _EXP_LOW, _EXP_HIGH = -5.0, 20.0
 #: The forward variable is rescaled when its sum leaves this range (not at every step: the
 #: scale cancels in every ratio, and within it the prediction floor stays a normal float).
 _SUM_RANGE = 1e6
-#: ``np.dot`` and ``np.copyto`` without their ``__array_function__`` dispatch (NEP 18's
-#: ``_implementation``), which costs ~0.1 us a call: a sixth of a call on vectors this small.
-_DOT = getattr(np.dot, "_implementation", np.dot)
-_COPYTO = getattr(np.copyto, "_implementation", np.copyto)
 
 
 @dataclass
@@ -47,9 +45,9 @@ class LeanLayout:
     E[dx | x] (P), mu (P)]``, rows ``[x (P), delta (P), 1, s]``; the rows and columns that
     depend on the start offset ``delta`` are filled per rollout by :func:`_with_offset`.
     ``s (K P + 1, K)`` sums the squared whitened coordinates per state times ``-beta/2`` and adds
-    ``beta log|...|`` (the normaliser) through the constant; ``trans (K, K)`` is the transition
-    matrix plus the prediction floor (``h (A + f) = h A + f sum(h)``: the floor relative to the
-    forward variable's sum, as in the batched step).
+    ``beta log|...|`` (the normaliser) through the constant; ``priors``, ``trans (K, K)`` carry the
+    bank's prediction floor (``h (A + f) = h A + f sum(h)``: relative to the forward variable's
+    sum, as in the batched step).
     """
 
     w: np.ndarray
@@ -68,7 +66,7 @@ class LeanLayout:
         return self.n_states * self.n_pos + 1
 
 
-def lean_layout(bank, floor: float, to_goal: np.ndarray | None = None) -> LeanLayout:
+def lean_layout(bank, to_goal: np.ndarray | None = None) -> LeanLayout:
     """Rearrange a control bank (``control._StateBank``) for :func:`rollout_one`;
     ``to_goal (K,)`` is each state's distance to its goal (start offset), else zeros."""
     k, p = bank.mu_x.shape
@@ -91,7 +89,7 @@ def lean_layout(bank, floor: float, to_goal: np.ndarray | None = None) -> LeanLa
     s = np.zeros((zp, k))
     s[np.arange(zp - 1), np.repeat(np.arange(k), p)] = -0.5 * beta
     s[zp - 1] = beta * bank.log_norm
-    return LeanLayout(w=w, s=s, priors=bank.priors + floor, trans=bank.trans + floor, mu_x=bank.mu_x.copy(),
+    return LeanLayout(w=w, s=s, priors=bank.priors_floored, trans=bank.trans_floored, mu_x=bank.mu_x.copy(),
                       n_states=k, n_pos=p, beta=beta, l_max=bank.l_max, inv_range=bank.inv_range)
 
 
@@ -148,7 +146,7 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
     z2, log_n = np.empty(zp), np.empty(k)
     share, c1 = 1.0, 0.0
     hs[0] = lay.priors
-    dot, copyto, mul, exp = _DOT, _COPYTO, np.multiply, np.exp
+    dot, copyto, mul, exp = undispatched.dot, undispatched.copyto, np.multiply, np.exp
     for t in range(n_steps + 1):
         if t in perturb:
             x_now += perturb[t]

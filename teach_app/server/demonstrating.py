@@ -73,8 +73,9 @@ class Demonstrating:
                 if kind == "effector":
                     self._follow(key, ev)
                 else:
-                    self.session.set_landmark(key, np.concatenate([ev.position, quat_normalise(ev.wxyz)]))
-                    self.modeling.follow(key)
+                    pose = np.concatenate([ev.position, quat_normalise(ev.wxyz)])
+                    self.session.set_landmark(key, pose)
+                    self.modeling.follow(key, pose_to_matrix(pose))
             else:
                 if who in self._rejected:
                     self._rejected.discard(who)

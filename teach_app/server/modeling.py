@@ -22,10 +22,11 @@ import numpy as np
 import trimesh
 
 from teach_app.learning import FitResult, Learner
-from teach_app.poses import matrix_to_quat, pose_to_matrix
+from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
+from teach_app.server.reproduction import frame_matrix
 from teach_app.server.scene import set_pose
-from teach_app.training_data import WORLD, session_frames
+from teach_app.training_data import session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -149,16 +150,15 @@ class Modeling:
 
     def landmark_matrix(self, frame: str) -> np.ndarray:
         """``(4, 4)`` current world pose of ``frame`` (identity for "world")."""
-        if frame == WORLD or frame not in self.app.rig.landmarks:
-            return np.eye(4)
-        return pose_to_matrix(self.app.landmark_poses()[frame])
+        with self.app._lock:
+            return frame_matrix(self.app.session, self.app.rig, frame)
 
-    def follow(self, frame: str) -> None:
-        """Move ``frame``'s ellipsoids with its landmark while the landmark is dragged (the
+    def follow(self, frame: str, pose: np.ndarray) -> None:
+        """Move ``frame``'s ellipsoids to ``pose (4, 4)`` while its landmark is dragged (the
         drag worker calls this; one transform message, the ellipsoids are children)."""
         entry = self._nodes.get(frame)
         if entry is not None:
-            set_pose(entry[0], self.landmark_matrix(frame))
+            set_pose(entry[0], pose)
 
     def highlight(self, state: int | None) -> None:
         """Light up ``state`` of the first frame's ellipsoids and graph (None: all plain)."""
