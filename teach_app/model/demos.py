@@ -45,10 +45,7 @@ def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> l
 def variances(x: np.ndarray) -> np.ndarray:
     """Per-dimension variance of the data ``(D,)``, a constant coordinate floored relative to the
     others so that regularisation never leaves a zero on the diagonal."""
-    return _floored(x.var(0))
-
-
-def _floored(var: np.ndarray) -> np.ndarray:
+    var = x.var(0)
     top = var.max()
     if top <= 0:
         raise ValueError("every coordinate of the demonstrations is constant: nothing to learn")
@@ -141,13 +138,6 @@ class DemoSet:
     @property
     def n_samples(self) -> int:
         return len(self.x)
-
-    def variances(self) -> np.ndarray:
-        """:func:`variances` of the samples, from the features' means (one matvec)."""
-        d = self.x.shape[1]
-        means = self.feature_rows @ np.full(self.n_samples, 1.0 / self.n_samples)
-        a = np.arange(d)
-        return _floored(means[a * (2 * d - a + 1) // 2] - means[len(self.upper[0]) + a] ** 2)
 
     def split(self, rows: np.ndarray) -> list[np.ndarray]:
         """Rows in sample order -> one array per demonstration."""

@@ -126,7 +126,7 @@ class HMM:
     def em_step(self, demos: Sequence[np.ndarray]) -> float:
         """One Baum-Welch iteration in place; returns the log-likelihood *before* it."""
         data = self._pack(demos)
-        return self._em_step(data, self.reg * data.variances())
+        return self._em_step(data, self.reg * variances(data.x))
 
     def _em_step(self, data: DemoSet, reg_diag: np.ndarray) -> float:
         post = self._expect(data)
@@ -166,7 +166,7 @@ class HMM:
             distinct = len(np.unique(data.x, axis=0))
             raise ValueError(f"n_states={self.n_states} exceeds the {distinct} distinct samples of the "
                              "demonstrations: use fewer states or more demonstrations")
-        reg_diag = self.reg * data.variances()
+        reg_diag = self.reg * variances(data.x)
         if self.init != "params":
             self._initialise(data, reg_diag)
         elif not hasattr(self, "means"):
