@@ -114,13 +114,13 @@ def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
     return step.reshape(groups * (k + 1), groups * (k + 1))
 
 
-def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENORMALISE_EVERY,
-             workspace: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _recurse(v0: np.ndarray, trans: np.ndarray, workspace: tuple, every: int = RENORMALISE_EVERY
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``v_t ~ (v_{t-1} @ A_g) * b_t`` for every sequence and every group ``g`` side by side.
 
-    ``v0 (M, G, K)``, ``trans (G, K, K)``, ``b (L, M, G, K + 1) >= 0`` with ``b[..., K] = 1``
-    (time first; ``b[0]`` unused), overwritten with the values (one array fewer to walk
-    through). One step of all groups and sequences is one 2-D ``dot`` with the
+    ``v0 (M, G, K)``, ``trans (G, K, K)``; ``workspace``: :meth:`Batch.workspace`, whose second
+    buffer holds the emissions ``b (L, M, G, K + 1) >= 0`` with ``b[..., K] = 1`` (time first;
+    ``b[0]`` unused), overwritten with the values (one array fewer to walk through). One step of all groups and sequences is one 2-D ``dot`` with the
     block-diagonal :func:`_step_matrix` and one multiply, the fewest numpy calls there can be.
     Returns ``p, v (L, M, G, K + 1)``: ``v`` (the array ``b``) the values, each row
     renormalised to sum to :data:`SCALE` at the end of every block of ``every`` steps, ``p``
@@ -129,18 +129,12 @@ def _recurse(v0: np.ndarray, trans: np.ndarray, b: np.ndarray, every: int = RENO
     each step, so that the unnormalised value at step t is ``v_t exp(sum_{s <= t} log_scale_s)``.
     A block whose scale fell below ``_LOW`` where it had not been zero is recomputed
     renormalising at every step (without the floor), so only that block pays for it.
-    ``workspace``: :meth:`Batch.workspace` whose second buffer is ``b``, for its views.
     """
-    n_steps, m, groups, k1 = b.shape
-    k, width = k1 - 1, groups * k1
+    p, v, ps, vs = workspace
+    n_steps, m, groups, k1 = v.shape
+    k = k1 - 1
     step = _step_matrix(trans, FLOOR)
     sums = _group_sums(groups, k)
-    if workspace is None:
-        p, v = np.empty(b.shape), b
-        # Views made once: `v[t]` in the loop would build new ones at every step.
-        ps, vs = list(p.reshape(n_steps, m, width)), list(v.reshape(n_steps, m, width))
-    else:
-        p, v, ps, vs = workspace
     values = v[..., :k]
     p[0] = SCALE
     v[0, ..., k] = SCALE
@@ -280,7 +274,7 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     k = log_b.shape[1]
     work = batch.workspace(1, k + 1)
     bt = np.take(b, batch.index[..., None], axis=0, out=work[1])
-    _, v, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], bt, workspace=work)
+    _, v, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], work)
     alpha = v[:, :, 0, :k]
     log_lik = _log_likelihood(alpha, log_scale[..., 0], offset, batch)
     with np.errstate(invalid="ignore"):
@@ -300,7 +294,7 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     v0 = bt[0, :, :, :k].copy()
     v0[:, 0] *= priors
     flushed = _flushed(trans)
-    p, v, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), bt, workspace=work)
+    p, v, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), work)
     # Straight into sample order: every sample's predicted_t = alpha_{t-1} A (priors at a
     # sequence's start), u_t, and alpha_t. The constant column comes along (contiguous rows
     # are much faster to work on) as a state of zero weight.
