@@ -29,36 +29,48 @@ def demonstrations(n_demos: int = 8, n: int = 200, d: int = 12, seed: int = 0) -
     return [np.cumsum(rng.normal(size=(n, d)), 0) * 0.05 for _ in range(n_demos)]
 
 
-def _hmmlearn(model: HMM, n_iter: int):
+def _hmmlearn(model: HMM, n_iter: int, implementation: str = "scaling"):
     from hmmlearn.hmm import GaussianHMM
 
     ref = GaussianHMM(model.n_states, covariance_type="full", n_iter=n_iter, tol=-np.inf, init_params="",
                       params="stmc", covars_prior=0, covars_weight=0, means_weight=0, startprob_prior=1,
-                      transmat_prior=1, implementation="scaling")
+                      transmat_prior=1, implementation=implementation)
     ref.startprob_, ref.transmat_ = model.priors.copy(), model.trans.copy()
     ref.means_, ref.covars_ = model.means.copy(), model.covs.copy()
     return ref
 
 
-def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int) -> dict:
-    start = HMM(k, max_iter=3).fit(demos)  # a sensible common starting point
+def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int, rounds: int = 5) -> dict:
+    """Per-iteration time of whole fits (``n_iter`` iterations from the same start), ours and
+    hmmlearn's taken in turns, best of ``rounds`` each: on a machine whose speed drifts (a
+    shared VM), both see the same conditions. The reference is hmmlearn's faster "scaling"
+    implementation; its default ("log") is reported too."""
+    start = HMM(k, max_iter=3).fit(demos)
     params = (start.priors, start.trans, start.means, start.covs)
 
     def ours() -> HMM:
         return HMM.from_params(*params, reg=0.0, init="params", max_iter=n_iter, tol=-np.inf).fit(demos)
 
-    row = {"measure": f"Baum-Welch iteration (K={k}, D={demos[0].shape[1]}, N={sum(map(len, demos))})",
-           "ours ms": timeit(ours, repeat=5) / n_iter * 1e3}
+    row = {"measure": f"Baum-Welch iteration (K={k}, D={demos[0].shape[1]}, N={sum(map(len, demos))})"}
     try:
-        x, lengths = np.concatenate(demos), [len(d) for d in demos]
-        ref_time = timeit(lambda: _hmmlearn(start, n_iter).fit(x, lengths), repeat=3) / n_iter
-        ref = _hmmlearn(start, n_iter).fit(x, lengths)
-        mine = ours()
-        row.update({"reference ms": ref_time * 1e3, "speed-up": ref_time * 1e3 / row["ours ms"],
-                    "max rel. diff means": float(np.abs(mine.means - ref.means_).max() / np.abs(ref.means_).max()),
-                    "max rel. diff covs": float(np.abs(mine.covs - ref.covars_).max() / np.abs(ref.covars_).max())})
+        import hmmlearn  # noqa: F401
     except ImportError:
+        row["ours ms"] = timeit(ours, repeat=rounds) / n_iter * 1e3
         row["reference ms"] = "hmmlearn not installed"
+        return row
+    x, lengths = np.concatenate(demos), [len(d) for d in demos]
+    runs = {"ours": ours, "scaling": lambda: _hmmlearn(start, n_iter).fit(x, lengths),
+            "log": lambda: _hmmlearn(start, n_iter, "log").fit(x, lengths)}
+    best = {name: timeit(run, repeat=1) for name, run in runs.items()}  # (timeit warms up once)
+    for _ in range(rounds - 1):
+        for name, run in runs.items():
+            best[name] = min(best[name], timeit(run, repeat=1, warmup=0))
+    ms = {name: t / n_iter * 1e3 for name, t in best.items()}
+    ref, mine = _hmmlearn(start, n_iter).fit(x, lengths), ours()
+    row.update({"ours ms": ms["ours"], "reference ms": ms["scaling"], "speed-up": ms["scaling"] / ms["ours"],
+                "hmmlearn default (log) ms": ms["log"], "speed-up vs default": ms["log"] / ms["ours"],
+                "max rel. diff means": float(np.abs(mine.means - ref.means_).max() / np.abs(ref.means_).max()),
+                "max rel. diff covs": float(np.abs(mine.covs - ref.covars_).max() / np.abs(ref.covars_).max())})
     return row
 
 

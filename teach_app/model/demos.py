@@ -8,7 +8,7 @@ matmul over all samples and states, instead of a pass per state.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 
 import numpy as np
@@ -19,6 +19,11 @@ from teach_app.model.forward_backward import Batch
 #: Demonstrations form separate groups (motion alternatives) when the last merge of their
 #: clustering is this many times higher than the one before it.
 GROUP_GAP = 3.0
+#: Multiply-adds of the largest product OpenBLAS computes with its small-matrix kernels, which
+#: skip copying (packing) the operands first: for the features' products (a few states,
+#: ~100 features, many samples) those are nearly twice as fast, so they run in blocks of
+#: samples of at most this size. (Elsewhere the blocks only cost a call or two each.)
+SMALL_PRODUCT = 1_000_000
 
 
 def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> list[np.ndarray]:
@@ -45,7 +50,10 @@ def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> l
 def variances(x: np.ndarray) -> np.ndarray:
     """Per-dimension variance of the data ``(D,)``, a constant coordinate floored relative to the
     others so that regularisation never leaves a zero on the diagonal."""
-    var = x.var(0)
+    # As matrix-vector products: numpy's reductions over a long first axis are slow.
+    weights = np.full(len(x), 1.0 / len(x))
+    centred = x - weights @ x
+    var = weights @ (centred * centred)
     top = var.max()
     if top <= 0:
         raise ValueError("every coordinate of the demonstrations is constant: nothing to learn")
@@ -114,6 +122,7 @@ class DemoSet:
     batch: Batch
     features: np.ndarray
     feature_rows: np.ndarray
+    _blocks: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     @classmethod
     def pack(cls, demos: Sequence[np.ndarray], n_features: int | None = None) -> DemoSet:
@@ -143,6 +152,14 @@ class DemoSet:
         """Rows in sample order -> one array per demonstration."""
         return np.split(rows, np.cumsum(self.batch.lengths)[:-1])
 
+    def blocks(self, n_states: int) -> list[slice]:
+        """Blocks of samples for the features' products with ``n_states`` columns or rows
+        (see :data:`SMALL_PRODUCT`)."""
+        if n_states not in self._blocks:
+            size = max(1, SMALL_PRODUCT // (n_states * len(self.feature_rows)))
+            self._blocks[n_states] = [slice(a, a + size) for a in range(0, self.n_samples, size)]
+        return self._blocks[n_states]
+
     def log_density(self, means: np.ndarray, prec: np.ndarray, log_det: np.ndarray) -> np.ndarray:
         """``log N(x_n; mu_k, Sigma_k)`` ``(N, K)`` from precision factors ``prec (K, D, D)``
         (``prec prec^T = Sigma^-1``) and their log-determinants ``(K,)``.
@@ -160,16 +177,22 @@ class DemoSet:
         np.multiply(precision.reshape(k, d * d)[:, _upper_flat(d)], _upper_weights(d), out=weights[:, :n_quad])
         weights[:, n_quad:n_quad + d] = pm
         weights[:, -1] = top - 0.5 * np.einsum("kd,kd->k", pm, m0)
-        log_b = weights @ self.feature_rows
+        log_b = np.empty((k, self.n_samples))
+        for block in self.blocks(k):
+            np.matmul(weights, self.feature_rows[:, block], out=log_b[:, block])
         # A Mahalanobis distance rounded below zero: the density is at most its peak.
         return np.minimum(log_b, top[:, None], out=log_b).T
 
     def moments(self, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Weights ``(K,)``, means ``(K, D)`` and covariances ``(K, D, D)`` of the samples under
         responsibilities ``gamma (N, K)`` (states with no weight get zeros)."""
-        sums = (self.feature_rows @ gamma).T
+        k, d = gamma.shape[1], self.x.shape[1]
+        blocks = self.blocks(k)
+        parts = np.empty((len(blocks), len(self.feature_rows), k))
+        for part, block in zip(parts, blocks):
+            np.matmul(self.feature_rows[:, block], gamma[block], out=part)
+        sums = (parts[0] if len(blocks) == 1 else parts.sum(0)).T
         n_quad = len(self.upper[0])
-        k, d = len(sums), self.x.shape[1]
         weight = sums[:, -1]
         sums /= np.where(weight > 0, weight, 1.0)[:, None]
         m0 = sums[:, n_quad:n_quad + d]

@@ -14,6 +14,7 @@ underflows and the floor never matters. Posteriors are then formed directly in s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -36,7 +37,7 @@ class Batch:
     ``lengths (M,)``; ``index (L, M)`` maps (step, sequence) to a row of the concatenated
     samples, ``reverse (L, M)`` does the same with every sequence read backwards from its last
     sample; both hold ``N`` (one past the last row) past a sequence's end. ``valid (L, M)``.
-    Derived: ``starts (M,)`` first row of every sequence, ``both (L, M, 2)`` the two indices
+    Derived: ``starts (M,)`` and ``ends (M,)`` first and last row of every sequence, ``both (L, M, 2)`` the two indices
     side by side (one gather fills both passes), ``rows (2, N)`` where every sample's forward
     and backward values sit in the recursion's flattened ``(L, M, 2)``.
     """
@@ -46,6 +47,7 @@ class Batch:
     reverse: np.ndarray
     valid: np.ndarray
     starts: np.ndarray = field(init=False, repr=False)
+    ends: np.ndarray = field(init=False, repr=False)
     both: np.ndarray = field(init=False, repr=False)
     rows: np.ndarray = field(init=False, repr=False)
     _workspace: dict = field(init=False, repr=False, compare=False, default_factory=dict)
@@ -53,6 +55,7 @@ class Batch:
     def __post_init__(self) -> None:
         lengths = np.asarray(self.lengths, dtype=np.int64)
         self.starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self.ends = self.starts + lengths - 1
         self.both = np.stack([self.index, self.reverse], axis=-1)
         m = len(lengths)
         seq = np.repeat(np.arange(m), lengths)
@@ -60,17 +63,18 @@ class Batch:
         # Where every sample's forward and backward values sit in the recursion's (L, M, 2).
         self.rows = np.stack([(step * m + seq) * 2, ((lengths[seq] - 1 - step) * m + seq) * 2 + 1])
 
-    def workspace(self, groups: int, width: int) -> tuple[np.ndarray, np.ndarray, list, list]:
-        """Two ``(L, M, groups, width)`` buffers for :func:`_recurse` and lists of their
-        per-step ``(M, groups * width)`` views, made once per batch and shape: Baum-Welch runs
-        the same recursion every iteration, and building 2 L views costs as much as ~L/4 steps.
-        What a caller keeps from them must be copied before the next call."""
+    def workspace(self, groups: int, width: int) -> tuple[np.ndarray, np.ndarray, list]:
+        """For :func:`_recurse`: one step's products ``(M, groups * width)``, the values
+        ``(L, M, groups, width)`` and the list of their per-step ``(M, groups * width)`` views,
+        made once per batch and shape: Baum-Welch runs the same recursion every iteration, and
+        building L views costs as much as ~L/8 steps. What a caller keeps from the values
+        must be copied before the next call."""
         key = (groups, width)
         if key not in self._workspace:
             shape = (len(self.index), len(self.lengths), groups, width)
-            p, v = np.empty(shape), np.empty(shape)
+            v = np.empty(shape)
             flat = (len(self.index), len(self.lengths), groups * width)
-            self._workspace[key] = (p, v, list(p.reshape(flat)), list(v.reshape(flat)))
+            self._workspace[key] = (np.empty(flat[1:]), v, list(v.reshape(flat)))
         return self._workspace[key]
 
     @classmethod
@@ -114,100 +118,106 @@ def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
     return step.reshape(groups * (k + 1), groups * (k + 1))
 
 
-def _recurse(v0: np.ndarray, trans: np.ndarray, workspace: tuple, every: int = RENORMALISE_EVERY
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Callable[[int, int], np.ndarray],
+             every: int = RENORMALISE_EVERY) -> tuple[np.ndarray, np.ndarray]:
     """``v_t ~ (v_{t-1} @ A_g) * b_t`` for every sequence and every group ``g`` side by side.
 
-    ``v0 (M, G, K)``, ``trans (G, K, K)``; ``workspace``: :meth:`Batch.workspace`, whose second
-    buffer holds the emissions ``b (L, M, G, K + 1) >= 0`` with ``b[..., K] = 1`` (time first;
-    ``b[0]`` unused), overwritten with the values (one array fewer to walk through). One step of all groups and sequences is one 2-D ``dot`` with the
-    block-diagonal :func:`_step_matrix` and one multiply, the fewest numpy calls there can be.
-    Returns ``p, v (L, M, G, K + 1)``: ``v`` (the array ``b``) the values, each row
-    renormalised to sum to :data:`SCALE` at the end of every block of ``every`` steps, ``p``
-    the products before the multiplication by ``b_t`` (``p[0]`` is ``SCALE``), the last
-    column the constant one; and ``log_scale (L, M, G)``: the log of what was divided out at
-    each step, so that the unnormalised value at step t is ``v_t exp(sum_{s <= t} log_scale_s)``.
+    ``v0 (M, G, K)``; ``step``: :func:`_step_matrix` of the groups' ``A_g``; ``workspace``:
+    :meth:`Batch.workspace`, whose values buffer holds the emissions ``b (L, M, G, K + 1) >= 0``
+    with ``b[..., K] = 1`` (time first; ``b[0]`` unused), overwritten with the values (one
+    array fewer to walk through); ``emissions(start, stop)`` gives ``b[start:stop]`` again.
+    One step of all groups and sequences is one 2-D ``dot`` with the block-diagonal ``step``
+    and one multiply, the fewest numpy calls there can be.
+    Returns the values ``v (L, M, G, K + 1)`` (the array ``b``), each row renormalised to sum
+    to :data:`SCALE` at the end of every block of ``every`` steps, the last column the
+    constant ``SCALE``; and ``log_scale (L, M, G)``: the log of what was divided out at each
+    step, so that the unnormalised value at step t is ``v_t exp(sum_{s <= t} log_scale_s)``.
     A block whose scale fell below ``_LOW`` where it had not been zero is recomputed
     renormalising at every step (without the floor), so only that block pays for it.
     """
-    p, v, ps, vs = workspace
+    products, v, vs = workspace
     n_steps, m, groups, k1 = v.shape
     k = k1 - 1
-    step = _step_matrix(trans, FLOOR)
-    sums = _group_sums(groups, k)
-    values = v[..., :k]
-    p[0] = SCALE
+    totals = _group_totals(groups, k)
     v[0, ..., k] = SCALE
-    np.multiply(v0, SCALE, out=values[0])
-    divisor = np.ones((n_steps, m, groups))
-    divisor[0] = 1.0 / SCALE
-    stops = [0]
-    dot, mul = dot_undispatched, np.multiply
+    np.multiply(v0, SCALE, out=v[0, ..., :k])
+    stops = [*range(every, n_steps - 1, every), n_steps - 1] if n_steps > 1 else []
+    # Per block end, every value's divisor: its group's total / SCALE (1 for the constant).
+    divisors = np.empty((len(stops), m, groups * k1))
+    dot, mul, least = dot_undispatched, np.multiply, np.minimum.reduce
     stepwise = None  # logs of the step-by-step renormalisations of redone blocks
-    start, last = 0, n_steps - 1
-    while start < last:
-        stop = min(start + every, last)
-        for prev, pt, cur in zip(vs[start:stop], ps[start + 1:stop + 1], vs[start + 1:stop + 1]):
-            dot(prev, step, pt)  # positional `out`: keyword parsing costs per step
-            mul(pt, cur, cur)  # cur held b_t
-        total = divisor[stop]
-        dot(vs[stop], sums, total)
-        if total.min() < _LOW:
-            alive = dot(vs[start], sums) > 0
-            if np.any((total < _LOW) & alive):
-                stepwise = _redo(p, v, start, stop, trans, stepwise)
-                total[...] = 1.0
-                stops.append(stop)
+    start = 0
+    for stop, divisor in zip(stops, divisors):
+        for prev, cur in zip(vs[start:stop], vs[start + 1:stop + 1]):
+            dot(prev, step, products)  # positional `out`: keyword parsing costs per step
+            mul(products, cur, cur)  # cur held b_t
+        dot(vs[stop], totals, divisor)
+        if least(divisor, None) < _LOW:
+            by_group = divisor.reshape(m, groups, k1)
+            alive = dot(vs[start], totals).reshape(m, groups, k1)[..., 0] > 0
+            if np.any((by_group[..., 0] < _LOW) & alive):
+                stepwise = _redo(v, start, stop, step, emissions(start + 1, stop + 1), stepwise)
+                divisor[...] = 1.0
                 start = stop
                 continue
-            # A row that had died stays dead: only the floor was left in it.
+            # A row that had died stays dead: only the floor was left in it. Its constant
+            # goes too, so that no floor is added to it any more.
             dead = ~alive
-            values[start + 1:stop + 1][:, dead] = 0.0
-            p[start + 1:stop + 1, ..., :k][:, dead] = 0.0
-            total[dead] = 0.0
-        # A zero row stays zero (divided by `tiny`, not by 0); other totals are above _LOW.
-        total += _TINY
-        np.divide(values[stop], total[..., None], out=values[stop])
-        stops.append(stop)
+            v[start:stop + 1][:, dead] = 0.0
+            by_group[dead] = 1.0
+        np.divide(vs[stop], divisor, out=vs[stop])
         start = stop
-    log_scale = np.zeros(divisor.shape)
+    log_scale = np.zeros((n_steps, m, groups))
+    log_scale[0] = -np.log(SCALE)
     with np.errstate(divide="ignore"):
-        log_scale[stops] = np.log(divisor[stops])
+        log_scale[stops] = np.log(divisors[:, :, ::k1])
     if stepwise is not None:
         log_scale += stepwise
-    return p, v, log_scale
+    return v, log_scale
 
 
-def _redo(p: np.ndarray, v: np.ndarray, start: int, stop: int, trans: np.ndarray,
+def _redo(v: np.ndarray, start: int, stop: int, step: np.ndarray, b: np.ndarray,
           stepwise: np.ndarray | None) -> np.ndarray:
-    """Recompute steps ``start + 1 .. stop`` of :func:`_recurse` renormalising at every step,
-    without the floor; returns the logs of the renormalisations (``(L, M, G)``, accumulated)."""
+    """Recompute steps ``start + 1 .. stop`` of :func:`_recurse` from their emissions ``b``,
+    renormalising every step's rows to :data:`SCALE`, without the floor; returns the logs of
+    the renormalisations (``(L, M, G)``, accumulated)."""
     k = v.shape[-1] - 1
     stepwise = np.zeros(v.shape[:-1]) if stepwise is None else stepwise
+    constant = np.arange(k, len(step), k + 1)
+    plain = step.copy()
+    plain[constant] = 0.0
+    plain[constant, constant] = 1.0
+    log_scale = np.log(SCALE)
     with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
-        # b_t back from v_t = p_t b_t (p_t carries the floor, so it is never zero): to the
-        # last bit or two, in a block that is being redone anyway.
-        b = v[start + 1:stop + 1] / p[start + 1:stop + 1]
-        plain = _step_matrix(trans, 0.0)
         shape = (v.shape[1], -1)
         for t in range(start + 1, stop + 1):
-            dot_undispatched(v[t - 1].reshape(shape), plain, p[t].reshape(shape))
-            np.multiply(p[t], b[t - start - 1], out=v[t])
-            stepwise[t] = _renormalise(v[t, ..., :k])
-        stepwise[stop] -= np.log(SCALE)
-        v[stop, ..., :k] *= SCALE
+            dot_undispatched(v[t - 1].reshape(shape), plain, v[t].reshape(shape))
+            v[t] *= b[t - start - 1]
+            # At SCALE like every other row: products formed again from these rows (the
+            # posteriors' predicted values) then carry the floor as negligibly as elsewhere.
+            stepwise[t] = _renormalise(v[t, ..., :k]) - log_scale
+            v[t, ..., :k] *= SCALE
     return stepwise
 
 
 @cache
-def _group_sums(groups: int, k: int) -> np.ndarray:
-    """``(G (K+1), G)``: every group's sum of values, divided by :data:`SCALE`, in one dot."""
+def _ones(n: int) -> np.ndarray:
+    ones = np.ones(n)
+    ones.flags.writeable = False
+    return ones
+
+
+@cache
+def _group_totals(groups: int, k: int) -> np.ndarray:
+    """``(G (K+1), G (K+1))``: in one dot, every value's group total divided by :data:`SCALE`
+    (so that dividing by it brings the group to SCALE), and 1 for the constant (``SCALE``)."""
     g = np.arange(groups)
-    sums = np.zeros((groups, k + 1, groups))
-    sums[g, :k, g] = 1.0 / SCALE
-    sums = sums.reshape(groups * (k + 1), groups)
-    sums.flags.writeable = False
-    return sums
+    totals = np.zeros((groups, k + 1, groups, k + 1))
+    totals[g, :k, g, :k] = 1.0 / SCALE
+    totals[g, k, g, k] = 1.0 / SCALE
+    totals = totals.reshape(groups * (k + 1), groups * (k + 1))
+    totals.flags.writeable = False
+    return totals
 
 
 def _renormalise(row: np.ndarray, total: np.ndarray | None = None) -> np.ndarray:
@@ -238,26 +248,25 @@ def _scaled_emissions(log_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``b (N + 1, K + 1)`` with the best state at 1 for every sample, a last row of ones for
     the padding past each sequence's end and a last column of ones (the recursion's constant
     column); the log offsets ``(N,)`` removed to get there."""
-    # State-major while it works: numpy is many times slower on a short last axis (the
-    # HMM's densities already come state-major).
+    # The maximum state-major: numpy is many times slower on a short last axis (the HMM's
+    # densities already come state-major). The rest in b itself, whose zeros become the ones.
     by_state = np.ascontiguousarray(log_b.T)
     offset = by_state.max(0)
-    scaled = by_state - offset
-    np.putmask(scaled, scaled < _LOG_FLUSH, -np.inf)
-    np.exp(scaled, out=scaled)
-    b = np.ones((len(log_b) + 1, log_b.shape[1] + 1))
-    b[:-1, :-1] = scaled.T
-    return b, offset
+    b = np.zeros((len(log_b) + 1, log_b.shape[1] + 1))
+    np.subtract(by_state, offset, out=b[:-1, :-1].T)
+    np.putmask(b, b < _LOG_FLUSH, -np.inf)
+    return np.exp(b, out=b), offset
 
 
 def _flushed(trans: np.ndarray) -> np.ndarray:
     return np.where(trans < FLUSH, 0.0, trans)
 
 
-def _log_likelihood(v: np.ndarray, log_scale: np.ndarray, offset: np.ndarray, batch: Batch) -> np.ndarray:
+def _log_likelihood(last: np.ndarray, log_scale: np.ndarray, offset: np.ndarray, batch: Batch) -> np.ndarray:
     """Per sequence: what was divided out up to its last step, plus what is left there, plus the
-    emissions' offsets. ``v (L, M, K)`` and ``log_scale (L, M)`` of the forward pass."""
-    left = v[batch.lengths - 1, np.arange(len(batch.lengths))] @ np.ones(v.shape[-1])
+    emissions' offsets. ``last (M, K)`` the forward values at every sequence's last step and
+    ``log_scale (L, M)`` of the forward pass."""
+    left = last @ _ones(last.shape[-1])
     if left.min() > 0:
         left = np.log(left)
     else:
@@ -273,10 +282,13 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     b, offset = _scaled_emissions(log_b)
     k = log_b.shape[1]
     work = batch.workspace(1, k + 1)
-    bt = np.take(b, batch.index[..., None], axis=0, out=work[1])
-    _, v, log_scale = _recurse((priors * bt[0, :, :, :k]), _flushed(trans)[None], work)
+    index = batch.index[..., None]
+    # (mode="clip": the indices are right by construction, and "raise" buffers `out`.)
+    bt = np.take(b, index, axis=0, out=work[1], mode="clip")
+    v, log_scale = _recurse((priors * bt[0, :, :, :k]), _step_matrix(_flushed(trans)[None], FLOOR), work,
+                            lambda start, stop: np.take(b, index[start:stop], axis=0))
     alpha = v[:, :, 0, :k]
-    log_lik = _log_likelihood(alpha, log_scale[..., 0], offset, batch)
+    log_lik = _log_likelihood(alpha[batch.lengths - 1, np.arange(len(batch.lengths))], log_scale[..., 0], offset, batch)
     with np.errstate(invalid="ignore"):
         alpha = alpha / (alpha @ np.ones(k))[..., None]
     return alpha, log_lik
@@ -290,18 +302,22 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     # u_t = beta_t * b_t: u_t = (u_{t+1} A^T) * b_t has the forward form with A^T, so both
     # passes run side by side as one recursion (groups 0 and 1).
     work = batch.workspace(2, k + 1)
-    bt = np.take(b, batch.both, axis=0, out=work[1])
+    bt = np.take(b, batch.both, axis=0, out=work[1], mode="clip")
     v0 = bt[0, :, :, :k].copy()
     v0[:, 0] *= priors
     flushed = _flushed(trans)
-    p, v, log_scale = _recurse(v0, np.stack([flushed, flushed.T]), work)
-    # Straight into sample order: every sample's predicted_t = alpha_{t-1} A (priors at a
-    # sequence's start), u_t, and alpha_t. The constant column comes along (contiguous rows
-    # are much faster to work on) as a state of zero weight.
-    predicted = np.take(p.reshape(-1, k + 1), batch.rows[0], axis=0)
+    step = _step_matrix(np.stack([flushed, flushed.T]), FLOOR)
+    v, log_scale = _recurse(v0, step, work, lambda start, stop: np.take(b, batch.both[start:stop], axis=0))
+    # Straight into sample order: every sample's u_t and alpha_t, and predicted_t = alpha_{t-1} A
+    # formed again as the recursion did (with the floor; priors at a sequence's start). The
+    # constant column comes along (contiguous rows are much faster to work on) as a state of
+    # zero weight.
     u, alpha = np.take(v.reshape(-1, k + 1), batch.rows[::-1], axis=0)
+    predicted = b[:n]  # (the emissions are no longer needed: their memory is still in the cache)
+    dot_undispatched(alpha[:-1], step[:k + 1, :k + 1], predicted[1:])
     u[:, k] = 0.0
     predicted[batch.starts, :k] = priors
+    predicted[0, k] = SCALE
 
     tiny = _TINY
     # gamma_t ~ predicted_t * b_t * beta_t = predicted_t * u_t, normalised at every t (the
@@ -313,7 +329,7 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     # (In the gathered arrays' own memory: the working set stays within the cache.)
     gamma = np.multiply(predicted, u, out=u)
     # (+ tiny: a dead row stays zero, and a sum above 1e-200 changes by less than 1e-107.)
-    gamma /= (gamma @ np.ones(k + 1) + tiny)[:, None]
+    gamma *= (1.0 / (gamma @ _ones(k + 1) + tiny))[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
     np.putmask(gamma, gamma < FLUSH, 0.0)
@@ -322,5 +338,5 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     ratio[batch.starts] = 0.0
     xi_sum = trans * (alpha[:-1].T @ ratio[1:])[:k, :k]
     gamma = gamma[:, :k]
-    log_lik = _log_likelihood(v[:, :, 0, :k], log_scale[..., 0], offset, batch)
-    return Posteriors(gamma, xi_sum, gamma[batch.starts], gamma[batch.starts + batch.lengths - 1], log_lik)
+    log_lik = _log_likelihood(alpha[batch.ends, :k], log_scale[..., 0], offset, batch)
+    return Posteriors(gamma, xi_sum, gamma[batch.starts], gamma[batch.ends], log_lik)

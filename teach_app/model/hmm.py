@@ -18,6 +18,8 @@ from teach_app.model.gaussian import log_density_prec, precision_cholesky
 #: Probability added to every transition and prior at initialisation: a hard zero stays zero
 #: under Baum-Welch, and then a second chain (a motion alternative) could never be learned.
 TRANS_FLOOR = 1e-3
+#: How far from one given priors and transition rows may sum (numpy.isclose's default).
+_SUM_TOL = 1e-5 + 1e-8
 
 
 class HMM:
@@ -79,9 +81,9 @@ class HMM:
         for name in ("priors", "trans", "means", "covs"):
             if not np.all(np.isfinite(getattr(model, name))):
                 raise ValueError(f"{name} contains NaN or inf")
-        if np.any(model.priors < 0) or not np.isclose(model.priors.sum(), 1.0):
+        if model.priors.min() < 0 or abs(model.priors.sum() - 1.0) > _SUM_TOL:
             raise ValueError("priors must be non-negative and sum to 1")
-        if np.any(model.trans < 0) or not np.allclose(model.trans.sum(1), 1.0):
+        if model.trans.min() < 0 or np.abs(model.trans.sum(1) - 1.0).max() > _SUM_TOL:
             raise ValueError("every row of trans must be non-negative and sum to 1")
         precision_cholesky(model.covs)  # raises if a covariance is not positive definite
         return model
