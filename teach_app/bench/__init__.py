@@ -12,7 +12,7 @@ import json
 import pkgutil
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,29 @@ def timeit(fn: Callable[[], Any], *, repeat: int = 5, number: int = 1, warmup: i
         for _ in range(number):
             fn()
         best = min(best, (clock() - start) / number)
+    return best
+
+
+def timeit_in_turns(fns: Mapping[str, Callable[[], Any]], *, rounds: int = 5,
+                    number: Mapping[str, int] | None = None,
+                    clock: Callable[[], float] = time.perf_counter) -> dict[str, float]:
+    """Best time in seconds per call of every function in ``fns``, the functions taking turns
+    for ``rounds`` rounds (``number[name]`` calls each, default 1) after one warm-up call each.
+
+    On a machine whose speed drifts (a shared VM), every function sees the same conditions, so
+    the ratios of the results are fair where one function timed after the other would not be.
+    """
+    number = number or {}
+    for fn in fns.values():
+        fn()
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            n = number.get(name, 1)
+            start = clock()
+            for _ in range(n):
+                fn()
+            best[name] = min(best[name], (clock() - start) / n)
     return best
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from functools import partial
 
-from teach_app.bench import report
+from teach_app.bench import report, timeit_in_turns
 from teach_app.bench import timeit as _timeit
 from teach_app.model import HMM, Reproducer, select_n_states
 
@@ -40,7 +40,7 @@ def _hmmlearn(model: HMM, n_iter: int, implementation: str = "scaling"):
     return ref
 
 
-def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int, rounds: int = 5) -> dict:
+def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int, rounds: int = 7) -> dict:
     """Per-iteration time of whole fits (``n_iter`` iterations from the same start), ours and
     hmmlearn's taken in turns, best of ``rounds`` each: on a machine whose speed drifts (a
     shared VM), both see the same conditions. The reference is hmmlearn's faster "scaling"
@@ -59,12 +59,9 @@ def bench_baum_welch(demos: list[np.ndarray], k: int, n_iter: int, rounds: int =
         row["reference ms"] = "hmmlearn not installed"
         return row
     x, lengths = np.concatenate(demos), [len(d) for d in demos]
-    runs = {"ours": ours, "scaling": lambda: _hmmlearn(start, n_iter).fit(x, lengths),
-            "log": lambda: _hmmlearn(start, n_iter, "log").fit(x, lengths)}
-    best = {name: timeit(run, repeat=1) for name, run in runs.items()}  # (timeit warms up once)
-    for _ in range(rounds - 1):
-        for name, run in runs.items():
-            best[name] = min(best[name], timeit(run, repeat=1, warmup=0))
+    best = timeit_in_turns({"ours": ours, "scaling": lambda: _hmmlearn(start, n_iter).fit(x, lengths),
+                            "log": lambda: _hmmlearn(start, n_iter, "log").fit(x, lengths)},
+                           rounds=rounds, clock=time.process_time)
     ms = {name: t / n_iter * 1e3 for name, t in best.items()}
     ref, mine = _hmmlearn(start, n_iter).fit(x, lengths), ours()
     row.update({"ours ms": ms["ours"], "reference ms": ms["scaling"], "speed-up": ms["scaling"] / ms["ours"],
@@ -107,24 +104,29 @@ def bench_reproduction(demos: list[np.ndarray]) -> list[dict]:
     model = HMM(8).fit([np.hstack([d[:, :p], np.gradient(d[:, :p], 0.01, axis=0)]) for d in demos])
     rep = Reproducer(model, pos_dims=range(p), vel_dims=range(p, 2 * p), dt=0.01)
     x0 = model.means[0, :p]
-    single = timeit(lambda: rep.rollout(x0, 1000), repeat=5) / 1000
-    # The same step through the batched code path (a batch of one), which the paper's form,
-    # the basic controller and fused landmark frames use.
-    general = timeit(lambda: rep.rollout(x0[None], 1000), repeat=5) / 1000
-    batch = timeit(lambda: rep.rollout(np.tile(x0, (16, 1)), 1000), repeat=5)
-    rows = [{"measure": f"reproduction step, 1 start (K=8, P={p})", "ours ms": single * 1e3, "target speed-up": 100},
-            {"measure": "reproduction step, 1 start, batched code path", "ours ms": general * 1e3},
-            {"measure": "reproduction, 16 starts x 1000 steps", "ours ms": batch * 1e3, "target ms": 50.0,
-             "per start-step us": batch / 16000 * 1e6}]
+    # The single step also through the batched code path (a batch of one), which the paper's
+    # form, the basic controller and fused landmark frames use.
+    runs = {"single": lambda: rep.rollout(x0, 1000), "general": lambda: rep.rollout(x0[None], 1000),
+            "batch": lambda: rep.rollout(np.tile(x0, (16, 1)), 1000)}
     try:
         from gmr import GMM
 
         ref = GMM(8, priors=model.priors, means=model.means, covariances=model.covs)
-        query = timeit(lambda: ref.predict(np.arange(p), x0[None]), repeat=5, number=20)
+        runs["gmr"] = lambda: ref.predict(np.arange(p), x0[None])
+    except ImportError:
+        pass
+    best = timeit_in_turns(runs, rounds=5, number={"gmr": 20}, clock=time.process_time)
+    single, general, batch = best["single"] / 1000, best["general"] / 1000, best["batch"]
+    rows = [{"measure": f"reproduction step, 1 start (K=8, P={p})", "ours ms": single * 1e3, "target speed-up": 100},
+            {"measure": "reproduction step, 1 start, batched code path", "ours ms": general * 1e3},
+            {"measure": "reproduction, 16 starts x 1000 steps", "ours ms": batch * 1e3, "target ms": 50.0,
+             "per start-step us": batch / 16000 * 1e6}]
+    if "gmr" in best:
+        query = best["gmr"]
         rows[0].update({"reference ms": query * 1e3, "speed-up": query / single})
         rows[1].update({"reference ms": query * 1e3, "speed-up": query / general})
         rows[2].update({"reference ms": query * 16000 * 1e3, "speed-up": query * 16000 / batch})
-    except ImportError:
+    else:
         rows[0]["reference ms"] = "gmr not installed"
     return rows
 

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
 
 from teach_app.model.forward_backward import Batch
+from teach_app.model.gaussian import LOG_2PI
 
 #: Demonstrations form separate groups (motion alternatives) when the last merge of their
 #: clustering is this many times higher than the one before it.
@@ -169,14 +170,14 @@ class DemoSet:
         n_quad = len(self.upper[0])
         precision = prec @ np.swapaxes(prec, 1, 2)
         m0 = means - self.centre
-        pm = np.einsum("kde,ke->kd", precision, m0)
-        top = log_det - 0.5 * d * np.log(2.0 * np.pi)
+        pm = (precision @ m0[:, :, None])[:, :, 0]
+        top = log_det - 0.5 * d * LOG_2PI
         # -maha / 2 + top = x0' P x0 (-1/2) + x0' P m0 - m0' P m0 / 2 + top; in x0' P x0 over
         # the upper triangle the off-diagonal products count twice.
         weights = np.empty((k, n_quad + d + 1))
         np.multiply(precision.reshape(k, d * d)[:, _upper_flat(d)], _upper_weights(d), out=weights[:, :n_quad])
         weights[:, n_quad:n_quad + d] = pm
-        weights[:, -1] = top - 0.5 * np.einsum("kd,kd->k", pm, m0)
+        weights[:, -1] = top - 0.5 * ((pm * m0) @ np.ones(d))
         log_b = np.empty((k, self.n_samples))
         for block in self.blocks(k):
             np.matmul(weights, self.feature_rows[:, block], out=log_b[:, block])

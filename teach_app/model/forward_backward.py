@@ -106,16 +106,29 @@ SCALE = 1e100
 FLOOR = 1e-200
 
 
-def _step_matrix(trans: np.ndarray, floor: float) -> np.ndarray:
-    """Block-diagonal ``(G (K+1), G (K+1))``: per group ``[[A_g, 0], [floor / SCALE, 1]]``, so
-    that the constant last value (``SCALE``) of each group adds ``floor`` to all the others."""
-    groups, k = trans.shape[:2]
-    step = np.zeros((groups, k + 1, groups, k + 1))
+def _step_matrix(trans: np.ndarray, groups: int) -> np.ndarray:
+    """Block-diagonal ``(G (K+1), G (K+1))``: per group ``[[A_g, 0], [FLOOR / SCALE, 1]]``, so
+    that the constant last value (``SCALE``) of each group adds :data:`FLOOR` to all the
+    others; ``A_0`` is ``trans (K, K)``, ``A_1`` (the backward pass) its transpose."""
+    template, at = _step_layout(groups, len(trans))
+    step = template.copy()
+    step.flat[at] = trans.ravel()
+    return step
+
+
+@cache
+def _step_layout(groups: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_step_matrix` without the transitions, and where (flat) ``trans.ravel()`` goes
+    in every group ``(G, K K)``."""
+    n = groups * (k + 1)
+    template = np.zeros((groups, k + 1, groups, k + 1))
     g = np.arange(groups)
-    step[g, :k, g, :k] = trans
-    step[g, k, g, :k] = floor / SCALE
-    step[g, k, g, k] = 1.0
-    return step.reshape(groups * (k + 1), groups * (k + 1))
+    template[g, k, g, :k] = FLOOR / SCALE
+    template[g, k, g, k] = 1.0
+    i, j = np.divmod(np.arange(k * k), k)
+    at = np.stack([(g_ * (k + 1) + a) * n + g_ * (k + 1) + b for g_, (a, b) in zip(range(groups), [(i, j), (j, i)])])
+    template.flags.writeable = at.flags.writeable = False
+    return template.reshape(n, n), at
 
 
 def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Callable[[int, int], np.ndarray],
@@ -169,8 +182,7 @@ def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Call
         start = stop
     log_scale = np.zeros((n_steps, m, groups))
     log_scale[0] = -np.log(SCALE)
-    with np.errstate(divide="ignore"):
-        log_scale[stops] = np.log(divisors[:, :, ::k1])
+    log_scale[stops] = np.log(divisors[:, :, ::k1])  # (all positive: dead rows divide by one)
     if stepwise is not None:
         log_scale += stepwise
     return v, log_scale
@@ -248,18 +260,26 @@ def _scaled_emissions(log_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``b (N + 1, K + 1)`` with the best state at 1 for every sample, a last row of ones for
     the padding past each sequence's end and a last column of ones (the recursion's constant
     column); the log offsets ``(N,)`` removed to get there."""
-    # The maximum state-major: numpy is many times slower on a short last axis (the HMM's
-    # densities already come state-major). The rest in b itself, whose zeros become the ones.
+    # State-major while it works: numpy is many times slower on a short last axis (the
+    # HMM's densities already come state-major).
     by_state = np.ascontiguousarray(log_b.T)
     offset = by_state.max(0)
-    b = np.zeros((len(log_b) + 1, log_b.shape[1] + 1))
-    np.subtract(by_state, offset, out=b[:-1, :-1].T)
-    np.putmask(b, b < _LOG_FLUSH, -np.inf)
-    return np.exp(b, out=b), offset
+    scaled = by_state - offset
+    # exp is ~10x slower on -inf and on arguments whose result underflows (most of them, for
+    # states far from a sample): those go just below the flush level first.
+    np.maximum(scaled, _LOG_FLUSH - 1.0, out=scaled)
+    np.exp(scaled, out=scaled)
+    # (A multiply by the mask: masked assignments are several times slower on such masks.)
+    np.multiply(scaled, scaled >= FLUSH, out=scaled)
+    b = np.empty((len(log_b) + 1, log_b.shape[1] + 1))
+    b[:-1, :-1] = scaled.T
+    b[:, -1] = 1.0
+    b[-1] = 1.0
+    return b, offset
 
 
 def _flushed(trans: np.ndarray) -> np.ndarray:
-    return np.where(trans < FLUSH, 0.0, trans)
+    return trans * (trans >= FLUSH)
 
 
 def _log_likelihood(last: np.ndarray, log_scale: np.ndarray, offset: np.ndarray, batch: Batch) -> np.ndarray:
@@ -285,7 +305,7 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     index = batch.index[..., None]
     # (mode="clip": the indices are right by construction, and "raise" buffers `out`.)
     bt = np.take(b, index, axis=0, out=work[1], mode="clip")
-    v, log_scale = _recurse((priors * bt[0, :, :, :k]), _step_matrix(_flushed(trans)[None], FLOOR), work,
+    v, log_scale = _recurse((priors * bt[0, :, :, :k]), _step_matrix(_flushed(trans), 1), work,
                             lambda start, stop: np.take(b, index[start:stop], axis=0))
     alpha = v[:, :, 0, :k]
     log_lik = _log_likelihood(alpha[batch.lengths - 1, np.arange(len(batch.lengths))], log_scale[..., 0], offset, batch)
@@ -305,8 +325,7 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     bt = np.take(b, batch.both, axis=0, out=work[1], mode="clip")
     v0 = bt[0, :, :, :k].copy()
     v0[:, 0] *= priors
-    flushed = _flushed(trans)
-    step = _step_matrix(np.stack([flushed, flushed.T]), FLOOR)
+    step = _step_matrix(_flushed(trans), 2)
     v, log_scale = _recurse(v0, step, work, lambda start, stop: np.take(b, batch.both[start:stop], axis=0))
     # Straight into sample order: every sample's u_t and alpha_t, and predicted_t = alpha_{t-1} A
     # formed again as the recursion did (with the floor; priors at a sequence's start). The
@@ -332,7 +351,7 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     gamma *= (1.0 / (gamma @ _ones(k + 1) + tiny))[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
-    np.putmask(gamma, gamma < FLUSH, 0.0)
+    np.multiply(gamma, gamma >= FLUSH, out=gamma)
     # Where nothing was predicted (a dead row, a zero prior) gamma is zero too.
     ratio = np.divide(gamma, np.maximum(predicted, tiny, out=predicted), out=predicted)
     ratio[batch.starts] = 0.0

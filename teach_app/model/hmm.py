@@ -136,13 +136,16 @@ class HMM:
         # The moments are symmetric by construction; only the diagonal gets the regularisation.
         d = covs.shape[-1]
         covs.reshape(len(covs), d * d)[:, ::d + 1] += reg_diag
-        empty = weight < 1e-10 * data.n_samples
-        if empty.any():
-            means, covs = self._reseed(data.x, means, covs, empty, reg_diag)
-        rows = post.xi_sum.sum(1, keepdims=True)
-        self.trans = np.where(rows > 0, post.xi_sum / np.where(rows > 0, rows, 1.0), self.trans)
-        self.priors = post.first.sum(0) / post.first.sum()
-        self.finals = post.last.sum(0) / post.last.sum()
+        least = 1e-10 * data.n_samples
+        if weight.min() < least:
+            means, covs = self._reseed(data.x, means, covs, weight < least, reg_diag)
+        rows = post.xi_sum @ np.ones(len(weight))
+        if rows.min() > 0:
+            self.trans = post.xi_sum / rows[:, None]
+        else:  # a state never left (or never reached): its row stays
+            self.trans = np.where(rows[:, None] > 0, post.xi_sum / np.where(rows > 0, rows, 1.0)[:, None], self.trans)
+        first, last = np.ones(len(post.first)) @ post.first, np.ones(len(post.last)) @ post.last
+        self.priors, self.finals = first / first.sum(), last / last.sum()
         self.means, self.covs = means, covs
         return float(post.log_likelihood.sum())
 
