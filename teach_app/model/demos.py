@@ -54,7 +54,11 @@ def variances(x: np.ndarray) -> np.ndarray:
     # As matrix-vector products: numpy's reductions over a long first axis are slow.
     weights = np.full(len(x), 1.0 / len(x))
     centred = x - weights @ x
-    var = weights @ (centred * centred)
+    return floor_variances(weights @ (centred * centred))
+
+
+def floor_variances(var: np.ndarray) -> np.ndarray:
+    """:func:`variances` from the plain per-dimension variances ``var (D,)``."""
     top = var.max()
     if top <= 0:
         raise ValueError("every coordinate of the demonstrations is constant: nothing to learn")
@@ -105,7 +109,8 @@ def kbins_labels(demos: Sequence[np.ndarray], k: int) -> np.ndarray:
 
 @dataclass
 class DemoSet:
-    """``x (N, D)`` all samples in order, ``x0 = x - centre``, ``quad (N, D(D+1)/2)`` the
+    """``x (N, D)`` all samples in order, ``var (D,)`` their variance per dimension (not floored:
+    :func:`floor_variances`), ``x0 = x - centre``, ``quad (N, D(D+1)/2)`` the
     products ``x0_a x0_b`` for ``a <= b`` (indices ``upper``), and the sequences' ``batch``.
 
     ``features (N, D(D+1)/2 + D + 1)`` holds ``[quad, x0, 1]`` side by side (``quad`` and
@@ -117,6 +122,7 @@ class DemoSet:
 
     x: np.ndarray
     centre: np.ndarray
+    var: np.ndarray
     x0: np.ndarray
     quad: np.ndarray
     upper: tuple[np.ndarray, np.ndarray]
@@ -142,7 +148,8 @@ class DemoSet:
             start += d - a
         rows[-1] = 1.0
         features = rows.T
-        return cls(x, centre, features[:, n_quad:n_quad + d], features[:, :n_quad], upper,
+        var = rows[_diagonal_rows(d)] @ np.full(n, 1.0 / n)  # the products x0_a x0_a
+        return cls(x, centre, var, features[:, n_quad:n_quad + d], features[:, :n_quad], upper,
                    Batch.from_lengths(np.array([len(d) for d in demos])), features, rows)
 
     @property
@@ -207,6 +214,13 @@ def _upper(d: int) -> tuple[np.ndarray, np.ndarray]:
     a, b = np.triu_indices(d)
     a.flags.writeable = b.flags.writeable = False
     return a, b
+
+
+@cache
+def _diagonal_rows(d: int) -> np.ndarray:
+    """Rows of the products ``x0_a x0_a`` among the upper triangle's."""
+    a, b = np.triu_indices(d)
+    return np.flatnonzero(a == b)
 
 
 @cache

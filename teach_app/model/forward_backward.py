@@ -54,14 +54,17 @@ class Batch:
 
     def __post_init__(self) -> None:
         lengths = np.asarray(self.lengths, dtype=np.int64)
-        self.starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        m = len(lengths)
+        self.starts = np.cumsum(lengths) - lengths
         self.ends = self.starts + lengths - 1
         self.both = np.stack([self.index, self.reverse], axis=-1)
-        m = len(lengths)
-        seq = np.repeat(np.arange(m), lengths)
-        step = np.arange(lengths.sum()) - self.starts[seq]
-        # Where every sample's forward and backward values sit in the recursion's (L, M, 2).
-        self.rows = np.stack([(step * m + seq) * 2, ((lengths[seq] - 1 - step) * m + seq) * 2 + 1])
+        # Where every sample's forward and backward values sit in the recursion's (L, M, 2):
+        # scattered from the (step, sequence) positions that hold a sample.
+        rows = np.empty((2, int(lengths.sum())), dtype=np.int64)
+        where = np.arange(self.index.size).reshape(self.index.shape) * 2
+        rows[0, self.index[self.valid]] = where[self.valid]
+        rows[1, self.reverse[self.valid]] = where[self.valid] + 1
+        self.rows = rows
 
     def workspace(self, groups: int, width: int) -> tuple[np.ndarray, np.ndarray, list]:
         """For :func:`_recurse`: one step's products ``(M, groups * width)``, the values
@@ -80,12 +83,12 @@ class Batch:
     @classmethod
     def from_lengths(cls, lengths: np.ndarray) -> Batch:
         lengths = np.asarray(lengths, dtype=np.int64)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        starts = np.cumsum(lengths) - lengths
         steps = np.arange(lengths.max())[:, None]
-        valid = steps < lengths[None]
-        end = lengths.sum()
-        index = np.where(valid, starts[None] + steps, end)
-        reverse = np.where(valid, starts[None] + lengths[None] - 1 - steps, end)
+        valid = steps < lengths
+        end = starts[-1] + lengths[-1]
+        index = np.where(valid, starts + steps, end)
+        reverse = np.where(valid, (starts + lengths - 1) - steps, end)
         return cls(lengths, index, reverse, valid)
 
 

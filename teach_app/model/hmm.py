@@ -11,9 +11,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.cluster.vq import kmeans2
 
-from teach_app.model.demos import DemoSet, check_demos, kbins_labels, variances
+from teach_app.model.demos import DemoSet, check_demos, floor_variances, kbins_labels, variances
 from teach_app.model.forward_backward import Posteriors, forward, forward_backward
-from teach_app.model.gaussian import log_density_prec, precision_cholesky
+from teach_app.model.gaussian import cholesky, log_density_prec, precision_cholesky
 
 #: Probability added to every transition and prior at initialisation: a hard zero stays zero
 #: under Baum-Welch, and then a second chain (a motion alternative) could never be learned.
@@ -85,7 +85,7 @@ class HMM:
             raise ValueError("priors must be non-negative and sum to 1")
         if model.trans.min() < 0 or np.abs(model.trans.sum(1) - 1.0).max() > _SUM_TOL:
             raise ValueError("every row of trans must be non-negative and sum to 1")
-        precision_cholesky(model.covs)  # raises if a covariance is not positive definite
+        cholesky(model.covs)  # raises if a covariance is not positive definite
         return model
 
     @property
@@ -128,7 +128,7 @@ class HMM:
     def em_step(self, demos: Sequence[np.ndarray]) -> float:
         """One Baum-Welch iteration in place; returns the log-likelihood *before* it."""
         data = self._pack(demos)
-        return self._em_step(data, self.reg * variances(data.x))
+        return self._em_step(data, self.reg * floor_variances(data.var))
 
     def _em_step(self, data: DemoSet, reg_diag: np.ndarray) -> float:
         post = self._expect(data)
@@ -171,7 +171,7 @@ class HMM:
             distinct = len(np.unique(data.x, axis=0))
             raise ValueError(f"n_states={self.n_states} exceeds the {distinct} distinct samples of the "
                              "demonstrations: use fewer states or more demonstrations")
-        reg_diag = self.reg * variances(data.x)
+        reg_diag = self.reg * floor_variances(data.var)
         if self.init != "params":
             self._initialise(data, reg_diag)
         elif not hasattr(self, "means"):
@@ -193,11 +193,12 @@ class HMM:
     def _initialise(self, data: DemoSet, reg_diag: np.ndarray) -> None:
         k, x = self.n_states, data.x
         lengths = data.batch.lengths
+        var = floor_variances(data.var)
         if self.init == "kbins":
             labels = kbins_labels(data.split(x), k)
         else:
-            _, labels = kmeans2(x / np.sqrt(variances(x)), k, minit="++", seed=self.random_state)
-        floor = 1e-3 * variances(x)  # init only: keeps a rank-deficient segment usable
+            _, labels = kmeans2(x / np.sqrt(var), k, minit="++", seed=self.random_state)
+        floor = 1e-3 * var  # init only: keeps a rank-deficient segment usable
         d = x.shape[1]
         means, covs = np.empty((k, d)), np.empty((k, d, d))
         for i in range(k):
