@@ -134,8 +134,9 @@ class HMM:
         post = self._expect(data)
         weight, means, covs = data.moments(post.gamma)
         # The moments are symmetric by construction; only the diagonal gets the regularisation.
-        d = covs.shape[-1]
-        covs.reshape(len(covs), d * d)[:, ::d + 1] += reg_diag
+        if self.reg:
+            d = covs.shape[-1]
+            covs.reshape(len(covs), d * d)[:, ::d + 1] += reg_diag
         least = 1e-10 * data.n_samples
         if weight.min() < least:
             means, covs = self._reseed(data.x, means, covs, weight < least, reg_diag)
