@@ -271,3 +271,30 @@ def test_distinct_sample_bound_falls_back_to_exact_count():
     assert _distinct_at_least(x, 2) == 2
     assert _distinct_at_least(x, 3) == 2
     assert _distinct_at_least(np.arange(12.0).reshape(6, 2), 4) >= 4
+
+
+@pytest.mark.parametrize("block", [None, 1000, 37])
+def test_feature_products_in_blocks_equal_the_direct_formulas(monkeypatch, block):
+    # The densities and the moments run in blocks of samples (OpenBLAS's small-matrix size);
+    # with blocks of a few samples, of a part of them, or none, they equal the direct formulas.
+    from teach_app.model import demos as demos_module
+    from teach_app.model.demos import DemoSet
+    from teach_app.model.gaussian import log_density, precision_cholesky
+
+    if block is not None:
+        monkeypatch.setattr(demos_module, "SMALL_PRODUCT", block * 8 * 28)  # K = 8, D = 6: 28 features
+    walks, model = random_walks(seed=4, k=8, d=6, m=4)
+    data = DemoSet.pack(walks)
+    assert len(data.blocks(8)) == (1 if block is None else -(-data.n_samples // block))
+    x = np.concatenate(walks)
+    np.testing.assert_allclose(data.var, x.var(0), rtol=1e-12)
+    log_b = data.log_density(model.means, *precision_cholesky(model.covs))
+    np.testing.assert_allclose(log_b, log_density(x, model.means, model.covs), rtol=1e-10, atol=1e-9)
+    gamma = np.random.default_rng(5).dirichlet(np.ones(8), size=data.n_samples)
+    weight, means, covs = data.moments(gamma)
+    np.testing.assert_allclose(weight, gamma.sum(0), rtol=1e-12)
+    expected_means = gamma.T @ x / gamma.sum(0)[:, None]
+    np.testing.assert_allclose(means, expected_means, rtol=1e-10)
+    centred = x[None] - expected_means[:, None]
+    expected_covs = np.einsum("nk,knd,kne->kde", gamma, centred, centred) / gamma.sum(0)[:, None, None]
+    np.testing.assert_allclose(covs, expected_covs, rtol=1e-9, atol=1e-12)

@@ -3,7 +3,9 @@
 Data: 8 demonstrations x 200 samples, D = 12, K = 8 (random-walk motions with smooth noise).
 Both libraries start from the same parameters with zero regularisation and run the same
 number of iterations; the results are compared as well as the times. Times are CPU time of
-this process (single-threaded BLAS), best of several runs.
+this process (single-threaded BLAS), best of several runs, ours and the reference's taken in
+turns (on a shared machine whose speed drifts, runs taken one after the other moved the
+ratios by up to 20%).
 """
 
 from __future__ import annotations

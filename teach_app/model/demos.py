@@ -201,7 +201,7 @@ class DemoSet:
             np.matmul(self.feature_rows[:, block], gamma[block], out=part)
         sums = (parts[0] if len(blocks) == 1 else parts.sum(0)).T
         n_quad = len(self.upper[0])
-        weight = sums[:, -1]
+        weight = sums[:, -1].copy()  # (a view would be divided by itself below)
         sums /= np.where(weight > 0, weight, 1.0)[:, None]
         m0 = sums[:, n_quad:n_quad + d]
         second = sums[:, _symmetric_index(d)].reshape(k, d, d)

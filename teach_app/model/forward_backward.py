@@ -37,9 +37,10 @@ class Batch:
     ``lengths (M,)``; ``index (L, M)`` maps (step, sequence) to a row of the concatenated
     samples, ``reverse (L, M)`` does the same with every sequence read backwards from its last
     sample; both hold ``N`` (one past the last row) past a sequence's end. ``valid (L, M)``.
-    Derived: ``starts (M,)`` and ``ends (M,)`` first and last row of every sequence, ``both (L, M, 2)`` the two indices
-    side by side (one gather fills both passes), ``rows (2, N)`` where every sample's forward
-    and backward values sit in the recursion's flattened ``(L, M, 2)``.
+    Derived: ``starts (M,)`` and ``ends (M,)`` first and last row of every sequence,
+    ``both (L, M, 2)`` the two indices side by side (one gather fills both passes),
+    ``rows (2, N)`` where every sample's forward and backward values sit in the recursion's
+    flattened ``(L, M, 2)``.
     """
 
     lengths: np.ndarray
@@ -125,11 +126,13 @@ def _step_layout(groups: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     in every group ``(G, K K)``."""
     n = groups * (k + 1)
     template = np.zeros((groups, k + 1, groups, k + 1))
-    g = np.arange(groups)
-    template[g, k, g, :k] = FLOOR / SCALE
-    template[g, k, g, k] = 1.0
-    i, j = np.divmod(np.arange(k * k), k)
-    at = np.stack([(g_ * (k + 1) + a) * n + g_ * (k + 1) + b for g_, (a, b) in zip(range(groups), [(i, j), (j, i)])])
+    diagonal = np.arange(groups)
+    template[diagonal, k, diagonal, :k] = FLOOR / SCALE
+    template[diagonal, k, diagonal, k] = 1.0
+    i, j = np.divmod(np.arange(k * k), k)  # row and column of every entry of trans.ravel()
+    # Group 0 takes A, group 1 (the backward pass) its transpose.
+    blocks = [(i, j), (j, i)][:groups]
+    at = np.stack([(g * (k + 1) + r) * n + g * (k + 1) + c for g, (r, c) in enumerate(blocks)])
     template.flags.writeable = at.flags.writeable = False
     return template.reshape(n, n), at
 
@@ -311,7 +314,8 @@ def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Bat
     v, log_scale = _recurse((priors * bt[0, :, :, :k]), _step_matrix(_flushed(trans), 1), work,
                             lambda start, stop: np.take(b, index[start:stop], axis=0))
     alpha = v[:, :, 0, :k]
-    log_lik = _log_likelihood(alpha[batch.lengths - 1, np.arange(len(batch.lengths))], log_scale[..., 0], offset, batch)
+    last = alpha[batch.lengths - 1, np.arange(len(batch.lengths))]
+    log_lik = _log_likelihood(last, log_scale[..., 0], offset, batch)
     with np.errstate(invalid="ignore"):
         alpha = alpha / (alpha @ np.ones(k))[..., None]
     return alpha, log_lik
