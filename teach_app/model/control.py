@@ -114,7 +114,7 @@ class _StateBank:
         s += self.c_x
         s = s.reshape(b, -1, 2, p)
         z = s[:, :, 0]
-        log_n = np.einsum("bkp,bkp->bk", z, z)
+        log_n = np.vecdot(z, z)  # (about half an einsum's cost here)
         log_n *= -0.5
         log_n += self.log_norm
         top = log_n.max(1)
@@ -336,16 +336,16 @@ class Reproducer:
         if not self.forward_pull:
             return err
         # (err . vel / |vel|^2) * fade with fade = |vel|^2 / (|vel|^2 + ref^2):
-        pull = np.minimum(np.einsum("bp,bp->b", err, vel), 0.0)
-        pull /= np.einsum("bp,bp->b", vel, vel) + self._speed_ref**2
+        pull = np.minimum(np.vecdot(err, vel), 0.0)
+        pull /= np.vecdot(vel, vel) + self._speed_ref**2
         err -= pull[:, None] * vel
         return err
 
     def _single_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None], start: StartFrame | None = None):
         bank = self._banks[0]
         h, state_vel, like = bank.weights(x if start is None else x - start.shift, hs[0])
-        vel = np.matmul(h[:, None, :], state_vel)[:, 0]
-        pos = h @ bank.mu_x if self.position_target == "mean" else np.matmul(h[:, None, :], self._state_positions(bank, dx))[:, 0]
+        vel = np.vecmat(h, state_vel)
+        pos = h @ bank.mu_x if self.position_target == "mean" else np.vecmat(h, self._state_positions(bank, dx))
         if start is not None:
             # The offset left is the share of the distance to the goal still to go under the
             # forward variable, never growing back; the frame's own motion adds its velocity.
