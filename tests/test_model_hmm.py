@@ -273,7 +273,7 @@ def test_distinct_sample_bound_falls_back_to_exact_count():
     assert _distinct_at_least(np.arange(12.0).reshape(6, 2), 4) >= 4
 
 
-@pytest.mark.parametrize("block", [None, 1000, 37])
+@pytest.mark.parametrize("block", [None, 200, 37])
 def test_feature_products_in_blocks_equal_the_direct_formulas(monkeypatch, block):
     # The densities and the moments run in blocks of samples (OpenBLAS's small-matrix size);
     # with blocks of a few samples, of a part of them, or none, they equal the direct formulas.
