@@ -11,25 +11,34 @@ only written where ``--out`` says, atomically (the previous file becomes ``.bak`
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from teach_app.fitting import FitResult, fit_frames
-from teach_app.kinematics import load_rig
-from teach_app.server.reproduction import Played, frame_matrix, roll_out
-from teach_app.session import (Session, SessionError, load_session, save_session, write_demonstration_csv,
-                               write_demonstrations_npz, write_reproduction_csv)
+# The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
+# used, so that building the command line (``teach-app --help``) stays quick.
+if TYPE_CHECKING:
+    from teach_app.fitting import FitResult
+    from teach_app.server.reproduction import Played
+    from teach_app.session import Session
+
+#: The fit's settings (:attr:`teach_app.fitting.FitResult.settings`) a stored model needs for a
+#: reproduction; an orientation model (6 position dims) also needs "reference", and the default
+#: number of steps "n_samples" and "demonstrations".
+REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
 
 
 def fit_session(session: Session, *, n_states: int | None = None, orientation: bool = False,
                 **hmm_options) -> dict[str, FitResult]:
-    """Fit every frame of ``session``'s enabled demonstrations and store the models that could
-    be fitted (``session.models``); returns ``{frame: FitResult}`` (failed ones say why)."""
+    """Fit every frame of ``session``'s enabled demonstrations and make ``session.models`` the
+    models that could be fitted (as the teaching page does: a frame that is gone or whose fit
+    failed loses its old model); returns ``{frame: FitResult}`` (failed ones say why)."""
+    from teach_app.fitting import fit_frames, store_results
+
     results = fit_frames(session, n_states=n_states, orientation=orientation, **hmm_options)
-    for frame, result in results.items():
-        if result.ok:
-            session.set_model(frame, result.record())
+    store_results(session, results)
     return results
 
 
@@ -38,16 +47,28 @@ def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_st
     """Reproduce from ``start (3,)`` (world, m; default the demonstrations' mean start) with the
     session's models and landmark poses, with joint angles by IK; the result is added to
     ``session.reproductions``. Raises ``ValueError`` saying what to do (no model, bad start)."""
+    from teach_app.fitting import FitResult
+    from teach_app.kinematics import load_rig
+    from teach_app.server.reproduction import frame_matrix, roll_out
+    from teach_app.training_data import mean_start
+
     models = {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
     if not models:
         raise ValueError("the session has no model: run `teach-app fit SESSION --out SESSION` first")
+    for frame, model in models.items():
+        needed = [*REPRODUCTION_SETTINGS, *(("n_samples", "demonstrations") if n_steps is None else ()),
+                  *(("reference",) if len(model.settings.get("pos_dims", ())) == 6 else ())]
+        missing = [k for k in needed if k not in model.settings]
+        if missing:
+            raise ValueError(f"the model of frame {frame!r} lacks the fit's settings {', '.join(missing)} (not "
+                             "fitted by teach_app?): run `teach-app fit SESSION --out SESSION` to fit it again")
     rig = load_rig(session.robot)
     effector = next(iter(models.values())).settings["effector"]
     demos = [d for d in session.enabled_demonstrations() if effector in d.poses]
     if start is None:
-        if not demos:
+        start = mean_start(session, effector)
+        if start is None:
             raise ValueError(f"no enabled demonstration of effector {effector!r}: give a start point")
-        start = np.mean([d.poses[effector][0, :3] for d in demos], axis=0)
     # The hand as it was at the first demonstration's start (orientation models need it).
     hand = demos[0].poses[effector][0, 3:] if demos else None
     item = roll_out(models, {f: frame_matrix(session, rig, f) for f in models}, start, rig.joint_names,
@@ -63,6 +84,8 @@ def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_st
 def export_session(session: Session, out_dir: str | Path, *, fmt: str = "csv") -> list[Path]:
     """Write the demonstrations (one CSV each, or one NPZ) and every reproduction's joint
     trajectory (CSV) into ``out_dir``; returns the files written."""
+    from teach_app.session import write_demonstration_csv, write_demonstrations_npz, write_reproduction_csv
+
     if fmt not in ("csv", "npz"):
         raise ValueError(f"format must be 'csv' or 'npz', got {fmt!r}")
     out = Path(out_dir)
@@ -103,7 +126,9 @@ def add_arguments(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run a parsed ``fit``/``reproduce``/``export`` command; 2 with a message on bad input."""
+    """Run a parsed ``fit``/``reproduce``/``export`` command; 2 with a message (stderr) on bad input."""
+    from teach_app.session import SessionError, load_session, save_session, write_reproduction_csv
+
     try:
         session = load_session(args.session)
         if args.command == "fit":
@@ -114,9 +139,11 @@ def run(args: argparse.Namespace) -> int:
                           f"{r.settings.get('n_iter')} EM iterations, {len(r.settings.get('demonstrations', []))} "
                           "demonstrations")
                 else:
-                    print(f"{frame}: no model: {r.error}")
+                    print(f"{frame}: no model: {r.error}", file=sys.stderr)
             if not any(r.ok for r in results.values()):
                 return 2
+            if not args.out:
+                print("nothing saved: add --out SESSION (may be the same file) to keep the models")
         elif args.command == "reproduce":
             item = reproduce_session(session, None if args.start is None else np.array(args.start),
                                      n_steps=args.steps, controller=args.controller)
@@ -133,5 +160,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"saved {save_session(session, args.out)}")
         return 0
     except (SessionError, ValueError, OSError) as exc:
-        print(f"teach-app {args.command}: {exc}")
+        print(f"teach-app {args.command}: {exc}", file=sys.stderr)
         return 2

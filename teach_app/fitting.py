@@ -3,7 +3,8 @@
 :func:`fit_frames` is pure (no processes, no threads): progress through a callback,
 cancellation through a polled callable, a quick preview model before the BIC search, and every
 failure of a frame turned into a :class:`FitResult` that says why.
-:mod:`teach_app.learning` runs it in a background process.
+:mod:`teach_app.learning` runs it in a background process; :func:`store_results` puts a finished
+fit's models into a session, as the teaching page does.
 """
 
 from __future__ import annotations
@@ -145,6 +146,21 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         for k in rest:
             job.fit(f, k)
     return {it.frame: it if isinstance(it, FitResult) else job.result(it, ks) for it in items}
+
+
+def store_results(session: Session, results: Mapping[str, FitResult]) -> None:
+    """Make ``session.models`` the models of a finished fit ``{frame: FitResult}``: a frame's
+    model is replaced by its new one; a frame whose fit failed, or that is not in ``results``
+    (its landmark is no longer in the enabled demonstrations), loses its old model, so that no
+    stale model is reproduced. ``results`` are final ones, not previews."""
+    for frame in list(session.models):
+        if frame not in results:
+            del session.models[frame]
+    for frame, result in results.items():
+        if result.ok:
+            session.set_model(frame, result.record())
+        else:
+            session.models.pop(frame, None)
 
 
 def frame_items(source: Session | FrameData | Sequence[FrameData], orientation: bool

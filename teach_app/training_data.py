@@ -112,6 +112,13 @@ def frame_effector(session: Session, frame: str) -> str:
     return common[0]
 
 
+def mean_start(session: Session, effector: str | None) -> np.ndarray | None:
+    """The default start point of a reproduction ``(3,)`` (world, m): the mean first position of
+    ``effector`` over the enabled demonstrations that recorded it; None when there are none."""
+    starts = [d.poses[effector][0, :3] for d in session.enabled_demonstrations() if effector in d.poses]
+    return np.mean(starts, axis=0) if starts else None
+
+
 def frame_data(session: Session, frame: str = WORLD, *, effector: str | None = None,
                orientation: bool = False) -> FrameData:
     """The training data of ``frame`` (a landmark name or ``"world"``) from the session's

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import subprocess
+import sys
 
 import numpy as np
 
@@ -11,7 +13,8 @@ from teach_app import SESSIONS_DIR
 from teach_app.cli import main
 from teach_app.kinematics import load_rig
 from teach_app.poses import pose_to_matrix
-from teach_app.session import Session, load_session, read_demonstration_csv, save_session
+from teach_app.session import ModelRecord, Session, load_session, read_demonstration_csv, save_session
+from teach_app.training_data import mean_start
 
 FEEDING = SESSIONS_DIR / "hoap3_feeding.h5"
 
@@ -34,6 +37,8 @@ def test_fit_reproduce_export_round_trip(tmp_path, capsys):
     session = load_session(out)
     assert len(session.reproductions) == 1
     rep = session.reproductions[0]
+    # From the demonstrations' mean start (IK reaches it within 1 mm).
+    assert np.linalg.norm(rep.x[0, :3] - mean_start(session, "spoon")) < 1e-3
     rig = load_rig("hoap3")
     rows = list(csv.reader(joints_csv.open()))
     assert rows[0] == ["time", *rig.joint_names] and len(rows) == len(rep.t) + 1
@@ -64,13 +69,49 @@ def test_fit_reproduce_export_round_trip(tmp_path, capsys):
 
 def test_commands_say_what_is_wrong(tmp_path, capsys):
     assert main(["reproduce", str(tmp_path / "missing.h5")]) == 2
-    assert "missing.h5" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "missing.h5" in printed.err and printed.out == ""
     empty = save_session(Session.new("wam"), tmp_path / "empty.h5")
     assert main(["reproduce", str(empty)]) == 2
-    assert "teach-app fit" in capsys.readouterr().out
+    assert "teach-app fit" in capsys.readouterr().err
     assert main(["fit", str(empty)]) == 2
-    assert "no model" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "no model" in printed.err and "no model" not in printed.out
     bad = tmp_path / "bad.h5"
     bad.write_bytes(b"not a session")
     assert main(["export", str(bad), "--out", str(tmp_path / "x")]) == 2
-    assert "teach-app export:" in capsys.readouterr().out
+    assert "teach-app export:" in capsys.readouterr().err
+
+
+def test_fit_removes_stale_models_and_says_when_nothing_is_saved(tmp_path, capsys):
+    session = load_session(FEEDING)
+    plate = session.models["plate"]
+    # A model of a frame the demonstrations no longer have (e.g. fitted before landmarks were
+    # recorded): reproduce would use it next to the new ones.
+    session.set_model("world", ModelRecord(plate.priors, plate.trans, plate.means, plate.covs, dict(plate.settings)))
+    stale = save_session(session, tmp_path / "stale.h5")
+    assert main(["fit", str(stale), "--states", "4"]) == 0
+    printed = capsys.readouterr().out
+    assert "nothing saved" in printed and "--out" in printed and "saved " not in printed
+    assert set(load_session(stale).models) == {"plate", "mouth", "world"}  # untouched without --out
+    assert main(["fit", str(stale), "--states", "4", "--out", str(stale)]) == 0
+    assert "nothing saved" not in capsys.readouterr().out
+    assert set(load_session(stale).models) == {"plate", "mouth"}
+
+
+def test_reproduce_refuses_models_without_the_fit_settings(tmp_path, capsys):
+    session = load_session(FEEDING)
+    for frame, m in list(session.models.items()):
+        session.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs, {}))
+    bare = save_session(session, tmp_path / "bare.h5")
+    assert main(["reproduce", str(bare), "--out", str(bare)]) == 2
+    err = capsys.readouterr().err
+    assert "teach-app reproduce:" in err and "'plate'" in err and "effector" in err and "teach-app fit" in err
+    assert "Traceback" not in err and load_session(bare).reproductions == []
+
+
+def test_the_command_line_is_built_without_the_heavy_libraries():
+    code = ("import sys; from teach_app.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('placo', 'pinocchio', 'scipy', 'teach_app.kinematics') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

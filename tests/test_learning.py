@@ -16,11 +16,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from teach_app.kinematics import load_rig
+from teach_app.fitting import store_results
 from teach_app.learning import FitCancelled, FitResult, Learner, fit_frames
 from teach_app.poses import quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.session import Session
-from teach_app.training_data import (FrameData, frame_data, orientations, rotation_vectors,
+from teach_app.training_data import (FrameData, frame_data, mean_start, orientations, rotation_vectors,
                                      session_frames, training_data)
 
 BALL = np.array([0.6, -0.3, 1.0, 1.0, 0.0, 0.0, 0.0])
@@ -207,6 +208,31 @@ def test_short_and_degenerate_data_become_messages():
     assert not result.ok and "constant" in result.error
     empty = fit_frames(Session.new("hoap3"))
     assert list(empty) == ["world"] and "no enabled demonstrations" in empty["world"].error
+
+
+def test_store_results_replaces_and_drops_stale_models():
+    session = wam_session(2)
+    [(frame, fitted)] = fit_frames(session, n_states=2).items()
+    old = fitted.record()
+    for name in ("ball", "world", "plate"):  # "world", "plate": frames no longer learned
+        session.set_model(name, old)
+    results = fit_frames(session, n_states=3)
+    store_results(session, results)
+    assert list(session.models) == ["ball"] and session.models["ball"].priors.shape == (3,)
+    np.testing.assert_array_equal(session.models["ball"].means, results["ball"].means)
+    # A frame whose fit failed keeps no old model either (it would be reproduced as if new).
+    store_results(session, {"ball": FitResult("ball", error="too little data")})
+    assert session.models == {}
+
+
+def test_mean_start_is_the_mean_first_position_of_enabled_demonstrations():
+    session = wam_session(3)
+    firsts = [d.poses["racket"][0, :3] for d in session.demonstrations]
+    np.testing.assert_allclose(mean_start(session, "racket"), np.mean(firsts, axis=0), rtol=0, atol=1e-15)
+    session.demonstrations[0].enabled = False
+    np.testing.assert_allclose(mean_start(session, "racket"), np.mean(firsts[1:], axis=0), rtol=0, atol=1e-15)
+    assert mean_start(session, "spoon") is None and mean_start(session, None) is None
+    assert mean_start(Session.new("wam"), "racket") is None
 
 
 def test_fit_frames_cancels_at_the_next_iteration():
