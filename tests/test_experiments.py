@@ -43,7 +43,9 @@ def test_strokes_quick_writes_results_table_and_figures(tmp_path, capsys):
     assert r["quick"] is True and r["demonstrations"] == 4
     assert sorted(r["demonstration_kinds"]) == ["drive", "drive", "topspin", "topspin"]
     assert isinstance(r["reproductions"], int) and r["reproductions"] == 4
-    assert isinstance(r["correct_choices"], int) and 0 <= r["correct_choices"] <= 4
+    # Measured: 4 of 4 starts follow their region's stroke, the two chains share no edge.
+    assert isinstance(r["correct_choices"], int) and r["correct_choices"] >= 3
+    assert r["chains"]["separate"] is True and r["chains"]["max_cross_transition"] <= 0.1
     assert len(r["chosen"]) == len(r["start_kinds"]) == 4
     assert r["correct_choices"] == sum(a == b for a, b in zip(r["chosen"], r["start_kinds"]))
     assert r["n_states"] in (4, 6, 8) and set(r["bic"]) <= {"4", "6", "8"}
@@ -71,7 +73,9 @@ def test_feeding_quick_writes_distances_per_layout(tmp_path, capsys):
     assert isinstance(r["layouts"], int) and r["layouts"] == 3
     for key in ("plate_distances", "mouth_distances"):
         d = np.array(r[key])
-        assert d.shape == (3,) and np.all(np.isfinite(d)) and np.all(d >= 0) and np.all(d < 0.5)
+        # Measured inside the demonstrated range: plate 2.5-3.9 mm, mouth 8.3-9.9 mm.
+        assert d.shape == (3,) and np.all(np.isfinite(d)) and np.all(d >= 0) and np.all(d < r["target"])
+    assert r["target"] == 0.02 and r["plate_within_target"] == r["mouth_within_target"] == 3
     assert r["n_states"] == 4 and r["demonstrations"] == 4
     # The teacher's own demonstrations reach both landmarks (what the reproductions are held to).
     assert max(r["demonstration_distances"]["plate_distances"]) < 0.01

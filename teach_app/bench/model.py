@@ -77,7 +77,7 @@ def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
     fit = HMM(8)
     t_fit = timeit(lambda: fit.fit(demos), repeat=3, warmup=0)
     t0 = time.process_time()
-    best, scores = select_n_states(demos, range(1, 13))
+    best, _ = select_n_states(demos, range(1, 13))
     t_sweep = time.process_time() - t0
     rows = [{"measure": "whole fit K=8 to convergence", "ours ms": t_fit * 1e3, "iterations": fit.n_iter_,
              "target ms": 500.0},
@@ -94,7 +94,7 @@ def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
         # Warm both workers (imports, first calls) as the app's long-lived worker already is.
         list(pool.map(fit_candidate, [(demos[:2], 2, {"max_iter": 2})] * 4))
         t0 = time.perf_counter()
-        best2, scores2 = select_n_states(demos, range(12, 0, -1), map=pool.map)
+        best2, _ = select_n_states(demos, range(12, 0, -1), map=pool.map)
         t_parallel = time.perf_counter() - t0
     rows.append({"measure": "BIC sweep K=1..12, 2 processes (wall)", "ours ms": t_parallel * 1e3,
                  "best K": best2.n_states, "target ms": 500.0})

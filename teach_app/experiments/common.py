@@ -7,7 +7,6 @@ from collections.abc import Sequence
 import numpy as np
 
 from teach_app.kinematics import Rig
-from teach_app.recording import estimate_velocity
 
 
 def track(rig: Rig, effector: str, targets: np.ndarray, q0: dict[str, float] | None = None
@@ -29,11 +28,6 @@ def track(rig: Rig, effector: str, targets: np.ndarray, q0: dict[str, float] | N
         joints[i] = [result.q[j] for j in rig.joint_names]
         worst = max(worst, result.max_error)
     return reached, {j: joints[:, k].copy() for k, j in enumerate(rig.joint_names)}, worst
-
-
-def velocities(x: np.ndarray, dt: float) -> np.ndarray:
-    """``(T, P)`` velocities of a trajectory, with the recorder's own estimator."""
-    return estimate_velocity(x, dt)
 
 
 def mean_std(values: Sequence[np.ndarray]) -> dict[str, list[float]]:

@@ -22,7 +22,7 @@ from teach_app.experiments.common import format_table, track
 from teach_app.experiments.feeding_scene import (EFFECTOR, LANDMARKS, Layout, build_session, demonstrated_range,
                                                  random_layout, waypoint_positions)
 from teach_app.kinematics import load_rig
-from teach_app.fitting import fit_frames
+from teach_app.fitting import fit_frames, store_results
 from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
 from teach_app.training_data import FrameData, training_data
@@ -51,13 +51,11 @@ class FeedingConfig:
 def fit_session(session: Session) -> dict[str, HMM]:
     """One HMM of :data:`N_STATES` states per landmark frame; stored in the session."""
     fits = fit_frames(session, n_states=N_STATES)
-    models = {}
     for frame, fit in fits.items():
         if not fit.ok:
             raise RuntimeError(f"the feeding model of frame {frame!r} could not be fitted: {fit.error}")
-        session.set_model(frame, fit.record())
-        models[frame] = fit.model()
-    return models
+    store_results(session, fits)
+    return {frame: fit.model() for frame, fit in fits.items()}
 
 
 def frames_of(poses: dict[str, np.ndarray]) -> dict[str, TaskFrame]:

@@ -126,7 +126,7 @@ def feeding_reproductions(results: dict, art: dict) -> str:
     dist.points(np.arange(1, n + 1), 100 * np.array(results["mouth_distances"]), PALETTE[1], 4, "square",
                 label="mouth at end")
     offset = n
-    for scale, entry in results["outside"].items():
+    for entry in results["outside"].values():
         m = len(entry["plate_distances"])
         xs = np.arange(offset + 1, offset + m + 1)
         dist.points(xs, 100 * np.array(entry["plate_distances"]), PALETTE[0], 4, "cross")

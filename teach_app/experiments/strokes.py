@@ -18,14 +18,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teach_app.experiments.common import format_table, mean_std, pm, track, velocities
+from teach_app.experiments.common import format_table, mean_std, pm, track
 from teach_app.experiments.strokes_scene import (BALL, EFFECTOR, STROKES, StrokeStyle, build_session, racket_reference,
                                                  start_pose, stroke_path)
 from teach_app.kinematics import load_rig
-from teach_app.fitting import FitResult, fit_frames
+from teach_app.fitting import FitResult, fit_frames, store_results
 from teach_app.model import HMM, PAPER, Reproducer, basic_poles, extended_poles
 from teach_app.model.analysis import discrete_matrices, state_systems
-from teach_app.poses import pose_to_matrix
+from teach_app.poses import matrix_to_quat, quat_to_matrix
+from teach_app.recording import estimate_velocity
 from teach_app.session import Session
 from teach_app.training_data import FrameData, frame_data, orientations, rotation_vectors
 
@@ -51,11 +52,13 @@ class StrokesConfig:
 
 
 def fit_session(session: Session, candidates=range(1, 13)) -> FitResult:
-    """K by BIC in the ball frame, position + orientation; the model is stored in the session."""
-    result = fit_frames(session, n_states=None, candidates=candidates, orientation=True)[BALL]
+    """K by BIC in the ball frame, position + orientation; the session's models become the
+    fit's (:func:`teach_app.fitting.store_results`, as the app stores them)."""
+    results = fit_frames(session, n_states=None, candidates=candidates, orientation=True)
+    result = results[BALL]
     if not result.ok:
         raise RuntimeError(f"the strokes model could not be fitted: {result.error}")
-    session.set_model(BALL, result.record())
+    store_results(session, results)
     return result
 
 
@@ -109,18 +112,15 @@ def reproduction_starts(rig, n: int, seed: int, spread: tuple[float, float] | No
 
 def _to_model(poses: np.ndarray, ball: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """``(N, 6)`` ball-frame positions and rotation vectors of world racket poses ``(N, 4, 4)``."""
-    from teach_app.poses import matrix_to_quat
-
     local = np.linalg.inv(ball) @ poses
-    quats = np.stack([matrix_to_quat(r) for r in local[:, :3, :3]])
-    return np.hstack([local[:, :3, 3], rotation_vectors(quats, reference)])
+    return np.hstack([local[:, :3, 3], rotation_vectors(matrix_to_quat(local[:, :3, :3]), reference)])
 
 
 def _to_world(x: np.ndarray, ball: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """World racket poses ``(N, 4, 4)`` of model states ``x (N, 6)`` (inverse of :func:`_to_model`)."""
     out = np.repeat(np.eye(4)[None], len(x), axis=0)
     out[:, :3, 3] = x[:, :3]
-    out[:, :3, :3] = [pose_to_matrix(np.r_[0, 0, 0, q])[:3, :3] for q in orientations(x[:, 3:], reference)]
+    out[:, :3, :3] = quat_to_matrix(orientations(x[:, 3:], reference))
     return ball @ out
 
 
@@ -143,16 +143,16 @@ def reproduce(model: HMM, data: FrameData, starts: np.ndarray, rig, n_steps: int
         reached, _, err = track(rig, EFFECTOR, _to_world(rollout.x[b], ball, data.reference))
         x = _to_model(reached, ball, data.reference)
         states.append(x)
-        vels.append(velocities(x, data.dt))
+        vels.append(estimate_velocity(x, data.dt))
         worst = max(worst, err)
     return {"x": states, "dx": vels, "h": rollout.h, "ik_error": worst, "kp_max": reproducer.kp_max,
             "kv": reproducer.kv, "rollout": rollout, "position_target": reproducer.position_target}
 
 
-def evaluate(model: HMM, data: FrameData, kinds: list[str], cfg: StrokesConfig, rig, *,
+def evaluate(model: HMM, data: FrameData, per_state: list[str], cfg: StrokesConfig, rig, *,
              spread: tuple[float, float] | None = None, **options) -> dict:
-    """Reproductions of one controller variant: choices, impacts, per-stroke summaries."""
-    per_state = state_kinds(model, data, kinds)
+    """Reproductions of one controller variant: choices, impacts, per-stroke summaries.
+    ``per_state``: the stroke of each state (:func:`state_kinds`)."""
     start_kinds, starts = reproduction_starts(rig, cfg.n_reproductions, cfg.seed + 100, spread)
     n_steps = int(1.3 * max(len(d) for d in data.demos))
     rep = reproduce(model, data, starts, rig, n_steps, **options)
@@ -214,19 +214,19 @@ def run(cfg: StrokesConfig) -> tuple[dict, dict]:
     model = fit.model()
     rig = load_rig("wam")
     per_state = state_kinds(model, data, kinds)
-    variants = {name: evaluate(model, data, kinds, cfg, rig, **opts) for name, opts in VARIANTS.items()}
+    variants = {name: evaluate(model, data, per_state, cfg, rig, **opts) for name, opts in VARIANTS.items()}
+    tables = {name: impact_table(data, kinds, ev) for name, ev in variants.items()}
     main = variants["default"]
-    impacts = impact_table(data, kinds, main)
-    wide = evaluate(model, data, kinds, cfg, rig, spread=cfg.wide_starts)
+    wide = evaluate(model, data, per_state, cfg, rig, spread=cfg.wide_starts)
     results = {
         "experiment": "strokes", "demonstrations": len(kinds), "demonstration_kinds": kinds,
         "n_states": fit.n_states, "bic": {str(k): v for k, v in fit.bic.items()},
         "chains": chain_check(model, per_state),
         "reproductions": cfg.n_reproductions, "correct_choices": main["correct_choices"],
-        "start_kinds": main["start_kinds"], "chosen": main["chosen"], "impact": impacts,
+        "start_kinds": main["start_kinds"], "chosen": main["chosen"], "impact": tables["default"],
         "kp_max": main["kp_max"], "ik_max_error": main["ik_error"],
         "variants": {name: {"options": VARIANTS[name], "correct_choices": ev["correct_choices"],
-                            "chosen": ev["chosen"], "impact": impact_table(data, kinds, ev)}
+                            "chosen": ev["chosen"], "impact": tables[name]}
                      for name, ev in variants.items()},
         "wide_starts": {"spread_m_rad": list(cfg.wide_starts), "correct_choices": wide["correct_choices"],
                         "impact": impact_table(data, kinds, wide)},
