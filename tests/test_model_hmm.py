@@ -176,7 +176,7 @@ def test_block_whose_scale_underflows_is_recomputed_step_by_step(monkeypatch):
     redone = []
     original = forward_backward._renormalise
     monkeypatch.setattr(forward_backward, "_renormalise",
-                        lambda row, total=None: (redone.append(total is None), original(row, total))[1])
+                        lambda row: (redone.append(row.shape), original(row))[1])
     ours = HMM.from_params(model.priors, model.trans, model.means, model.covs).score([seq])
     assert any(redone), "the test data did not exercise the step-by-step recomputation"
     ref = reference(model)
@@ -252,8 +252,11 @@ def test_impossible_sequence_stays_impossible_and_leaves_the_others_exact():
     priors = np.eye(k)[0]
     batch = Batch.from_lengths(np.array(lengths))
     post = forward_backward(log_b, priors, trans, batch)
-    _, ll = forward(log_b, priors, trans, batch)
+    alpha, ll = forward(log_b, priors, trans, batch)
     assert ll[1] == -np.inf and post.log_likelihood[1] == -np.inf
+    # Its forward rows are zero over zero (as forward() says); the others sum to one.
+    assert np.all(np.isnan(alpha[:lengths[1], 1]))
+    np.testing.assert_allclose(alpha.sum(-1)[:, [0, 2]][batch.valid[:, [0, 2]]], 1.0, rtol=1e-12)
     assert np.all(post.gamma[40:110] == 0)
     keep = np.r_[0:40, 110:115]
     gamma, xi, ref_ll = _log_space_reference(log_b[keep], priors, trans, [40, 5])
@@ -298,3 +301,56 @@ def test_feature_products_in_blocks_equal_the_direct_formulas(monkeypatch, block
     centred = x[None] - expected_means[:, None]
     expected_covs = np.einsum("nk,knd,kne->kde", gamma, centred, centred) / gamma.sum(0)[:, None, None]
     np.testing.assert_allclose(covs, expected_covs, rtol=1e-9, atol=1e-12)
+
+
+def test_bic_sweep_takes_a_single_array_and_rejects_empty_input():
+    demo = reaching(1, seed=6)[0]
+    best, scores = select_n_states(demo, [1, 2])
+    assert sorted(scores) == [1, 2] and best.n_features == demo.shape[1]
+    assert best.bic([demo]) == pytest.approx(scores[best.n_states])
+    with pytest.raises(ValueError, match="no candidate numbers of states given"):
+        select_n_states([demo], [])
+    with pytest.raises(ValueError, match="no demonstrations given"):
+        select_n_states([], [1, 2])
+
+
+@pytest.mark.parametrize("method", ["score", "posteriors", "bic", "em_step"])
+def test_unfitted_model_says_to_fit_it_first(method):
+    demos = reaching(2, seed=8)
+    with pytest.raises(ValueError, match="no parameters yet: fit it first or build it with HMM.from_params"):
+        getattr(HMM(3), method)(demos)
+
+
+@pytest.mark.parametrize("max_iter", [0, -1])
+def test_max_iter_below_one_is_rejected(max_iter):
+    with pytest.raises(ValueError, match="max_iter must be at least 1"):
+        HMM(3, max_iter=max_iter)
+
+
+def _params(k: int = 3, d: int = 2) -> dict[str, np.ndarray]:
+    return {"priors": np.full(k, 1.0 / k), "trans": np.full((k, k), 1.0 / k),
+            "means": np.arange(k * d, dtype=float).reshape(k, d), "covs": np.tile(np.eye(d), (k, 1, 1))}
+
+
+@pytest.mark.parametrize("name, shape, expected", [
+    ("priors", (4,), r"priors has shape \(4,\); expected \(3,\)"),
+    ("trans", (3, 2), r"trans has shape \(3, 2\); expected \(3, 3\)"),
+    ("covs", (3, 3, 3), r"covs has shape \(3, 3, 3\); expected \(3, 2, 2\)"),
+    ("finals", (2,), r"finals has shape \(2,\); expected \(3,\)"),
+    ("means", (3, 2, 1), r"means has shape \(3, 2, 1\); expected \(K, D\)"),
+])
+def test_from_params_names_the_argument_of_the_wrong_shape(name, shape, expected):
+    params = _params()
+    params[name] = np.full(shape, 1.0 / shape[-1])
+    with pytest.raises(ValueError, match=expected):
+        HMM.from_params(**params)
+
+
+def test_from_params_blames_the_given_covariance_not_the_data():
+    params = _params()
+    params["covs"][1] = [[1.0, 2.0], [2.0, 1.0]]  # symmetric, eigenvalues 3 and -1
+    with pytest.raises(ValueError, match=r"given covariance \(covs\) of state 1 is not positive definite") as err:
+        HMM.from_params(**params)
+    assert "degenerate" not in str(err.value) and "demonstrations" not in str(err.value)
+    model = HMM.from_params(**_params())  # the same parameters, positive definite, are accepted
+    assert model.covs.shape == (3, 2, 2) and model.priors.shape == (3,)

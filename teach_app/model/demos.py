@@ -1,8 +1,9 @@
 """Demonstrations packed once for Baum-Welch: checked, centred, with their quadratic features.
 
 With ``x0 = x - centre`` and the ``D(D+1)/2`` products ``x0_a x0_b`` (a <= b) kept per sample,
-both the E-step's Mahalanobis distances and the M-step's second moments become one BLAS
-matmul over all samples and states, instead of a pass per state.
+both the E-step's Mahalanobis distances and the M-step's second moments become BLAS matmuls
+over all samples and states (one per block of :data:`SMALL_PRODUCT` multiply-adds), instead
+of a pass per state.
 """
 
 from __future__ import annotations
@@ -109,25 +110,20 @@ def kbins_labels(demos: Sequence[np.ndarray], k: int) -> np.ndarray:
 
 @dataclass
 class DemoSet:
-    """``x (N, D)`` all samples in order, ``var (D,)`` their variance per dimension (not floored:
-    :func:`floor_variances`), ``x0 = x - centre``, ``quad (N, D(D+1)/2)`` the
-    products ``x0_a x0_b`` for ``a <= b`` (indices ``upper``), and the sequences' ``batch``.
+    """``x (N, D)`` all samples in order, ``centre (D,)`` their mean, ``var (D,)`` their
+    variance per dimension (not floored: :func:`floor_variances`), and the sequences' ``batch``.
 
-    ``features (N, D(D+1)/2 + D + 1)`` holds ``[quad, x0, 1]`` side by side (``quad`` and
-    ``x0`` are views of it): a density is then one matmul with per-state weights, and all
-    the M-step's moments (weights, first and second) one matmul with the responsibilities.
-    It is stored as ``feature_rows``, its transpose, contiguous: built and multiplied fastest
-    that way; ``features`` is a view.
+    ``feature_rows (D(D+1)/2 + D + 1, N)`` holds, for ``x0 = x - centre``, the products
+    ``x0_a x0_b`` for ``a <= b`` (row-major upper triangle), then ``x0`` and a row of ones:
+    a density is then a matmul with per-state weights, and all the M-step's moments (weights,
+    first and second) a matmul with the responsibilities (each in blocks of samples, see
+    :meth:`blocks`). Feature-major and contiguous: built and multiplied fastest that way.
     """
 
     x: np.ndarray
     centre: np.ndarray
     var: np.ndarray
-    x0: np.ndarray
-    quad: np.ndarray
-    upper: tuple[np.ndarray, np.ndarray]
     batch: Batch
-    features: np.ndarray
     feature_rows: np.ndarray
     _blocks: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
@@ -137,8 +133,8 @@ class DemoSet:
         x = np.concatenate(demos)
         n, d = x.shape
         centre = np.full(n, 1.0 / n) @ x  # a matvec: numpy's mean over a long axis 0 is slow
-        upper = _upper(d)
-        n_quad = len(upper[0])
+        triangle = _triangle(d)
+        n_quad = triangle.size
         # Built feature by feature in (F, N) rows, contiguous: numpy is slow on short rows.
         rows = np.empty((n_quad + d + 1, n))
         x0 = np.subtract(x.T, centre[:, None], out=rows[n_quad:n_quad + d])
@@ -147,10 +143,8 @@ class DemoSet:
             np.multiply(x0[a], x0[a:], out=rows[start:start + d - a])
             start += d - a
         rows[-1] = 1.0
-        features = rows.T
-        var = rows[_diagonal_rows(d)] @ np.full(n, 1.0 / n)  # the products x0_a x0_a
-        return cls(x, centre, var, features[:, n_quad:n_quad + d], features[:, :n_quad], upper,
-                   Batch.from_lengths(np.array([len(d) for d in demos])), features, rows)
+        var = rows[triangle.diagonal] @ np.full(n, 1.0 / n)  # the products x0_a x0_a
+        return cls(x, centre, var, Batch.from_lengths(np.array([len(d) for d in demos])), rows)
 
     @property
     def n_samples(self) -> int:
@@ -158,7 +152,7 @@ class DemoSet:
 
     def split(self, rows: np.ndarray) -> list[np.ndarray]:
         """Rows in sample order -> one array per demonstration."""
-        return np.split(rows, np.cumsum(self.batch.lengths)[:-1])
+        return np.split(rows, self.batch.starts[1:])
 
     def blocks(self, n_states: int) -> list[slice]:
         """Blocks of samples for the features' products with ``n_states`` columns or rows
@@ -174,7 +168,8 @@ class DemoSet:
 
         Computed state-major: the result is the transpose of a contiguous ``(K, N)`` array."""
         k, d = means.shape
-        n_quad = len(self.upper[0])
+        triangle = _triangle(d)
+        n_quad = triangle.size
         precision = prec @ np.swapaxes(prec, 1, 2)
         m0 = means - self.centre
         pm = (precision @ m0[:, :, None])[:, :, 0]
@@ -182,7 +177,7 @@ class DemoSet:
         # -maha / 2 + top = x0' P x0 (-1/2) + x0' P m0 - m0' P m0 / 2 + top; in x0' P x0 over
         # the upper triangle the off-diagonal products count twice.
         weights = np.empty((k, n_quad + d + 1))
-        np.multiply(precision.reshape(k, d * d)[:, _upper_flat(d)], _upper_weights(d), out=weights[:, :n_quad])
+        np.multiply(precision.reshape(k, d * d)[:, triangle.flat], triangle.weights, out=weights[:, :n_quad])
         weights[:, n_quad:n_quad + d] = pm
         weights[:, -1] = top - 0.5 * ((pm * m0) @ np.ones(d))
         log_b = np.empty((k, self.n_samples))
@@ -193,53 +188,44 @@ class DemoSet:
 
     def moments(self, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Weights ``(K,)``, means ``(K, D)`` and covariances ``(K, D, D)`` of the samples under
-        responsibilities ``gamma (N, K)`` (states with no weight get zeros)."""
+        responsibilities ``gamma (N, K)``; a state with no weight gets weight 0, the mean
+        ``centre`` and a zero covariance."""
         k, d = gamma.shape[1], self.x.shape[1]
         blocks = self.blocks(k)
         parts = np.empty((len(blocks), len(self.feature_rows), k))
         for part, block in zip(parts, blocks):
             np.matmul(self.feature_rows[:, block], gamma[block], out=part)
         sums = (parts[0] if len(blocks) == 1 else parts.sum(0)).T
-        n_quad = len(self.upper[0])
+        triangle = _triangle(d)
         weight = sums[:, -1].copy()  # (a view would be divided by itself below)
         sums /= np.where(weight > 0, weight, 1.0)[:, None]
-        m0 = sums[:, n_quad:n_quad + d]
-        second = sums[:, _symmetric_index(d)].reshape(k, d, d)
+        m0 = sums[:, triangle.size:triangle.size + d]
+        second = sums[:, triangle.symmetric].reshape(k, d, d)
         second -= m0[:, :, None] * m0[:, None, :]
         return weight, m0 + self.centre, second
 
 
+@dataclass(frozen=True)
+class _Triangle:
+    """Indices of the row-major upper triangle ``(a, b), a <= b`` of a ``D x D`` matrix:
+    ``size = D(D+1)/2``; ``diagonal`` its positions with ``a == b``; ``flat`` its positions in
+    the flattened matrix; ``weights`` -1/2 on the diagonal and -1 off it (``-x' P x / 2``
+    from the upper triangle of ``P``); ``symmetric (D D,)`` for every ``(a, b)`` of the matrix
+    the position of ``(min, max)`` in the triangle."""
+
+    size: int
+    diagonal: np.ndarray
+    flat: np.ndarray
+    weights: np.ndarray
+    symmetric: np.ndarray
+
+
 @cache
-def _upper(d: int) -> tuple[np.ndarray, np.ndarray]:
+def _triangle(d: int) -> _Triangle:
     a, b = np.triu_indices(d)
-    a.flags.writeable = b.flags.writeable = False
-    return a, b
-
-
-@cache
-def _diagonal_rows(d: int) -> np.ndarray:
-    """Rows of the products ``x0_a x0_a`` among the upper triangle's."""
-    a, b = np.triu_indices(d)
-    return np.flatnonzero(a == b)
-
-
-@cache
-def _upper_flat(d: int) -> np.ndarray:
-    """Positions of the row-major upper triangle in a flattened ``D x D`` matrix."""
-    a, b = np.triu_indices(d)
-    return a * d + b
-
-
-@cache
-def _upper_weights(d: int) -> np.ndarray:
-    """-1/2 on the diagonal, -1 off it: ``-x' P x / 2`` from the upper triangle of ``P``."""
-    a, b = np.triu_indices(d)
-    return np.where(a == b, -0.5, -1.0)
-
-
-@cache
-def _symmetric_index(d: int) -> np.ndarray:
-    """For every ``(a, b)`` of a ``D x D`` matrix, the position of ``(min, max)`` in the
-    row-major upper triangle."""
-    a, b = np.minimum.outer(np.arange(d), np.arange(d)), np.maximum.outer(np.arange(d), np.arange(d))
-    return (a * (2 * d - a + 1) // 2 + b - a).ravel()
+    lo, hi = np.minimum.outer(np.arange(d), np.arange(d)), np.maximum.outer(np.arange(d), np.arange(d))
+    triangle = _Triangle(len(a), np.flatnonzero(a == b), a * d + b, np.where(a == b, -0.5, -1.0),
+                         (lo * (2 * d - lo + 1) // 2 + hi - lo).ravel())
+    for array in (triangle.diagonal, triangle.flat, triangle.weights, triangle.symmetric):
+        array.flags.writeable = False
+    return triangle

@@ -34,37 +34,40 @@ _TINY = float(np.finfo(float).tiny)
 class Batch:
     """Sequences of different lengths packed for batched recursions, time first.
 
-    ``lengths (M,)``; ``index (L, M)`` maps (step, sequence) to a row of the concatenated
-    samples, ``reverse (L, M)`` does the same with every sequence read backwards from its last
-    sample; both hold ``N`` (one past the last row) past a sequence's end. ``valid (L, M)``.
-    Derived: ``starts (M,)`` and ``ends (M,)`` first and last row of every sequence,
-    ``both (L, M, 2)`` the two indices side by side (one gather fills both passes),
+    Built from ``lengths (M,)``; derived: ``starts (M,)`` and ``ends (M,)`` first and last row
+    of every sequence in the concatenated samples, ``index (L, M)`` mapping (step, sequence)
+    to a row of them (``N``, one past the last row, past a sequence's end), ``valid (L, M)``
+    where it holds a sample, ``both (L, M, 2)`` ``index`` side by side with the same map of
+    every sequence read backwards from its last sample (one gather fills both passes), and
     ``rows (2, N)`` where every sample's forward and backward values sit in the recursion's
     flattened ``(L, M, 2)``.
     """
 
     lengths: np.ndarray
-    index: np.ndarray
-    reverse: np.ndarray
-    valid: np.ndarray
     starts: np.ndarray = field(init=False, repr=False)
     ends: np.ndarray = field(init=False, repr=False)
+    index: np.ndarray = field(init=False, repr=False)
+    valid: np.ndarray = field(init=False, repr=False)
     both: np.ndarray = field(init=False, repr=False)
     rows: np.ndarray = field(init=False, repr=False)
     _workspace: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self) -> None:
-        lengths = np.asarray(self.lengths, dtype=np.int64)
-        m = len(lengths)
+        lengths = self.lengths = np.asarray(self.lengths, dtype=np.int64)
         self.starts = np.cumsum(lengths) - lengths
         self.ends = self.starts + lengths - 1
-        self.both = np.stack([self.index, self.reverse], axis=-1)
+        steps = np.arange(lengths.max())[:, None]
+        self.valid = steps < lengths
+        end = self.ends[-1] + 1
+        self.index = np.where(self.valid, self.starts + steps, end)
+        reverse = np.where(self.valid, self.ends - steps, end)
+        self.both = np.stack([self.index, reverse], axis=-1)
         # Where every sample's forward and backward values sit in the recursion's (L, M, 2):
         # scattered from the (step, sequence) positions that hold a sample.
         rows = np.empty((2, int(lengths.sum())), dtype=np.int64)
         where = np.arange(self.index.size).reshape(self.index.shape) * 2
         rows[0, self.index[self.valid]] = where[self.valid]
-        rows[1, self.reverse[self.valid]] = where[self.valid] + 1
+        rows[1, reverse[self.valid]] = where[self.valid] + 1
         self.rows = rows
 
     def workspace(self, groups: int, width: int) -> tuple[np.ndarray, np.ndarray, list]:
@@ -83,14 +86,8 @@ class Batch:
 
     @classmethod
     def from_lengths(cls, lengths: np.ndarray) -> Batch:
-        lengths = np.asarray(lengths, dtype=np.int64)
-        starts = np.cumsum(lengths) - lengths
-        steps = np.arange(lengths.max())[:, None]
-        valid = steps < lengths
-        end = starts[-1] + lengths[-1]
-        index = np.where(valid, starts + steps, end)
-        reverse = np.where(valid, (starts + lengths - 1) - steps, end)
-        return cls(lengths, index, reverse, valid)
+        """The batch of sequences of ``lengths (M,)`` (all at least 1)."""
+        return cls(lengths)
 
 
 #: Steps between renormalisations. A block is only recomputed step by step if it lost more
@@ -137,8 +134,8 @@ def _step_layout(groups: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     return template.reshape(n, n), at
 
 
-def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Callable[[int, int], np.ndarray],
-             every: int = RENORMALISE_EVERY) -> tuple[np.ndarray, np.ndarray]:
+def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Callable[[int, int], np.ndarray]
+             ) -> tuple[np.ndarray, np.ndarray]:
     """``v_t ~ (v_{t-1} @ A_g) * b_t`` for every sequence and every group ``g`` side by side.
 
     ``v0 (M, G, K)``; ``step``: :func:`_step_matrix` of the groups' ``A_g``; ``workspace``:
@@ -148,9 +145,10 @@ def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Call
     One step of all groups and sequences is one 2-D ``dot`` with the block-diagonal ``step``
     and one multiply, the fewest numpy calls there can be.
     Returns the values ``v (L, M, G, K + 1)`` (the array ``b``), each row renormalised to sum
-    to :data:`SCALE` at the end of every block of ``every`` steps, the last column the
-    constant ``SCALE``; and ``log_scale (L, M, G)``: the log of what was divided out at each
-    step, so that the unnormalised value at step t is ``v_t exp(sum_{s <= t} log_scale_s)``.
+    to :data:`SCALE` at the end of every block of :data:`RENORMALISE_EVERY` steps, the last
+    column the constant ``SCALE``; and ``log_scale (L, M, G)``: the log of what was divided
+    out at each step, so that the unnormalised value at step t is
+    ``v_t exp(sum_{s <= t} log_scale_s)``.
     A block whose scale fell below ``_LOW`` where it had not been zero is recomputed
     renormalising at every step (without the floor), so only that block pays for it.
     """
@@ -160,6 +158,7 @@ def _recurse(v0: np.ndarray, step: np.ndarray, workspace: tuple, emissions: Call
     totals = _group_totals(groups, k)
     v[0, ..., k] = SCALE
     np.multiply(v0, SCALE, out=v[0, ..., :k])
+    every = RENORMALISE_EVERY
     stops = [*range(every, n_steps - 1, every), n_steps - 1] if n_steps > 1 else []
     # Per block end, every value's divisor: its group's total / SCALE (1 for the constant).
     divisors = np.empty((len(stops), m, groups * k1))
@@ -238,9 +237,9 @@ def _group_totals(groups: int, k: int) -> np.ndarray:
     return totals
 
 
-def _renormalise(row: np.ndarray, total: np.ndarray | None = None) -> np.ndarray:
+def _renormalise(row: np.ndarray) -> np.ndarray:
     """Divide ``row (..., K)`` by its sums in place; returns their logs."""
-    total = row.sum(-1) if total is None else total
+    total = row.sum(-1)
     row /= np.where(total > 0, total, 1.0)[..., None]
     # Only what would be a subnormal float one step later: a value far below its row can still
     # take over when later samples favour its state (a left-to-right chain meeting samples of
@@ -303,8 +302,12 @@ def _log_likelihood(last: np.ndarray, log_scale: np.ndarray, offset: np.ndarray,
 
 def forward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, batch: Batch
             ) -> tuple[np.ndarray, np.ndarray]:
-    """Forward variables ``(L, M, K)`` (each step's row summing to one) and the log-likelihood
-    of every sequence ``(M,)`` for emission log-densities ``log_b (N, K)`` of ``batch``."""
+    """Forward variables ``(L, M, K)`` and the log-likelihood of every sequence ``(M,)`` for
+    emission log-densities ``log_b (N, K)`` of ``batch``.
+
+    Where ``batch.valid``, each step's row sums to one, except in a sequence of probability
+    zero (log-likelihood ``-inf``): its rows are NaN (zero over zero) from where it died on.
+    Rows past a sequence's end are padding."""
     b, offset = _scaled_emissions(log_b)
     k = log_b.shape[1]
     work = batch.workspace(1, k + 1)
@@ -343,7 +346,6 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     dot_undispatched(alpha[:-1], step[:k + 1, :k + 1], predicted[1:])
     u[:, k] = 0.0
     predicted[batch.starts, :k] = priors
-    predicted[0, k] = SCALE
 
     tiny = _TINY
     # gamma_t ~ predicted_t * b_t * beta_t = predicted_t * u_t, normalised at every t (the

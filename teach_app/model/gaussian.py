@@ -15,17 +15,21 @@ from scipy.linalg.lapack import dtrtri as _trtri
 LOG_2PI = float(np.log(2.0 * np.pi))
 
 
-def cholesky(covs: np.ndarray, *, what: str = "covariance") -> np.ndarray:
-    """Lower Cholesky factors of ``covs (K, D, D)``; a ``ValueError`` names the failing state."""
+#: What :func:`cholesky` advises by default: its covariances were estimated from data.
+_DATA_ADVICE = ("the data in that state is degenerate (a constant coordinate or too few distinct "
+                "samples); use more demonstrations, fewer states, or a larger `reg`")
+
+
+def cholesky(covs: np.ndarray, *, what: str = "covariance", advice: str = _DATA_ADVICE) -> np.ndarray:
+    """Lower Cholesky factors of ``covs (K, D, D)``; a ``ValueError`` names the failing state:
+    "``{what}`` of state i is not positive definite: ``{advice}``" (by default, advice for
+    covariances estimated from demonstrations)."""
     try:
         return np.linalg.cholesky(covs)
     except np.linalg.LinAlgError:
         for i, cov in enumerate(np.asarray(covs).reshape(-1, *covs.shape[-2:])):
             if not np.all(np.isfinite(cov)) or np.linalg.eigvalsh(cov)[0] <= 0:
-                raise ValueError(
-                    f"{what} of state {i} is not positive definite: the data in that state is "
-                    "degenerate (a constant coordinate or too few distinct samples); use more "
-                    "demonstrations, fewer states, or a larger `reg`") from None
+                raise ValueError(f"{what} of state {i} is not positive definite: {advice}") from None
         raise
 
 

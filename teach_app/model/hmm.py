@@ -6,12 +6,13 @@ concatenated without their boundaries.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.cluster.vq import kmeans2
 
-from teach_app.model.demos import DemoSet, check_demos, floor_variances, kbins_labels, variances
+from teach_app.model.demos import DemoSet, floor_variances, kbins_labels, variances
 from teach_app.model.forward_backward import Posteriors, forward, forward_backward
 from teach_app.model.gaussian import cholesky, log_density_prec, precision_cholesky
 
@@ -52,6 +53,8 @@ class HMM:
             raise ValueError(f"init must be 'kbins', 'kmeans' or 'params', got {init!r}")
         if reg < 0:
             raise ValueError(f"reg must be >= 0, got {reg}")
+        if int(max_iter) < 1:
+            raise ValueError(f"max_iter must be at least 1, got {max_iter}")
         self.n_states = int(n_states)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
@@ -71,13 +74,15 @@ class HMM:
         ``covs (K, D, D)``, optionally ``finals (K,)``), ready to score, reproduce, or refine
         with :meth:`em_step`."""
         means = np.atleast_2d(np.asarray(means, dtype=np.float64))
+        if means.ndim != 2:
+            raise ValueError(f"means has shape {means.shape}; expected (K, D): one row per state")
         k, d = means.shape
         model = cls(k, **hmm_kwargs)
-        model.priors = np.asarray(priors, dtype=np.float64).reshape(k).copy()
-        model.trans = np.asarray(trans, dtype=np.float64).reshape(k, k).copy()
+        model.priors = _shaped("priors", priors, (k,), d)
+        model.trans = _shaped("trans", trans, (k, k), d)
         model.means = means.copy()
-        model.covs = np.asarray(covs, dtype=np.float64).reshape(k, d, d).copy()
-        model.finals = None if finals is None else np.asarray(finals, dtype=np.float64).reshape(k).copy()
+        model.covs = _shaped("covs", covs, (k, d, d), d)
+        model.finals = None if finals is None else _shaped("finals", finals, (k,), d)
         for name in ("priors", "trans", "means", "covs"):
             if not np.all(np.isfinite(getattr(model, name))):
                 raise ValueError(f"{name} contains NaN or inf")
@@ -85,7 +90,9 @@ class HMM:
             raise ValueError("priors must be non-negative and sum to 1")
         if model.trans.min() < 0 or np.abs(model.trans.sum(1) - 1.0).max() > _SUM_TOL:
             raise ValueError("every row of trans must be non-negative and sum to 1")
-        cholesky(model.covs)  # raises if a covariance is not positive definite
+        cholesky(model.covs, what="the given covariance (covs)",  # raises if not positive definite
+                 advice="pass symmetric positive-definite (D, D) matrices, e.g. add a small multiple "
+                        "of the identity")
         return model
 
     @property
@@ -100,7 +107,10 @@ class HMM:
 
     # -- the E-step -----------------------------------------------------------------------
     def _pack(self, demos: Sequence[np.ndarray]) -> DemoSet:
-        return DemoSet.pack(demos, self.means.shape[1] if hasattr(self, "means") else None)
+        """The demonstrations checked against the model's parameters (which it must have)."""
+        if not hasattr(self, "means"):
+            raise ValueError("the model has no parameters yet: fit it first or build it with HMM.from_params")
+        return DemoSet.pack(demos, self.means.shape[1])
 
     def _emissions(self, data: DemoSet) -> np.ndarray:
         return data.log_density(self.means, *precision_cholesky(self.covs))
@@ -167,17 +177,17 @@ class HMM:
 
         ``callback(iteration, log_likelihood)`` is called after every iteration (progress bars).
         """
+        if self.init == "params" and not hasattr(self, "means"):
+            raise ValueError('init="params" continues from given parameters: build the model with '
+                             "HMM.from_params(...) or fit it once first")
         data = self._pack(demos) if self.init == "params" else DemoSet.pack(demos)
-        if self.n_states > _distinct_at_least(data.x, self.n_states):
-            distinct = len(np.unique(data.x, axis=0))
+        distinct = _distinct_at_least(data.x, self.n_states)
+        if self.n_states > distinct:
             raise ValueError(f"n_states={self.n_states} exceeds the {distinct} distinct samples of the "
                              "demonstrations: use fewer states or more demonstrations")
         reg_diag = self.reg * floor_variances(data.var)
         if self.init != "params":
             self._initialise(data, reg_diag)
-        elif not hasattr(self, "means"):
-            raise ValueError('init="params" continues from given parameters: build the model with '
-                             "HMM.from_params(...) or fit it once first")
         self.log_likelihoods_, self.converged_ = [], False
         for self.n_iter_ in range(1, self.max_iter + 1):
             ll = self._em_step(data, reg_diag)
@@ -193,7 +203,6 @@ class HMM:
 
     def _initialise(self, data: DemoSet, reg_diag: np.ndarray) -> None:
         k, x = self.n_states, data.x
-        lengths = data.batch.lengths
         var = floor_variances(data.var)
         if self.init == "kbins":
             labels = kbins_labels(data.split(x), k)
@@ -210,14 +219,15 @@ class HMM:
             centred = members - means[i]
             covs[i] = centred.T @ centred / len(members) + np.diag(np.maximum(reg_diag, floor))
         self.means, self.covs = means, covs
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        self.priors, self.trans = self._initial_chain(labels, starts)
+        self.priors, self.trans = self._initial_chain(labels, data.batch.starts, data.batch.ends)
 
-    def _initial_chain(self, labels: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _initial_chain(self, labels: np.ndarray, starts: np.ndarray, last: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Priors and transitions counted from the state ``labels (N,)`` of sequences that start
+        at rows ``starts (M,)`` and end at rows ``last (M,)``, floored by :data:`TRANS_FLOOR`."""
         k = self.n_states
         ends = np.zeros(len(labels), dtype=bool)
-        ends[starts[1:] - 1] = True
-        ends[-1] = True
+        ends[last] = True
         counts = np.zeros((k, k))
         np.add.at(counts, (labels[:-1][~ends[:-1]], labels[1:][~ends[:-1]]), 1.0)
         first = np.bincount(labels[starts], minlength=k).astype(float)
@@ -229,6 +239,15 @@ class HMM:
             counts += TRANS_FLOOR * np.maximum(counts.sum(1, keepdims=True), 1.0)
             first = first + TRANS_FLOOR * first.sum()
         return first / first.sum(), counts / counts.sum(1, keepdims=True)
+
+
+def _shaped(name: str, value: np.ndarray, shape: tuple[int, ...], d: int) -> np.ndarray:
+    """``value`` as a float64 copy of ``shape``; a ``ValueError`` names the argument."""
+    array = np.asarray(value, dtype=np.float64)
+    if array.size != math.prod(shape):
+        raise ValueError(f"{name} has shape {array.shape}; expected {shape} for the K={shape[0]} states "
+                         f"and D={d} dimensions of `means`")
+    return array.reshape(shape).copy()
 
 
 def _distinct_at_least(x: np.ndarray, wanted: int) -> int:

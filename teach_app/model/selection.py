@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from teach_app.model.demos import check_demos
 from teach_app.model.hmm import HMM
 
 
@@ -31,17 +32,22 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = ran
                     map: Callable[..., Iterator] = map, **hmm_kwargs) -> tuple[HMM, dict[int, float]]:
     """Fit one HMM per candidate K and keep the one with the lowest BIC.
 
+    ``demos``: ``(T_m, D)`` arrays, or one ``(T, D)`` array (checked once, before any fit).
+
     Returns the best model and ``{K: bic}`` for every candidate that could be fitted (the UI
     draws this curve). A K that the data cannot support (more states than distinct samples,
     a degenerate covariance) is left out; ``callback(K, bic)`` reports each finished fit.
     ``map`` runs the candidates (e.g. ``executor.map`` of a process pool to use every core;
     the builtin runs them in turn).
     """
-    demos = [np.asarray(d, dtype=np.float64) for d in demos]
+    demos = check_demos(demos)
+    ks = [int(k) for k in candidates]
+    if not ks:
+        raise ValueError("no candidate numbers of states given: pass e.g. candidates=range(1, 13)")
     scores: dict[int, float] = {}
     best: HMM | None = None
     errors: list[str] = []
-    for k, model, bic in map(fit_candidate, [(demos, int(k), hmm_kwargs) for k in candidates]):
+    for k, model, bic in map(fit_candidate, [(demos, k, hmm_kwargs) for k in ks]):
         if isinstance(model, str):
             errors.append(f"K={k}: {model}")
             continue
