@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teach_app.model.frames import TaskFrame
+
 DT = 0.01
 
 
@@ -85,6 +87,12 @@ class TwoLandmarks:
 
     world: list[np.ndarray]
     poses: list[dict[str, tuple[np.ndarray, np.ndarray]]]
+
+    def in_frame(self, name: str) -> list[np.ndarray]:
+        """The demonstrations seen from landmark ``name``'s frame, ``(T, 4)`` rows ``[x, dx]``
+        each (the data that frame's model learns from)."""
+        return [np.hstack(TaskFrame(*pose[name]).to_local(w[:, :2], w[:, 2:]))
+                for w, pose in zip(self.world, self.poses)]
 
 
 def landmark_layout(rng: np.random.Generator) -> dict[str, tuple[np.ndarray, np.ndarray]]:

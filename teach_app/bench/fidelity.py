@@ -50,8 +50,7 @@ def landmark_cases(seed: int = 5) -> tuple[dict, list[tuple[dict, np.ndarray]], 
     """Models per K, the layouts (with start points) within the demonstrated range, and the
     first layouts drawn from the demonstrations' distribution."""
     data = two_landmarks(6, seed=0)
-    per_frame = {n: [np.hstack(TaskFrame(*pose[n]).to_local(w[:, :2], w[:, 2:])) for w, pose in zip(data.world, data.poses)]
-                 for n in "AB"}
+    per_frame = {n: data.in_frame(n) for n in "AB"}
     models = {k: {n: HMM(k).fit(d) for n, d in per_frame.items()} for k in (12, 8)}
     shown = {n: np.array([np.append(p[n][0], _angle(p[n][1])) for p in data.poses]) for n in "AB"}
     lo, hi = {n: v.min(0) for n, v in shown.items()}, {n: v.max(0) for n, v in shown.items()}
