@@ -55,11 +55,15 @@ def test_batched_starts_equal_single_rollouts(reach_model):
 
 @pytest.mark.parametrize("forward_pull", [True, False])
 @pytest.mark.parametrize("scale", [1.0, 1000.0])  # in mm the log-densities need their shift
-def test_the_one_start_loop_computes_what_the_batched_step_does(reach_model, forward_pull, scale):
+@pytest.mark.parametrize("start_offset, beta, tol", [(True, 0.1, 1.0), (False, 0.1, 1.0), (True, 1.0, 10.0),
+                                                     (False, 1.0, 10.0)])
+def test_the_one_start_loop_computes_what_the_batched_step_does(reach_model, forward_pull, scale, start_offset,
+                                                                beta, tol):
     demos, _ = reach_model
     model = HMM(6).fit([d * scale for d in demos])
-    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, forward_pull=forward_pull)
-    assert rep._lean is not None
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, forward_pull=forward_pull,
+                     start_offset=start_offset, emission_weight=beta)
+    assert rep._lean is not None and (rep._to_goal is not None) == start_offset
     sd = np.sqrt(np.diagonal(model.covs, axis1=1, axis2=2))[:, :2].max(0)
     starts = [demos[0][0, :2] * scale, demos[2][0, :2] * scale + 2 * sd, model.means[:, :2].max(0) + 100 * sd]
     for x0 in starts:
@@ -68,10 +72,11 @@ def test_the_one_start_loop_computes_what_the_batched_step_does(reach_model, for
         ref = rep.rollout(x0[None], 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
         # From 100 sd away the start offset is let go at the fastest allowed rate, at speeds
         # ~10x the demonstrations': compare dx relative to its size there.
-        np.testing.assert_allclose(one.x, ref.x[0], rtol=0, atol=1e-9 * scale)
-        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=1e-7, atol=1e-8 * scale)
-        np.testing.assert_allclose(one.h, ref.h[0], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(one.kp, ref.kp[0], rtol=1e-9, atol=1e-6)
+        # (beta = 1: the sharper forward variable amplifies rounding; tol 10 -> 1e-8.)
+        np.testing.assert_allclose(one.x, ref.x[0], rtol=0, atol=tol * 1e-9 * scale)
+        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=tol * 1e-7, atol=tol * 1e-8 * scale)
+        np.testing.assert_allclose(one.h, ref.h[0], rtol=0, atol=tol * 1e-9)
+        np.testing.assert_allclose(one.kp, ref.kp[0], rtol=tol * 1e-9, atol=tol * 1e-6)
     assert Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **PAPER)._lean is None
 
 
@@ -93,7 +98,7 @@ def test_motion_alternatives_follow_the_start_region():
     # links a state that one variant's demonstrations use to one the other's use.
     assert np.sort(model.priors)[-2:].min() > 0.3
     used = np.zeros((2, model.n_states))
-    for demo, label, gamma in zip(alt.demos, alt.labels, model.posteriors(alt.demos)):
+    for label, gamma in zip(alt.labels, model.posteriors(alt.demos)):
         used[label] += gamma.sum(0)
     owner = used.argmax(0)
     cross = model.trans[np.ix_(owner == 0, owner == 1)].max(initial=0), model.trans[np.ix_(owner == 1, owner == 0)].max(initial=0)
@@ -108,14 +113,6 @@ def test_motion_alternatives_follow_the_start_region():
         assert np.all(own < 0.03) and np.all(other > 0.3), (variant, own, other)
 
 
-def frame_demos(data, name):
-    out = []
-    for world, pose in zip(data.world, data.poses):
-        x, dx = TaskFrame(*pose[name]).to_local(world[:, :2], world[:, 2:])
-        out.append(np.hstack([x, dx]))
-    return out
-
-
 def test_two_landmarks_moved_the_reproduction_follows_them():
     # Layouts within the demonstrated range (the bench's), K = 12 per frame.
     models, inside, _ = landmark_cases()
@@ -125,7 +122,7 @@ def test_two_landmarks_moved_the_reproduction_follows_them():
 
 def test_frames_must_match_models():
     data = two_landmarks(3, seed=1)
-    models = {name: HMM(4).fit(frame_demos(data, name)) for name in "AB"}
+    models = {name: HMM(4).fit(data.in_frame(name)) for name in "AB"}
     with pytest.raises(ValueError, match="frames"):
         Reproducer(models, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, frames={"A": TaskFrame.identity(2)})
     with pytest.raises(ValueError, match="rotation"):
@@ -193,3 +190,117 @@ def test_each_state_heads_for_the_goal_of_its_own_chain():
     assert d[2] == 0 and d[5] == 0 and d[0] > d[1] > 0 and np.isclose(d[0], d[3])
     # Unit-free: the same in millimetres.
     np.testing.assert_allclose(goal_distances(1000 * mu, trans, finals), d)
+
+
+def test_one_paper_step_is_the_papers_equations(reach_model):
+    """A step of ``**PAPER`` by hand (METHOD.md section 3), from the rollout's own state at step
+    t: h_t ~ (h_{t-1} A) N(x_t)^1, dx_hat = sum h (M x + v), x_hat = E[x | dx] = sum h (M' dx + v'),
+    kV = 1/dt, kP from the log-likelihood fraction, semi-implicit Euler."""
+    from teach_app.model.analysis import max_stable_kp
+    from teach_app.model.gaussian import log_density, regression
+
+    demos, model = reach_model
+    pos, vel = [0, 1], [2, 3]
+    mu, cov = model.means[:, pos], model.covs[:, pos][:, :, pos]
+    rep = Reproducer(model, pos_dims=pos, vel_dims=vel, dt=DT, **PAPER)
+    ro = rep.rollout(demos[0][0, :2] + np.array([0.05, -0.05]), 200)
+    a_v, b_v, _ = regression(model.means, model.covs, pos, vel)
+    a_x, b_x, _ = regression(model.means, model.covs, vel, pos)
+    bank = rep._banks[0]
+    l_max = log_density(mu[:, None], mu, cov).diagonal().max()  # each state's density at its centre
+    assert np.isclose(bank.l_max, l_max, rtol=1e-12)
+    kp_max = 0.5 * max_stable_kp(model.means, model.covs, pos, vel, kv=1 / DT, dt=DT)
+    assert np.isclose(rep.kp_max, kp_max, rtol=1e-12)
+    # At the start, and where the forward variable passes from one state to the next.
+    switch = int(np.argmax(np.sort(ro.h, 1)[:, -2]))
+    assert np.sort(ro.h[switch])[-2] > 0.2
+    for t in (0, switch):
+        x, dx = ro.x[t], ro.dx[t]
+        log_n = log_density(x[None], mu, cov)[0]
+        h = (model.priors if t == 0 else ro.h[t - 1] @ model.trans) * np.exp(log_n - log_n.max())
+        h /= h.sum()
+        dx_hat = h @ (a_v @ x + b_v)
+        x_hat = h @ (a_x @ dx + b_x)
+        kp = kp_max * np.clip((l_max - log_n.max()) / (l_max - bank.l_min), 0, 1)
+        dx1 = dx + DT * ((dx_hat - dx) / DT + (x_hat - x) * kp)
+        np.testing.assert_allclose(ro.h[t], h, atol=1e-12)
+        np.testing.assert_allclose(ro.kp[t], kp, rtol=1e-10)
+        np.testing.assert_allclose(ro.dx[t + 1], dx1, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ro.x[t + 1], x + DT * dx1, rtol=0, atol=1e-13)
+        # Sensitive to the position target: the states' centres instead of E[x | dx] move dx1.
+        centres = dx + DT * ((dx_hat - dx) / DT + (h @ mu - x) * kp)
+        assert np.abs(centres - dx1).max() > 1e-6, t
+
+
+def test_kv_one_over_dt_given_explicitly_is_the_default(reach_model):
+    demos, model = reach_model
+    x0 = demos[1][0, :2] + 0.01
+    default = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
+    given = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, kv=1 / DT)
+    assert given._lean is not None  # the one-start loop, not the 5x slower general step
+    for start in (x0, np.stack([x0, x0 + 0.02])):
+        a, b = default.rollout(start, 150), given.rollout(start, 150)
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.dx, b.dx)
+    other = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, kv=0.5 / DT)
+    assert other._lean is None and np.abs(other.rollout(x0, 150).x - default.rollout(x0, 150).x).max() > 1e-3
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_bad_rollout_input_says_what_to_pass(reach_model, batch):
+    demos, model = reach_model
+    rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT)
+    x0 = np.stack([demos[0][0, :2]] * 3) if batch else demos[0][0, :2]
+    for n in (-1, 2.5, "10", None):
+        with pytest.raises(ValueError, match=r"n_steps must be an integer >= 0"):
+            rep.rollout(x0, n)
+    assert rep.rollout(x0, 0).x.shape[-2:] == (1, 2) and rep.rollout(x0, np.int64(3)).x.shape[-2:] == (4, 2)
+    with pytest.raises(ValueError, match=r"dx0 contains NaN"):
+        rep.rollout(x0, 10, dx0=np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match=r"dx0 has shape \(3,\); pass the start point's shape"):
+        rep.rollout(x0, 10, dx0=np.zeros(3))
+    with pytest.raises(ValueError, match=r"perturb\[5\] has shape \(3,\); pass a displacement of shape \(2,\)"):
+        rep.rollout(x0, 10, perturb={5: np.zeros(3)})
+    with pytest.raises(ValueError, match=r"perturb\[5\] contains NaN"):
+        rep.rollout(x0, 10, perturb={5: np.array([0.0, np.inf])})
+    for key in (-1, 11, 2.0):
+        with pytest.raises(ValueError, match=r"perturb key .* pass integers in 0\.\.10"):
+            rep.rollout(x0, 10, perturb={key: np.zeros(2)})
+    # Accepted: the last step, numpy integer keys, one displacement per start.
+    per_start = np.zeros((3, 2)) if batch else np.zeros((1, 2))
+    assert np.all(np.isfinite(rep.rollout(x0, 10, perturb={10: np.ones(2), np.int64(3): per_start}).x))
+
+
+@pytest.fixture(scope="module")
+def landmarks():
+    return landmark_cases()
+
+
+def test_the_forward_pull_keeps_fused_frames_from_stalling(landmarks):
+    """K = 8 per frame on layouts drawn from the demonstrations' distribution: without the
+    forward pull the position term and the desired velocity balance short of B on some
+    layouts (README, "Paper's form vs the defaults"); with it every reproduction ends on B."""
+    models, _, drawn = landmarks
+    _, with_pull = landmark_errors(models[8], drawn, {})
+    _, without = landmark_errors(models[8], drawn, {"forward_pull": False})
+    assert with_pull.max() < 0.01 and without.max() > 0.03, (with_pull, without)
+
+
+def test_the_gain_follows_the_frame_that_explains_the_position_worst(landmarks):
+    models, inside, _ = landmarks
+    layout, x0 = inside[0]
+    frames = {n: TaskFrame(*layout[n]) for n in "AB"}
+    reps = {g: Reproducer(models[12], pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, frames=frames, frame_gain=g)
+            for g in ("max", "min")}
+    assert Reproducer(models[12], pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, frames=frames).frame_gain == "max"
+    # Per frame, the fraction (L_max - L(x)) / (L_max - L_min) at points along a reproduction.
+    x = reps["max"].rollout(x0, 200).x[::20]
+    per_frame = np.stack([np.clip((b.l_max - b.weights(x, None)[2]) * b.inv_range, 0, 1) for b in reps["max"]._banks])
+    assert np.abs(per_frame[0] - per_frame[1]).max() > 0.01  # (the pick matters here)
+    for gain, pick in (("max", np.max), ("min", np.min)):
+        fraction = reps[gain]._fused_step(x, np.zeros_like(x), [None, None])[2]
+        np.testing.assert_allclose(fraction, pick(per_frame, 0), rtol=1e-12)
+    # The default ends nearer B on every layout than "min" does on any (README's bench).
+    _, b_max = landmark_errors(models[12], inside[:5], {})
+    _, b_min = landmark_errors(models[12], inside[:5], {"frame_gain": "min"})
+    assert b_max.max() < b_min.min(), (b_max, b_min)

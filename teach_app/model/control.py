@@ -9,6 +9,7 @@ when several landmark frames are fused.
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -166,8 +167,9 @@ class Reproducer:
     controller : "extended" (the acceleration controller of the paper's eq. 3-5, default; its
         position target and gains are the options below) or "basic" (Euler on GMR velocity).
     kp_max : largest position gain (1/s^2). Default: with ``position_target="mean"``, ``1/dt^2``
-        (half the gain at which the discrete position loop ``1 - dt^2 kP`` leaves the unit
-        circle); with "conditional", half the largest gain for which every state's
+        (with the default ``kv = 1/dt``, half the gain at which the discrete position loop
+        ``1 - dt^2 kP`` leaves the unit circle; another ``kv`` changes that loop, so give
+        ``kp_max`` with it); with "conditional", half the largest gain for which every state's
         discretised closed loop stays within the least stable state's spectral radius.
     kv : velocity gain (1/s); default ``1/dt`` as in the paper.
     position_target : "mean" (default: x_hat = sum_i h_i mu_i^x) or "conditional" (the paper:
@@ -180,9 +182,12 @@ class Reproducer:
         apart) the positions still decide. Default (None): :data:`EMISSION_WEIGHT` with one
         model, :data:`EMISSION_WEIGHT_FRAMES` per frame when landmark frames are fused.
         ``**PAPER`` restores the paper's form.
-    forward_pull : the position term never pulls back against the desired velocity: it keeps
-        the reproduction on the demonstrated path without holding it at the current states'
-        centres (a false resting point when the forward variable lags).
+    forward_pull : the part of the position error that pulls back against the desired velocity
+        is scaled by ``ref^2 / (|v|^2 + ref^2)`` (``v`` the desired velocity, ``ref`` a fifth of
+        the fastest state's mean speed): faded out while the motion is fast, whole as it
+        stops (to stop on the goal). It keeps the reproduction on the demonstrated path without
+        holding it at the current states' centres (a false resting point when the forward
+        variable lags).
     start_offset : (one model) reproduce in a frame that carries the start point's offset from
         the model's start (the forward variable's state centres at the start) and lets it go
         as the reproduction approaches the goal (the centre of the state that ends the start's
@@ -216,7 +221,8 @@ class Reproducer:
             raise ValueError("pos_dims and vel_dims must have the same length")
         self.dt, self.controller, self.position_target = float(dt), controller, position_target
         self.kv = 1.0 / self.dt if kv is None else float(kv)
-        self._kv_default = kv is None
+        # The step's short form dx = vel + dt kP err is exact for kv = 1/dt, given or not.
+        self._kv_default = abs(self.kv * self.dt - 1.0) < 1e-12
         if isinstance(model, HMM):
             models, frames = {"world": model}, {"world": TaskFrame.identity(len(self.pos_dims))}
         else:
@@ -240,15 +246,15 @@ class Reproducer:
                              _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
                              self.emission_weight, self.dt if goal_attractor else None)
             for name, m in models.items()]
-        self._offset = self.start_offset and len(self._banks) == 1
         bank, first = self._banks[0], next(iter(models.values()))
-        if self._offset:
-            self._to_goal = goal_distances(bank.mu_x, bank.trans, getattr(first, "finals", None))
-            # The offset is let go no faster than the forward variable leaves a state (a far start
-            # would otherwise drop it in a few steps, at a huge frame velocity).
-            self._max_drop = float(np.mean(1.0 - np.diag(bank.trans)))
+        offset = self.start_offset and len(self._banks) == 1
+        #: Each state's distance to its goal (start offset with one model), else None.
+        self._to_goal = goal_distances(bank.mu_x, bank.trans, getattr(first, "finals", None)) if offset else None
+        # The offset is let go no faster than the forward variable leaves a state (a far start
+        # would otherwise drop it in a few steps, at a huge frame velocity).
+        self._max_drop = float(np.mean(1.0 - np.diag(bank.trans))) if offset else None
         fits = len(self._banks) == 1 and controller == "extended" and position_target == "mean" and self._kv_default
-        self._lean = lean_layout(bank, self._to_goal if self._offset else None) if fits else None
+        self._lean = lean_layout(bank, self._to_goal) if fits else None
         # The speed below which the desired velocity is taken as "stopping" (forward_pull):
         # a fifth of the fastest state's mean speed.
         self._speed_ref = 0.2 * float(np.linalg.norm(first.means[:, self.vel_dims], axis=1).max()) + 1e-12
@@ -273,13 +279,15 @@ class Reproducer:
         x0 = np.asarray(x0, dtype=np.float64)
         single = x0.ndim == 1
         x = np.atleast_2d(x0).copy()
+        if x0.ndim > 2 or x.shape[1] != len(self.pos_dims):
+            raise ValueError(f"start points have shape {x0.shape}, {x.shape[-1]} coordinates; pass (P,) or (B, P) "
+                             f"with the model's P = {len(self.pos_dims)}")
         b, p = x.shape
-        if p != len(self.pos_dims):
-            raise ValueError(f"start points have {p} coordinates; the model has P = {len(self.pos_dims)}")
         if not np.all(np.isfinite(x)):
             raise ValueError("start point contains NaN or inf")
-        dx = np.zeros_like(x) if dx0 is None else np.broadcast_to(np.asarray(dx0, dtype=np.float64), x.shape).copy()
-        perturb = {int(k): np.asarray(v, dtype=np.float64) for k, v in (perturb or {}).items()}
+        n_steps = _step_count(n_steps)
+        dx = np.zeros_like(x) if dx0 is None else _start_velocity(dx0, x0.shape, x.shape)
+        perturb = _pushes(perturb, n_steps, x.shape)
         if single and self._lean is not None:
             # Same arithmetic, a third of the numpy calls (the step's cost is their overhead).
             return self._lean_rollout(x[0], dx[0], n_steps, perturb)
@@ -288,7 +296,7 @@ class Reproducer:
         kps = np.zeros((n_steps + 1, b))
         step = self._single_step if len(self._banks) == 1 else self._fused_step
         hs: list[np.ndarray | None] = [None] * len(self._banks)
-        start = StartFrame.at(self._banks[0], x, self._to_goal) if self._offset else None
+        start = StartFrame.at(self._banks[0], x, self._to_goal) if self._to_goal is not None else None
         extended = self.controller == "extended"
         dt, kv, kp_max = self.dt, self.kv, self.kp_max
         for t in range(n_steps + 1):
@@ -321,7 +329,7 @@ class Reproducer:
     def _lean_rollout(self, x0: np.ndarray, dx0: np.ndarray, n_steps: int, perturb: dict) -> Rollout:
         p = len(x0)
         offset = {}
-        if self._offset:
+        if self._to_goal is not None:
             f = StartFrame.at(self._banks[0], x0[None], self._to_goal)
             offset = dict(delta=f.delta[0], inv_r0=float(f.inv_r0[0]), max_drop=self._max_drop)
         x, dx, h, kp = rollout_one(self._lean, x0, dx0, n_steps, dt=self.dt, kp_max=self.kp_max,
@@ -368,6 +376,8 @@ class Reproducer:
         """Every frame's GMR as a Gaussian in the world, fused by a product of Gaussians. The gain
         follows the frame that explains the position worst (``frame_gain="max"``: any frame's
         constraint missed pulls back) or best ("min")."""
+        # ``start`` is unused (no start offset with several frames): it is there because
+        # rollout calls this and _single_step through the same variable.
         vel_means, vel_covs, pos_means, pos_covs, fractions, new_h = [], [], [], [], [], []
         for bank, h_prev in zip(self._banks, hs):
             h, state_vel, like = bank.weights(x, h_prev)
@@ -405,6 +415,48 @@ def _goal_attractor(a: np.ndarray, b: np.ndarray, cov: np.ndarray, mu_x: np.ndar
     b = (1 - weight)[:, None] * b + weight[:, None] * mu_x / tau[:, None]
     cov = (1 - weight)[:, None, None] * cov + weight[:, None, None] * cov_x / tau[:, None, None] ** 2
     return a, b, cov
+
+
+def _step_count(n_steps) -> int:
+    """``n_steps`` as an int >= 0, else a ValueError saying so."""
+    try:
+        n = operator.index(n_steps)
+    except TypeError:
+        n = -1
+    if n < 0:
+        raise ValueError(f"n_steps must be an integer >= 0 (the number of control steps), got {n_steps!r}")
+    return n
+
+
+def _start_velocity(dx0, start_shape: tuple[int, ...], shape: tuple[int, ...]) -> np.ndarray:
+    """``dx0`` as a finite ``shape`` array; it may be one ``(P,)`` velocity for every start."""
+    dx = np.asarray(dx0, dtype=np.float64)
+    if dx.shape not in (start_shape, shape[1:]):
+        raise ValueError(f"dx0 has shape {dx.shape}; pass the start point's shape {start_shape} "
+                         f"(or one velocity {shape[1:]} for every start)")
+    if not np.all(np.isfinite(dx)):
+        raise ValueError("dx0 contains NaN or inf; pass a finite start velocity")
+    return np.broadcast_to(dx, shape).copy()
+
+
+def _pushes(perturb: Mapping[int, np.ndarray] | None, n_steps: int, shape: tuple[int, int]) -> dict[int, np.ndarray]:
+    """``perturb`` checked: integer steps in 0..n_steps, finite ``(P,)`` or ``(B, P)`` displacements."""
+    out = {}
+    for key, value in (perturb or {}).items():
+        try:
+            step = operator.index(key)
+        except TypeError:
+            step = -1
+        if not 0 <= step <= n_steps:
+            raise ValueError(f"perturb key {key!r} is not a step of this rollout; pass integers in 0..{n_steps}")
+        v = np.asarray(value, dtype=np.float64)
+        if v.shape not in (shape[1:], shape):
+            raise ValueError(f"perturb[{key!r}] has shape {v.shape}; pass a displacement of shape {shape[1:]} "
+                             f"(the same for every start) or {shape} (one per start)")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"perturb[{key!r}] contains NaN or inf; pass a finite displacement")
+        out[step] = v
+    return out
 
 
 def _gain_fraction(bank: _StateBank, like: np.ndarray) -> np.ndarray:

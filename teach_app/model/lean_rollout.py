@@ -9,7 +9,10 @@ about a dozen calls per step:
 - one matmul of ``[x, delta, 1, s]`` (position, start offset, constant, offset share) gives, for
   every state, the whitened position ``z_k = L_k^T (x - s delta - mu_k)`` (whose squared norm is
   the position log-density), the state's velocity estimate ``E[dx | x - s delta]``, its centre,
-  its distance to the goal, and ``(x - s delta) . delta``;
+  its distance to the goal, and ``(x - s delta) . delta``. The ``delta`` rows of that matrix
+  are always zero (the offset enters through the ``s`` row and the ``mu . delta`` column):
+  they exist only because the matmul's input ``[x, delta, 1, s]`` is a view of the step's one
+  buffer, in which ``delta`` sits between ``x`` and the constant for the controller's update;
 - one matmul sums the weighted squared norms per state, with the log-normaliser;
 - one matmul of the (unnormalised) forward variable gives its sum and the weighted sums of
   everything per state, so normalising is a division of Python floats;
@@ -43,7 +46,10 @@ class LeanLayout:
 
     ``[z_1 .. z_K (K P) | 1 | (x - s delta) . delta | per state: to_goal, 1, mu . delta,
     E[dx | x] (P), mu (P)]``, rows ``[x (P), delta (P), 1, s]``; the rows and columns that
-    depend on the start offset ``delta`` are filled per rollout by :func:`_with_offset`.
+    depend on the start offset ``delta`` are filled per rollout by :func:`_with_offset`. The
+    ``delta`` rows ``p .. 2p`` are always zero: they exist only because the input
+    ``[x, delta, 1, s]`` is a view of :func:`rollout_one`'s buffer, where ``delta`` lies between
+    ``x`` and the constant (the controller's update reads ``[V, P, x, delta]`` from it).
     ``s (K P + 1, K)`` sums the squared whitened coordinates per state times ``-beta/2`` and adds
     ``beta log|...|`` (the normaliser) through the constant; ``priors``, ``trans (K, K)`` carry the
     bank's prediction floor (``h (A + f) = h A + f sum(h)``: relative to the forward variable's
@@ -107,17 +113,20 @@ def _with_offset(lay: LeanLayout, delta: np.ndarray) -> np.ndarray:
 
 def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, *, dt: float, kp_max: float,
                 speed_ref: float | None, perturb: Mapping[int, np.ndarray], delta: np.ndarray | None = None,
-                inv_r0: float = 0.0, max_drop: float = 0.0
+                inv_r0: float | None = None, max_drop: float | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``x (n+1, P)``, ``dx (n+1, P)``, ``h (n+1, K)`` (normalised) and ``kp (n+1,)`` of one
     reproduction with the extended controller, mean target and ``kv = 1/dt``.
 
     ``speed_ref`` is the forward pull's reference speed (None: no forward pull). With a start
     offset ``delta (P,)`` (``start_offset.StartFrame``), ``inv_r0`` is 1 / the expected distance to
-    the goal at the start and ``max_drop`` the most the offset's share may fall per step.
+    the goal at the start and ``max_drop`` the most the offset's share may fall per step: the
+    three are given together or not at all.
     """
     k, p, zp = lay.n_states, lay.n_pos, lay._zp
     offset = delta is not None
+    if offset != (inv_r0 is not None) or offset != (max_drop is not None):
+        raise ValueError("delta, inv_r0 and max_drop go together: pass all three (start offset) or none")
     delta = np.zeros(p) if delta is None else np.asarray(delta, dtype=np.float64)
     w = _with_offset(lay, delta) if offset else lay.w
     dd = float(delta @ delta)
