@@ -188,9 +188,9 @@ def read_demonstrations_npz(source: Source, robot: str, *,
     return demos
 
 
-def write_reproduction_csv(reproduction: Reproduction, path: str | os.PathLike,
-                           joint_names: Sequence[str] | None = None) -> Path:
-    """Write a reproduction's joint trajectory as CSV: ``time,<joint>...`` (s, rad) for a robot."""
+def reproduction_csv_text(reproduction: Reproduction, joint_names: Sequence[str] | None = None) -> str:
+    """A reproduction's joint trajectory as CSV text: ``time,<joint>...`` (s, rad), one row a
+    step, the joints in ``joint_names`` order (default: the reproduction's)."""
     if not reproduction.joints:
         raise SessionError(f"reproduction {reproduction.name!r} has no joint trajectory; convert "
                            "it to joint angles with the robot's kinematics first.")
@@ -199,7 +199,13 @@ def write_reproduction_csv(reproduction: Reproduction, path: str | os.PathLike,
     if missing:
         raise SessionError(f"reproduction {reproduction.name!r} has no joint(s) {', '.join(missing)}.")
     block = np.column_stack([reproduction.t] + [reproduction.joints[n] for n in names])
-    text = ",".join(["time"] + names) + "\n" + "\n".join(",".join(r) for r in _fmt(block)) + "\n"
+    return ",".join(["time"] + names) + "\n" + "\n".join(",".join(r) for r in _fmt(block)) + "\n"
+
+
+def write_reproduction_csv(reproduction: Reproduction, path: str | os.PathLike,
+                           joint_names: Sequence[str] | None = None) -> Path:
+    """Write a reproduction's joint trajectory as CSV (:func:`reproduction_csv_text`) to ``path``."""
+    text = reproduction_csv_text(reproduction, joint_names)  # checked before the file is touched
     path = Path(path)
     path.write_text(text)
     return path
