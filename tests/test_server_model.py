@@ -131,6 +131,8 @@ def test_the_ellipsoids_follow_their_landmark_while_it_is_dragged(taught):
                 client.wait_for(lambda c: np.allclose(c.nodes["/model/ball"]["position"], p, atol=1e-6), 1.5)
         finally:
             client.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
+        # The tab's drag has ended on the server before the scripted one starts (else it is refused).
+        client.wait_for(lambda c: app._drag is None and app.wait_idle(1.0), 5.0)
     app.move_landmark("ball", start)
     assert np.allclose(app.landmark_poses()["ball"][:3], start)
 

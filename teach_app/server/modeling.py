@@ -5,7 +5,8 @@ Whenever the enabled demonstrations (or the K settings) change, the session goes
 learner (a spawn process, so drags keep their latency); a newer submission supersedes a
 running fit. Results come back on the learner's thread and are handed to this module's own
 worker, which stores them (``session.set_model``) and draws them; nothing here runs in a viser
-callback. A session opened with models that match its demonstrations shows them without a fit.
+callback. The highlight of the active state (asked for by the player thread) runs on that
+worker too, so the ellipsoid nodes are only ever replaced and changed there. A session opened with models that match its demonstrations shows them without a fit.
 
 Lock order: the app lock may be held while submitting (which takes the learner's lock); the
 learner's callbacks only queue work, so they never wait for the app lock.
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import colorsys
 import threading
+import traceback
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +38,15 @@ N_STD = 1.5
 #: Candidates of the BIC search.
 CANDIDATES = tuple(range(1, 13))
 _SPHERE = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+
+
+def call_listeners(listeners: list[Callable[[str], None]], what: str) -> None:
+    """``cb(what)`` for every listener; a listener's failure is printed and stops nothing."""
+    for cb in listeners:
+        try:
+            cb(what)
+        except Exception:
+            traceback.print_exc()
 
 
 def state_color(i: int) -> tuple[int, int, int]:
@@ -155,13 +166,27 @@ class Modeling:
 
     def follow(self, frame: str, pose: np.ndarray) -> None:
         """Move ``frame``'s ellipsoids to ``pose (4, 4)`` while its landmark is dragged (the
-        drag worker calls this; one transform message, the ellipsoids are children)."""
+        drag worker calls this; only the parent frame node moves -- an orientation and a
+        position message -- the ellipsoids are its children)."""
         entry = self._nodes.get(frame)
         if entry is not None:
             set_pose(entry[0], pose)
 
-    def highlight(self, state: int | None) -> None:
-        """Light up ``state`` of the first frame's ellipsoids and graph (None: all plain)."""
+    def highlight(self, state: int | None, *, wait: bool = False) -> None:
+        """Light up ``state`` of the first frame's ellipsoids and graph (None: all plain), on
+        the modeling worker; ``wait`` until it is done (at most 5 s). Never call it with
+        ``wait`` from the modeling worker itself."""
+        self._worker.call(lambda: self._highlight(state))
+        if wait:
+            self._worker.drain(5.0)
+
+    def close(self) -> None:
+        if self._learner is not None:
+            self._learner.shutdown()
+        self._worker.stop()
+
+    # -- internals -------------------------------------------------------------------------
+    def _highlight(self, state: int | None) -> None:
         if state == self.active_state:
             return
         self.active_state = state
@@ -174,12 +199,6 @@ class Modeling:
             self._nodes[frames[0]][1].batched_opacities = opacity
         self._emit("highlight")
 
-    def close(self) -> None:
-        if self._learner is not None:
-            self._learner.shutdown()
-        self._worker.stop()
-
-    # -- internals -------------------------------------------------------------------------
     def _data_key(self) -> tuple:
         session = self.app.session
         demos = tuple((d.uid, d.n_samples) for d in session.enabled_demonstrations())
@@ -293,10 +312,4 @@ class Modeling:
             set_pose(node, self.landmark_matrix(frame))
 
     def _emit(self, what: str) -> None:
-        for cb in self._listeners:
-            try:
-                cb(what)
-            except Exception:  # a panel's failure must not stop learning
-                import traceback
-
-                traceback.print_exc()
+        call_listeners(self._listeners, what)  # a panel's failure must not stop learning

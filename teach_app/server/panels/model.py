@@ -24,7 +24,6 @@ if TYPE_CHECKING:
 
 class ModelPanel:
     def __init__(self, app: TeachingServer) -> None:
-        self.app = app
         self.modeling = modeling = app.modeling
         gui = app.server.gui
         with gui.add_folder("Model", order=3):
@@ -51,7 +50,6 @@ class ModelPanel:
         self.fit.on_click(lambda e: modeling.fit(force=True))
         self.frame.on_update(lambda e: e.client is not None and self._draw_frame())
         modeling.on_update(self._on_modeling)
-        self._poles_of: tuple | None = None
 
     # -- callbacks (tiny) ------------------------------------------------------------------
     def _on_by_bic(self, event: viser.GuiEvent) -> None:
