@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from test_server_model import teach
 from teach_app.kinematics import load_rig
 from teach_app.model import Reproducer
 from teach_app.poses import matrix_to_pose
+from teach_app.server.reproducing import SPEED_RANGE, export_name
 from teach_app.testing import HeadlessClient, running_app
 
 START = "/gizmos/start"
@@ -47,6 +49,8 @@ def _reproduce_from_gizmo(app, client: HeadlessClient, target: np.ndarray) -> in
 def test_reproduce_draws_plays_and_the_joint_motion_matches(taught):
     app = taught
     rig = load_rig("wam")
+    lit: list[int | None] = []  # the active state at every highlight, while this test runs
+    app.modeling.on_update(lambda what: what == "highlight" and lit.append(app.modeling.active_state))
     with HeadlessClient(app.url) as client:
         client.wait_for(lambda c: START in c.nodes, 5.0)
         target = _starts(app).mean(0) + [0.0, -0.01, 0.01]
@@ -68,8 +72,10 @@ def test_reproduce_draws_plays_and_the_joint_motion_matches(taught):
         assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[-1]) < 1e-3
         racket = [n for n in client.nodes if n.startswith("/robot/") and n.endswith("/racket")][0]
         client.wait_for(lambda c: np.linalg.norm(c.world_transform(racket)[:3, 3] - item.positions[-1]) < 1e-3, 5.0)
-        # The active state lit up (forward variable) and went back to plain at the end.
-        assert app.modeling.active_state is None
+        # The active states lit up in turn (forward variable) and went back to plain at the end.
+        shown = lit[:]
+        assert len({s for s in shown if s is not None}) >= 2, shown
+        assert shown[-1] is None and app.modeling.active_state is None
         # Kept in the session, with its joint trajectory.
         stored = app.session.reproductions[i]
         assert np.allclose(stored.x, item.positions) and set(stored.joints) == set(rig.joint_names)
@@ -132,13 +138,14 @@ def test_basic_controller_dmp_and_csv_export(taught):
         assert rep.wait_played(30.0)
         client.click("Export joints CSV")
         name = item.name.replace(" ", "_").replace("(", "").replace(")", "") + ".csv"
-        client.wait_for(lambda c: any(n.endswith(".csv") for n in c.downloads), 10.0)
-        data = next(v for n, v in client.downloads.items() if n.endswith(".csv"))
+        assert name == export_name(item.name)  # the file is named after the reproduction
+        client.wait_for(lambda c: name in c.downloads, 10.0)
+        data = client.downloads[name]
         rows = list(csv.reader(io.StringIO(data.decode())))
         assert rows[0] == ["time", *item.joint_names] and len(rows) == item.n + 1
         table = np.array(rows[1:], dtype=float)
         assert np.allclose(table[:, 0], item.t) and np.allclose(table[:, 1:], item.q, atol=1e-9)
-        assert name  # the file is named after the reproduction
+        assert data == item.csv_bytes() and rep.error is None
 
 
 def test_shift_click_picks_the_start_and_the_time_slider_scrubs(taught):
@@ -242,9 +249,10 @@ def test_two_moved_landmarks_are_used_where_they_are_now(fed):
     assert set(app.modeling.models()) == {"plate", "mouth"}
     frames = item.reproducer.frames
     for name in ("plate", "mouth"):
-        pose = app.modeling.landmark_matrix(name)
-        assert np.allclose(frames[name].origin, app.rig.landmarks[name].pose[:3, 3] + MOVED[name])
-        assert np.allclose(frames[name].rotation, pose[:3, :3])
+        # Moved by position only (move_landmark without wxyz): the rig's orientation is kept.
+        set_pose = app.rig.landmarks[name].pose
+        assert np.allclose(frames[name].origin, set_pose[:3, 3] + MOVED[name])
+        assert np.allclose(frames[name].rotation, set_pose[:3, :3])
     # Each frame's model, carried by its landmark's new pose, ends at that landmark: the mouth's
     # own model alone brings the spoon to the moved mouth.
     mouth = app.modeling.results["mouth"]
@@ -279,6 +287,8 @@ def test_an_orientation_model_reproduces_poses(taught):
     i = app.reproducing.reproduce(controller="extended", play=False)
     item = app.reproducing.items[i]
     assert item.x.shape[1] == 6 and item.base is not None
+    # A step's IK target is the same whether computed alone (playback after a push) or with all.
+    assert item.targets(3, 7).shape == (4, 4, 4) and np.allclose(item.targets(3, 7), item.targets()[3:7])
     stored = app.session.reproductions[i]
     assert stored.x.shape == (item.n, 7)
     assert np.allclose(np.linalg.norm(stored.x[:, 3:], axis=1), 1.0)
@@ -296,3 +306,76 @@ def test_an_orientation_model_reproduces_poses(taught):
     assert np.median(item.ik_angle_error[reachable]) < 0.02
     fk = np.array([rig.fk(dict(zip(item.joint_names, q)))["racket"][:3, 3] for q in item.q])
     assert np.max(np.linalg.norm(fk - item.positions, axis=1)[reachable]) < 1e-3
+
+
+# -- failures behind the buttons are reported; the server keeps working ----------------------
+
+
+def test_a_bad_speed_is_refused_and_an_error_in_a_step_stops_playback_with_a_message(taught):
+    app = taught
+    rep = app.reproducing
+    assert rep.wait_played(30.0)
+    for bad in (0.0, -1.0, float("nan"), SPEED_RANGE[1] + 1.0):
+        with pytest.raises(ValueError, match="playback speed must be"):
+            rep.speed = bad
+    assert SPEED_RANGE[0] <= rep.speed <= SPEED_RANGE[1]
+    rep.set_start(_starts(app).mean(0))
+    i = rep.reproduce(play=False)
+    item = rep.items[i]
+    good_x = item.x
+    item.x = item.x[:5]  # a broken rollout: step 5 has no target, its IK raises
+    item.q_valid[:] = False
+    rep.play(i, from_start=True)
+    assert rep.wait_played(30.0)
+    assert rep.error and rep.error.startswith("playback stopped") and not rep.playing
+    assert rep._player.is_alive()  # the player thread survived
+    item.x = good_x
+    rep.speed = SPEED_RANGE[1]
+    rep.play(i, from_start=True)
+    assert rep.wait_played(30.0)
+    assert [k for k, _, _ in rep.played] == list(range(item.n))
+    assert rep.playing is False and rep._player.is_alive()
+
+
+def test_a_failing_export_is_reported_and_the_server_keeps_working(taught):
+    app = taught
+    rep = app.reproducing
+    rep.set_start(_starts(app).mean(0))
+    i = rep.reproduce(play=False)
+
+    def broken_send(name: str, data: bytes) -> None:
+        raise OSError("the client went away")
+
+    states = []
+    rep.on_update(lambda what: what == "state" and states.append(rep.error))
+    rep.export(i, broken_send).result(10.0)
+    assert rep.error == "Export failed: the client went away" and rep.error in states
+    with HeadlessClient(app.url) as client:  # the panel shows it
+        client.wait_for(lambda c: any("Export failed" in str(e.get("_markdown", "")) for e in c.gui.values()), 5.0)
+    # The same thread goes on working: a seek and a good export run.
+    sent = {}
+    rep.export(i, lambda name, data: sent.update({name: data})).result(10.0)
+    assert rep.error is None and sent == {export_name(rep.items[i].name): rep.items[i].csv_bytes()}
+    # A failing reproduce says what to do, and its future's result is None.
+    start = rep.start
+    rep.start = None
+    assert rep.request().result(10.0) is None
+    assert rep.error == "Reproduce failed: no start point: drag the start gizmo"
+    rep.start = start
+
+
+def test_reproduction_names_never_repeat(taught):
+    app = taught
+    rep = app.reproducing
+    rep.set_start(_starts(app).mean(0))
+    rep.reproduce(play=False)
+    # A stored reproduction the list skips (not this robot's joints) still takes its number.
+    stored = app.session.reproductions[-1]
+    n = int(re.match(r"Reproduction (\d+)", rep.items[-1].name).group(1)) + 5
+    app.session.reproductions.append(type(stored)(f"Reproduction {n} (elsewhere)", stored.t, stored.x, {},
+                                                  stored.x[0].copy(), {}))
+    i = rep.reproduce(controller="extended", play=False)
+    names = [item.name for item in rep.items]
+    assert len(set(names)) == len(names)
+    assert rep.items[i].name == f"Reproduction {n + 1} (extended)"
+    app.session.reproductions.pop(-2)  # leave the session as the other tests expect

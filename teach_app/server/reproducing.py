@@ -11,15 +11,20 @@ gizmo is routed here; each drag update adds a displacement at the step being pla
 pushes so far (its past is unchanged, the forward variable keeps its history) and playback
 continues from the pushed state, solving IK step by step.
 
-Threads: button callbacks only queue on a one-thread executor; the player is its own thread;
-gizmo handlers run on the app's drag worker and only store the pushed position.
+Threads: the slow work (reproduce, seek while paused, export) is queued on a one-thread
+executor, whose failures are reported in :attr:`Reproducing.error` (and a "state" update) --
+nothing fails silently behind a button; play and pause only flip the player's state. The player
+is its own thread and survives any error of a step (it stops and says why). Gizmo handlers run
+on the app's drag worker and only store the pushed position.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import threading
 import time
+import traceback
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -28,6 +33,7 @@ import numpy as np
 from teach_app.kinematics import Rig, load_rig
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import GizmoEvent
+from teach_app.server.modeling import call_listeners
 from teach_app.server.reproduction import Played, dmp_positions, roll_out
 from teach_app.session import SessionError
 from teach_app.training_data import frame_effector, session_frames
@@ -36,6 +42,8 @@ if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
 START = "/gizmos/start"
+#: Playback speed factors allowed (the "Speed" slider's range).
+SPEED_RANGE = (0.1, 3.0)
 _COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 242), (253, 126, 20), (34, 139, 230))
 
 
@@ -46,7 +54,8 @@ class Reproducing:
         items: the kept reproductions, ``/reproductions/<i>`` for ``items[i]``.
         current: index of the one being played (or last played), or None.
         k: the step shown on the robot.
-        speed: playback speed factor.
+        speed: playback speed factor, within :data:`SPEED_RANGE`.
+        error: what went wrong in the last queued job or playback (None when all went well).
         played: ``(k, q (J,), effector world position (3,))`` of every step shown, since the
             last play started (tests compare FK with the reproduction).
     """
@@ -56,7 +65,7 @@ class Reproducing:
         self.items: list[Played] = []
         self.current: int | None = None
         self.k = 0
-        self.speed = 1.0
+        self._speed = 1.0
         self.controller = "extended"
         self.show_dmp = False
         self.played: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -70,7 +79,9 @@ class Reproducing:
         self._push: np.ndarray | None = None
         self._dragging = False
         self._closed = False
+        self._last_emit = 0.0  # perf_counter of the player's last "time" update
         self._session_id: int | None = None
+        self._numbered = 0  # the highest "Reproduction <n>" so far: names never repeat
         self._lines: dict[str, Any] = {}  # scene node name -> its handle
         self._listeners: list[Callable[[str], None]] = []
         self._gizmo: Any = None
@@ -100,9 +111,22 @@ class Reproducing:
         self.set_start(point)
         return point
 
+    @property
+    def speed(self) -> float:
+        return self._speed
+
+    @speed.setter
+    def speed(self, value: float) -> None:
+        lo, hi = SPEED_RANGE
+        value = float(value)
+        if not (math.isfinite(value) and lo - 1e-9 <= value <= hi + 1e-9):
+            raise ValueError(f"the playback speed must be {lo} to {hi} (times real time), not {value}")
+        self._speed = value
+
     def request(self, **options: Any) -> Future:
-        """Queue :meth:`reproduce` on the reproduction thread (what the button does)."""
-        return self._executor.submit(self._guarded, **options)
+        """Queue :meth:`reproduce` on the reproduction thread (what the button does); the
+        future's result is the new index, or None after an error (then in :attr:`error`)."""
+        return self._submit("Reproduce", lambda: self.reproduce(**options))
 
     def reproduce(self, *, controller: str | None = None, dmp: bool | None = None, play: bool = True) -> int:
         """Reproduce from the start point; returns the new index. Raises ``ValueError`` saying
@@ -129,7 +153,8 @@ class Reproducing:
         self._solve(item, 0, item.n, q_now)
         with app._lock:
             i = len(self.items)
-            item.name = f"Reproduction {i + 1} ({controller})"
+            self._numbered = max(self._numbered, _highest_number(session)) + 1
+            item.name = f"Reproduction {self._numbered} ({controller})"
             self.items.append(item)
             try:
                 item.stored = session.add_reproduction(item.record())
@@ -184,7 +209,8 @@ class Reproducing:
             self.k = int(np.clip(round(seconds / (item.t[1] - item.t[0])), 0, item.n - 1))
             self._cond.notify_all()
         if not self._playing:
-            self._executor.submit(self._show, item, self.k)
+            k = self.k
+            self._submit("Seek", lambda: self._show(item, k))
 
     def wait_played(self, timeout: float = 30.0) -> bool:
         """Wait until playback stops (tests, scripts)."""
@@ -199,10 +225,11 @@ class Reproducing:
             self._solve(item, int(missing[0]), item.n, None)
         return item.csv_bytes()
 
-    def export(self, i: int, send: Callable[[str, bytes], None]) -> None:
-        """Queue ``send(file_name, csv_bytes)`` of reproduction ``i`` (what the button does)."""
-        name = re.sub(r"[^A-Za-z0-9_-]+", "_", self.items[i].name).strip("_") + ".csv"
-        self._executor.submit(lambda: send(name, self.csv_bytes(i)))
+    def export(self, i: int, send: Callable[[str, bytes], None]) -> Future:
+        """Queue ``send(file_name, csv_bytes)`` of reproduction ``i`` (what the button does); a
+        failure is reported in :attr:`error`."""
+        name = export_name(self.items[i].name)
+        return self._submit("Export", lambda: send(name, self.csv_bytes(i)))
 
     def close(self) -> None:
         with self._cond:
@@ -213,14 +240,21 @@ class Reproducing:
         self._player.join(timeout=5)
 
     # -- internals -------------------------------------------------------------------------
-    def _guarded(self, **options: Any) -> int | None:
-        try:
+    def _submit(self, what: str, job: Callable[[], Any]) -> Future:
+        """Queue ``job`` on the reproduction thread; its error, if any, goes to :attr:`error`
+        and a "state" update (the future's result is then None)."""
+        def guarded() -> Any:
             self.error = None
-            return self.reproduce(**options)
-        except ValueError as exc:
-            self.error = str(exc)
-            self._emit("state")
-            return None
+            try:
+                return job()
+            except Exception as exc:  # the thread goes on; the panel says what happened
+                if not isinstance(exc, ValueError):  # ValueErrors say what to do; others are bugs
+                    traceback.print_exc()
+                self.error = f"{what} failed: {exc}"
+                self._emit("state")
+                return None
+
+        return self._executor.submit(guarded)
 
     def _rig(self, robot: str) -> Rig:
         if robot not in self._rigs:
@@ -231,24 +265,17 @@ class Reproducing:
         with self._ik_lock:
             item.solve(self._rig(self.app.robot), k0, k1, q0)
 
-    def _draw(self, i: int) -> None:
-        scene = self.app.server.scene
+    def _draw(self, i: int, *, dmp: bool = True) -> None:
+        """``/reproductions/<i>`` (and ``/dmp/<i>``); a node drawn again replaces the old one."""
         item = self.items[i]
-        color = _COLORS[i % len(_COLORS)]
-        segments = np.stack([item.positions[:-1], item.positions[1:]], axis=1).astype(np.float32)
-        name = f"/reproductions/{i}"
-        self._lines[name] = scene.add_line_segments(name, points=segments, colors=color, thickness=0.006)
-        if item.dmp_x is not None:
-            seg = np.stack([item.dmp_x[:-1], item.dmp_x[1:]], axis=1).astype(np.float32)
-            self._lines[f"/dmp/{i}"] = scene.add_line_segments(f"/dmp/{i}", points=seg, colors=(120, 120, 120),
-                                                               thickness=0.004)
+        self._add_line(f"/reproductions/{i}", item.positions, _COLORS[i % len(_COLORS)], 0.006)
+        if dmp and item.dmp_x is not None:
+            self._add_line(f"/dmp/{i}", item.dmp_x, (120, 120, 120), 0.004)
 
-    def _redraw(self, i: int) -> None:
-        item = self.items[i]
-        segments = np.stack([item.positions[:-1], item.positions[1:]], axis=1).astype(np.float32)
-        name = f"/reproductions/{i}"  # the new node replaces the old one: keep its handle
-        self._lines[name] = self.app.server.scene.add_line_segments(name, points=segments,
-                                                                    colors=_COLORS[i % len(_COLORS)], thickness=0.006)
+    def _add_line(self, name: str, points: np.ndarray, color: tuple[int, int, int], thickness: float) -> None:
+        segments = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
+        self._lines[name] = self.app.server.scene.add_line_segments(name, points=segments, colors=color,
+                                                                    thickness=thickness)
 
     def _effector_gizmo(self, item: Played) -> str | None:
         handle = self.app.scene.effector_gizmos.get(item.effector) if self.app.scene else None
@@ -272,7 +299,7 @@ class Reproducing:
             if not self._playing:
                 self.app.show_joints(self.app.q)
 
-    def _apply_push(self, item: Played, k: int) -> None:
+    def _apply_push(self, i: int, item: Played, k: int) -> None:
         """Add the pending push at step ``k`` and continue from there (rollout from the start
         with every push so far; its past is unchanged)."""
         with self._cond:
@@ -286,9 +313,10 @@ class Reproducing:
         item.x, item.h = out.x, out.h
         item.q_valid[k:] = False
         item.settings["pushes"] = len(item.perturb)
-        self._redraw(self.items.index(item))
+        self._draw(i, dmp=False)
 
     def _show(self, item: Played, k: int) -> None:
+        """Step ``k`` of ``item`` on the robot, solving its IK if needed."""
         if not item.q_valid[k]:
             self._solve(item, k, k + 1, None if k > 0 and item.q_valid[k - 1] else dict(self.app.q))
         q = dict(zip(item.joint_names, item.q[k]))
@@ -298,47 +326,55 @@ class Reproducing:
             self.app.modeling.highlight(int(np.argmax(item.h[k])))
 
     def _play_loop(self) -> None:
-        last_emit = 0.0
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._playing or self._closed)
                 if self._closed:
                     return
-                item, k = self.items[self.current], self.k
-            step = float(item.t[1] - item.t[0])
-            t0 = time.perf_counter()
+                i, k = self.current, self.k
             try:
-                self._apply_push(item, k)
-                self._show(item, k)
+                self._play_step(i, k)
             except Exception as exc:  # the player must survive; say what happened
+                traceback.print_exc()
                 self.error = f"playback stopped: {exc}"
-                with self._cond:
-                    self._playing = False
-                    self._cond.notify_all()
-                self._release()
-                self._emit("state")
-                continue
-            now = time.perf_counter()
-            if now - last_emit > 0.1:
-                last_emit = now
-                self._emit("time")
-            with self._cond:
-                if self.k == k:  # not moved by a seek meanwhile
-                    self.k = k + 1
-                finished = self.k >= item.n
-                if finished:
-                    self.k = item.n - 1
-                else:
-                    self._cond.wait(max(0.0, t0 + step / self.speed - time.perf_counter()))
-            if finished:  # tidy up first: whoever waits for the end sees the final state
-                self._release()
-                self.app.modeling.highlight(None)
+                self._stop()
+
+    def _play_step(self, i: int, k: int) -> None:
+        """Show step ``k`` of reproduction ``i`` (after the pending push), wait for the next
+        step's time; at the end, tidy up and stop."""
+        item = self.items[i]
+        t0 = time.perf_counter()
+        self._apply_push(i, item, k)
+        self._show(item, k)
+        now = time.perf_counter()
+        if now - self._last_emit > 0.1:
+            self._last_emit = now
+            self._emit("time")
+        with self._cond:
+            if self.k == k:  # not moved by a seek meanwhile
+                self.k = k + 1
+            finished = self.k >= item.n
+            if finished:
+                self.k = item.n - 1
+            else:
+                step = float(item.t[1] - item.t[0])
+                self._cond.wait(max(0.0, t0 + step / self._speed - time.perf_counter()))
+        if finished:  # tidy up first: whoever waits for the end sees the final state
+            self.app.modeling.highlight(None, wait=True)
+            try:
                 self._update_record(item)
-                self._emit("time")
-                with self._cond:
-                    self._playing = False
-                    self._cond.notify_all()
-                self._emit("state")
+            except SessionError as exc:  # played, but the session keeps it as first made
+                self.error = f"the pushed reproduction is not stored in the session: {exc}"
+            self._emit("time")
+            self._stop()
+
+    def _stop(self) -> None:
+        """Playback stops: the hand's gizmo goes back to the app, then waiters wake up."""
+        self._release()
+        with self._cond:
+            self._playing = False
+            self._cond.notify_all()
+        self._emit("state")
 
     def _update_record(self, item: Played) -> None:
         """After a pushed playback, the session keeps the reproduction as it was played."""
@@ -362,6 +398,7 @@ class Reproducing:
             self._lines.clear()
             self.items.clear()
             self.current = None
+            self._numbered = 0
             self.start_moved = False
             self._list_stored()
             self._emit("list")
@@ -389,9 +426,8 @@ class Reproducing:
                     effector = ""
             n = len(rec.t)
             item = Played(rec.name, rec.t, rec.x[:, :3], None, np.stack([rec.joints[j] for j in joint_names], axis=1),
-                          np.ones(n, bool), np.zeros(n), effector, joint_names,
-                          rec.x[0, :3].copy(), str(rec.settings.get("controller", "")),
-                          settings=dict(rec.settings), stored=rec)
+                          np.ones(n, bool), np.zeros(n), np.zeros(n), joint_names, rec.x[0, :3].copy(),
+                          settings={**rec.settings, "effector": effector}, stored=rec)
             self.items.append(item)
             self._draw(len(self.items) - 1)
 
@@ -417,10 +453,15 @@ class Reproducing:
             self.start_moved = True
 
     def _emit(self, what: str) -> None:
-        for cb in self._listeners:
-            try:
-                cb(what)
-            except Exception:
-                import traceback
+        call_listeners(self._listeners, what)
 
-                traceback.print_exc()
+
+def export_name(name: str) -> str:
+    """The CSV file name of reproduction ``name``: letters, digits, ``_`` and ``-`` only."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") + ".csv"
+
+
+def _highest_number(session: Any) -> int:
+    """The highest ``n`` of the session's reproductions named "Reproduction <n> ..." (0: none)."""
+    numbers = [int(m.group(1)) for r in session.reproductions if (m := re.match(r"Reproduction (\d+)\b", r.name))]
+    return max(numbers, default=0)

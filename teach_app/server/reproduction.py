@@ -9,9 +9,7 @@ rollout with its IK joint angles and turns it into a session
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,7 +17,8 @@ import numpy as np
 from teach_app.kinematics import Rig
 from teach_app.model import DMP, Reproducer, TaskFrame
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
-from teach_app.session import Reproduction, write_reproduction_csv
+from teach_app.session import Reproduction
+from teach_app.session_io import reproduction_csv_text
 from teach_app.training_data import WORLD, frame_data, orientations, rotation_vectors
 
 #: A reproduction lasts this many times the demonstrations' mean duration.
@@ -91,14 +90,14 @@ def roll_out(models: dict[str, Any], poses: dict[str, np.ndarray], start: np.nda
     out = reproducer.rollout(x0, n_steps)
     n = n_steps + 1
     return Played("", np.arange(n) * dt, out.x, out.h, np.zeros((n, len(joint_names))), np.zeros(n, bool),
-                  np.zeros(n), first["effector"], list(joint_names), x0, controller, reproducer,
+                  np.zeros(n), np.zeros(n), list(joint_names), x0, reproducer,
                   settings={"controller": controller, "frames": list(models), "dt": dt, "orientation": base is not None,
                             "effector": first["effector"],
                             "landmarks": {f: matrix_to_pose(m).tolist() for f, m in poses.items()}},
                   base=base)
 
 
-@dataclass
+@dataclass(eq=False)  # identity: the arrays have no truth value to compare
 class Played:
     """One reproduction in the playback list.
 
@@ -107,7 +106,8 @@ class Played:
     variable of the first frame; ``q (T, J)`` joint angles in ``joint_names`` order, valid
     where ``q_valid``; ``ik_error (T,)`` m and ``ik_angle_error (T,)`` rad (the rig's mode:
     the racket's face normal). ``perturb`` holds the pushes so far (step ->
-    displacement) of the rollout from ``x0``.
+    displacement) of the rollout from ``x0``. ``settings`` is what the session keeps with it
+    (``"effector"``, ``"controller"``, ...).
     """
 
     name: str
@@ -117,21 +117,25 @@ class Played:
     q: np.ndarray
     q_valid: np.ndarray
     ik_error: np.ndarray
-    effector: str
+    ik_angle_error: np.ndarray
     joint_names: list[str]
     x0: np.ndarray
-    controller: str
     reproducer: Reproducer | None = None
     perturb: dict[int, np.ndarray] = field(default_factory=dict)
     dmp_x: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     base: np.ndarray | None = None
-    ik_angle_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
     stored: Reproduction | None = None  # its record in the session
 
-    def __post_init__(self) -> None:
-        if len(self.ik_angle_error) != len(self.t):
-            self.ik_angle_error = np.zeros(len(self.t))
+    @property
+    def effector(self) -> str:
+        """The effector the IK moves (``settings["effector"]``)."""
+        return str(self.settings.get("effector", ""))
+
+    @property
+    def controller(self) -> str:
+        """``"extended"`` or ``"basic"`` (``settings["controller"]``; empty when unknown)."""
+        return str(self.settings.get("controller", ""))
 
     @property
     def n(self) -> int:
@@ -142,13 +146,15 @@ class Played:
         """``(T, 3)`` world positions of the effector, m."""
         return self.x[:, :3]
 
-    def targets(self) -> np.ndarray:
-        """IK targets: ``(T, 3)`` positions, or ``(T, 4, 4)`` world poses with orientation."""
+    def targets(self, k0: int = 0, k1: int | None = None) -> np.ndarray:
+        """IK targets of steps ``k0..k1-1``: ``(k1 - k0, 3)`` positions, or ``(k1 - k0, 4, 4)``
+        world poses with orientation."""
+        x = self.x[k0:k1]
         if self.base is None:
-            return self.positions
-        out = np.zeros((self.n, 4, 4))
-        out[:, :3, :3] = quat_to_matrix(orientations(self.x[:, 3:6], self.base))
-        out[:, :3, 3] = self.positions
+            return x[:, :3]
+        out = np.zeros((len(x), 4, 4))
+        out[:, :3, :3] = quat_to_matrix(orientations(x[:, 3:6], self.base))
+        out[:, :3, 3] = x[:, :3]
         out[:, 3, 3] = 1.0
         return out
 
@@ -159,9 +165,9 @@ class Played:
             rig.reset(q0)
         elif k0 > 0 and self.q_valid[k0 - 1]:
             rig.reset(dict(zip(self.joint_names, self.q[k0 - 1])))
-        targets = self.targets()
-        for k in range(k0, k1):
-            result = rig.solve({self.effector: targets[k]})
+        targets = self.targets(k0, k1)  # only these: playback after a push solves one step a call
+        for k, target in zip(range(k0, k1), targets):
+            result = rig.solve({self.effector: target})
             self.q[k] = [result.q[j] for j in self.joint_names]
             self.ik_error[k] = result.errors[self.effector]
             self.ik_angle_error[k] = result.angle_errors[self.effector]
@@ -169,8 +175,7 @@ class Played:
 
     def csv_bytes(self) -> bytes:
         """The joint trajectory as CSV (``time,<joint>...``; s, rad)."""
-        with tempfile.TemporaryDirectory() as tmp:
-            return write_reproduction_csv(self.record(), Path(tmp) / "r.csv", self.joint_names).read_bytes()
+        return reproduction_csv_text(self.record(), self.joint_names).encode()
 
     def record(self) -> Reproduction:
         """For the session: ``x`` as world positions, plus unit quaternions (w, x, y, z) when

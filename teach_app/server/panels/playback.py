@@ -2,7 +2,9 @@
 reproductions with play / pause / speed / time scrubber, and joint-trajectory CSV export.
 
 Shift-click in the scene moves the start point (the ray's point nearest the current start).
-Callbacks only queue work on :class:`~teach_app.server.reproducing.Reproducing`.
+Reproduce, seek (while paused) and export queue their work on
+:class:`~teach_app.server.reproducing.Reproducing`'s thread, which reports failures in its
+``error``; play, pause and choosing a reproduction only flip the player's state, at once.
 """
 
 from __future__ import annotations
@@ -12,13 +14,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
+from teach_app.server.reproducing import SPEED_RANGE
+
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
 
 class PlaybackPanel:
     def __init__(self, app: TeachingServer) -> None:
-        self.app = app
         self.rep = rep = app.reproducing
         gui = app.server.gui
         with gui.add_folder("Playback", order=4):
@@ -32,7 +35,8 @@ class PlaybackPanel:
             self.items = gui.add_dropdown("Reproductions", ("-",), initial_value="-")
             self.play = gui.add_button("Play")
             self.pause = gui.add_button("Pause")
-            self.speed = gui.add_slider("Speed", min=0.1, max=3.0, step=0.1, initial_value=1.0)
+            self.speed = gui.add_slider("Speed", min=SPEED_RANGE[0], max=SPEED_RANGE[1], step=0.1,
+                                        initial_value=rep.speed)
             self.time = gui.add_slider("Time", min=0.0, max=1.0, step=0.01, initial_value=0.0,
                                        hint="Seconds into the reproduction.")
             self.export = gui.add_button("Export joints CSV", hint="The played joint trajectory (time, joints; s, rad).")
@@ -43,7 +47,7 @@ class PlaybackPanel:
         self.items.on_update(self._on_select)
         self.play.on_click(lambda e: self._safe(rep.play))
         self.pause.on_click(lambda e: rep.pause())
-        self.speed.on_update(lambda e: setattr(rep, "speed", float(self.speed.value)))
+        self.speed.on_update(lambda e: self._safe(lambda: setattr(rep, "speed", float(self.speed.value))))
         self.time.on_update(lambda e: e.client is not None and rep.seek(float(self.time.value)))
         self.export.on_click(self._on_export)
         app.server.scene.on_click(modifier="shift")(
