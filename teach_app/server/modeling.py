@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import trimesh
 
+from teach_app.fitting import store_results
 from teach_app.learning import FitResult, Learner
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
@@ -242,15 +243,7 @@ class Modeling:
         provisional = any(r.provisional for r in results.values())
         if not provisional:
             with self.app._lock:
-                session = self.app.session
-                for frame in list(session.models):
-                    if frame not in results:
-                        del session.models[frame]
-                for frame, r in results.items():
-                    if r.ok:
-                        session.set_model(frame, r.record())
-                    else:
-                        session.models.pop(frame, None)
+                store_results(self.app.session, results)
         self._show(results, final=not provisional, message=self._describe(results))
 
     def _describe(self, results: dict[str, FitResult]) -> str:

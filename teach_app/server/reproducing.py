@@ -36,7 +36,7 @@ from teach_app.server.drags import GizmoEvent
 from teach_app.server.modeling import call_listeners
 from teach_app.server.reproduction import Played, dmp_positions, roll_out
 from teach_app.session import SessionError
-from teach_app.training_data import frame_effector, session_frames
+from teach_app.training_data import frame_effector, mean_start, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -439,9 +439,9 @@ class Reproducing:
             effector = frame_effector(session, session_frames(session)[0]) if demos else None
         except ValueError:
             effector = None
-        starts = [d.poses[effector][0, :3] for d in demos if effector in d.poses]
-        if starts:
-            self.start = np.mean(starts, axis=0)
+        start = mean_start(session, effector)
+        if start is not None:
+            self.start = start
         elif self.start is None and self.app.reached:
             self.start = next(iter(self.app.reached.values()))[:3, 3].copy()
         if self.start is not None:
