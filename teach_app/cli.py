@@ -11,7 +11,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from teach_app import SESSIONS_DIR
+from teach_app import SESSIONS_DIR, limit_blas_threads
 
 
 def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    limit_blas_threads()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):

@@ -20,11 +20,11 @@ import numpy as np
 # The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
 # used, so that building the command line (``teach-app --help``) stays quick.
 if TYPE_CHECKING:
-    from teach_app.fitting import FitResult
+    from teach_app.learning.fitting import FitResult
     from teach_app.server.reproduction import Played
     from teach_app.session import Session
 
-#: The fit's settings (:attr:`teach_app.fitting.FitResult.settings`) a stored model needs for a
+#: The fit's settings (:attr:`teach_app.learning.fitting.FitResult.settings`) a stored model needs for a
 #: reproduction; an orientation model (6 position dims) also needs "reference", and the default
 #: number of steps "n_samples" and "demonstrations".
 REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
@@ -35,7 +35,7 @@ def fit_session(session: Session, *, n_states: int | None = None, orientation: b
     """Fit every frame of ``session``'s enabled demonstrations and make ``session.models`` the
     models that could be fitted (as the teaching page does: a frame that is gone or whose fit
     failed loses its old model); returns ``{frame: FitResult}`` (failed ones say why)."""
-    from teach_app.fitting import fit_frames, store_results
+    from teach_app.learning.fitting import fit_frames, store_results
 
     results = fit_frames(session, n_states=n_states, orientation=orientation, **hmm_options)
     store_results(session, results)
@@ -47,10 +47,10 @@ def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_st
     """Reproduce from ``start (3,)`` (world, m; default the demonstrations' mean start) with the
     session's models and landmark poses, with joint angles by IK; the result is added to
     ``session.reproductions``. Raises ``ValueError`` saying what to do (no model, bad start)."""
-    from teach_app.fitting import FitResult
-    from teach_app.kinematics import load_rig
+    from teach_app.learning.fitting import FitResult
+    from teach_app.robot import load_rig
     from teach_app.server.reproduction import frame_matrix, roll_out
-    from teach_app.training_data import mean_start
+    from teach_app.learning.training_data import mean_start
 
     models = {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
     if not models:

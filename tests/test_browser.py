@@ -76,7 +76,7 @@ def test_page_loads_renders_and_a_mouse_drag_records_a_demonstration(tmp_path):
             page.on("request", lambda r: requests.append(r.url))
             page.goto(app.url)
             _wait(lambda: len(app.server.get_clients()) == 1, 30.0, "the page to connect")
-            canvas = page.locator("canvas").first
+            canvas = page.locator("canvas:not([width=\"0\"])").first  # (a 0x0 probe canvas may come first)
             canvas.wait_for(state="visible", timeout=20_000)
             page.get_by_text("Record drags").first.wait_for(timeout=20_000)
             time.sleep(1.5)  # let SwiftShader draw a few frames

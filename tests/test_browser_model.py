@@ -38,7 +38,7 @@ def test_the_page_shows_the_model_the_state_graph_and_a_reproduction(tmp_path):
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(app.url)
             _wait(lambda: len(app.server.get_clients()) == 1, 30.0, "the page to connect")
-            canvas = page.locator("canvas").first
+            canvas = page.locator("canvas:not([width=\"0\"])").first  # (a 0x0 probe canvas may come first)
             canvas.wait_for(state="visible", timeout=20_000)
             graph = page.locator("svg.state-graph")
             graph.wait_for(timeout=20_000)

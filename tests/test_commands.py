@@ -14,7 +14,7 @@ from teach_app.cli import main
 from teach_app.kinematics import load_rig
 from teach_app.poses import pose_to_matrix
 from teach_app.session import ModelRecord, Session, load_session, read_demonstration_csv, save_session
-from teach_app.training_data import mean_start
+from teach_app.learning.training_data import mean_start
 
 FEEDING = SESSIONS_DIR / "hoap3_feeding.h5"
 
@@ -112,6 +112,6 @@ def test_reproduce_refuses_models_without_the_fit_settings(tmp_path, capsys):
 
 def test_the_command_line_is_built_without_the_heavy_libraries():
     code = ("import sys; from teach_app.cli import build_parser; build_parser(); "
-            "print(sorted(m for m in ('placo', 'pinocchio', 'scipy', 'teach_app.kinematics') if m in sys.modules))")
+            "print(sorted(m for m in ('placo', 'pinocchio', 'scipy', 'teach_app.kinematics', 'teach_app.robot') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

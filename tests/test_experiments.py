@@ -4,6 +4,7 @@ plots, and the shipped sessions (regenerated and compared bit for bit)."""
 from __future__ import annotations
 
 import json
+import math
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -89,23 +90,39 @@ def test_unknown_experiment_is_refused():
     assert run("juggling", []) == 2
 
 
+def _close(a, b) -> bool:
+    """JSON-like values equal, floats to a relative 1e-7."""
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-7, abs_tol=1e-9)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return list(a) == list(b) and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    return a == b
+
+
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_shipped_session_is_what_the_generator_makes(name, tmp_path):
     """Full size, as shipped: regenerated (in a child process, PYTHONHASHSEED=0), the same
-    demonstrations and models, every array equal bit for bit."""
+    demonstrations and models.
+
+    On one machine generation is bit-reproducible; across CPUs OpenBLAS picks other kernels,
+    whose last bits differ and grow through the IK iterations and EM to about 1e-8 (measured
+    on two machines). So arrays agree to 1e-6 in their units, and the settings' numbers to a
+    relative 1e-7."""
     hint = f"regenerate it: teach-app experiment {name} --session sessions/{SHIPPED[name]}"
     shipped = load_session(SESSIONS_DIR / SHIPPED[name])
     fresh = load_session(write_shipped_session(name, tmp_path / SHIPPED[name]))
     assert fresh.robot == shipped.robot and fresh.notes == shipped.notes
     assert len(fresh.demonstrations) == (8 if name == "strokes" else 4)
-    differences = [d for d in session_differences(fresh, shipped)
+    differences = [d for d in session_differences(fresh, shipped, atol=1e-6)
                    # new per file; and the fit's settings hold its duration (compared below without it)
                    if not d.startswith(("created", "uid")) and " uid:" not in d and "settings differ" not in d]
     assert differences == [], f"{differences[:5]}: {hint}"
     for frame in fresh.models:
         def plain(settings):
             return {k: v for k, v in settings.items() if k != "seconds"}
-        assert plain(fresh.models[frame].settings) == plain(shipped.models[frame].settings), hint
+        assert _close(plain(fresh.models[frame].settings), plain(shipped.models[frame].settings)), hint
     assert (SESSIONS_DIR / SHIPPED[name]).stat().st_size < 3_000_000
 
 

@@ -9,7 +9,7 @@ import pytest
 import yourdfpy
 
 from teach_app.kinematics import IKResult, Rig, load_rig
-from teach_app.rig_config import RigConfigError, load_rig_config, pose_matrix
+from teach_app.robot.config import RigConfigError, load_rig_config, pose_matrix
 
 N_SAMPLES = 200
 

@@ -16,12 +16,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from teach_app.kinematics import load_rig
-from teach_app.fitting import store_results
+from teach_app.learning.fitting import store_results
 from teach_app.learning import FitCancelled, FitResult, Learner, fit_frames
 from teach_app.poses import quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.session import Session
-from teach_app.training_data import (FrameData, frame_data, mean_start, orientations, rotation_vectors,
+from teach_app.learning.training_data import (FrameData, frame_data, mean_start, orientations, rotation_vectors,
                                      session_frames, training_data)
 
 BALL = np.array([0.6, -0.3, 1.0, 1.0, 0.0, 0.0, 0.0])

@@ -157,7 +157,7 @@ def test_block_whose_scale_underflows_is_recomputed_step_by_step(monkeypatch):
     # A left-to-right chain (hard zeros) already in state 3 meets 12 samples that earlier,
     # unreachable states explain far better: every step loses ~1e-55, so an 8-step block falls
     # below 1e-250 and must be redone step by step; the result equals hmmlearn's log-space pass.
-    from teach_app.model import forward_backward
+    from teach_app.model import _forward_backward as forward_backward
     from teach_app.model.gaussian import log_density
 
     demos = reaching(4, seed=3)
@@ -212,7 +212,7 @@ def _log_space_reference(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarra
 def test_batched_recursion_equals_plain_log_space_pass(left_to_right):
     # Lengths around the renormalisation blocks (32 steps), shorter ones, and a single sample;
     # emissions spread over 150 nats so that values decay far below their rows (the floor).
-    from teach_app.model.forward_backward import RENORMALISE_EVERY, Batch, forward, forward_backward
+    from teach_app.model._forward_backward import RENORMALISE_EVERY, Batch, forward, forward_backward
 
     rng = np.random.default_rng(11)
     k = 5
@@ -242,7 +242,7 @@ def test_batched_recursion_equals_plain_log_space_pass(left_to_right):
 def test_impossible_sequence_stays_impossible_and_leaves_the_others_exact():
     # Left-to-right from state 0; the second sequence starts where only state 2 has any
     # density: it has probability zero (the floor must not revive it), the others are exact.
-    from teach_app.model.forward_backward import Batch, forward, forward_backward
+    from teach_app.model._forward_backward import Batch, forward, forward_backward
 
     rng = np.random.default_rng(12)
     k, lengths = 3, [40, 70, 5]
@@ -280,8 +280,8 @@ def test_distinct_sample_bound_falls_back_to_exact_count():
 def test_feature_products_in_blocks_equal_the_direct_formulas(monkeypatch, block):
     # The densities and the moments run in blocks of samples (OpenBLAS's small-matrix size);
     # with blocks of a few samples, of a part of them, or none, they equal the direct formulas.
-    from teach_app.model import demos as demos_module
-    from teach_app.model.demos import DemoSet
+    from teach_app.model import _demos as demos_module
+    from teach_app.model._demos import DemoSet
     from teach_app.model.gaussian import log_density, precision_cholesky
 
     if block is not None:

@@ -176,7 +176,7 @@ def test_a_start_offset_is_carried_and_let_go_at_the_goal(reach_model):
 
 
 def test_each_state_heads_for_the_goal_of_its_own_chain():
-    from teach_app.model.start_offset import chain_ends, goal_distances
+    from teach_app.model._start_offset import chain_ends, goal_distances
 
     # Two left-to-right chains 0-1-2 and 3-4-5 (motion alternatives) ending in states 2 and 5.
     trans = np.zeros((6, 6))

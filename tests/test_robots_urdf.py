@@ -13,7 +13,7 @@ import pytest
 import yourdfpy
 
 from teach_app import ROBOTS_DIR
-from teach_app.robots_gen import GENERATORS, generate
+from teach_app.robot.urdf_gen import GENERATORS, generate
 
 N_SAMPLES = 200
 ROBOTS = ("wam", "hoap3", "robota")
@@ -36,7 +36,7 @@ def _random_q(limits: dict[str, tuple[float, float]], rng: np.random.Generator) 
 @pytest.mark.parametrize("name", ROBOTS)
 def test_committed_urdf_equals_generator_output(name: str) -> None:
     committed = (ROBOTS_DIR / name / "robot.urdf").read_text()
-    assert committed == generate(name), f"run python -m teach_app.robots_gen to regenerate robots/{name}"
+    assert committed == generate(name), f"run python -m teach_app.robot.urdf_gen to regenerate robots/{name}"
 
 
 def test_generator_rejects_unknown_robot() -> None:

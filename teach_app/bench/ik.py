@@ -17,8 +17,8 @@ from collections.abc import Callable
 import numpy as np
 
 from teach_app.bench import report
-from teach_app.kinematics import Rig, load_rig
-from teach_app.rig_config import pose_matrix
+from teach_app.robot import Rig, load_rig
+from teach_app.robot.config import pose_matrix
 
 TARGETS_MS = {"wam solve (position + normal)": 0.2, "hoap3 solve (both arms)": 0.5,
               "wam fk": 0.3, "hoap3 fk": 0.3}

@@ -1,4 +1,4 @@
-"""``teach-app bench lasa --data DIR``: fidelity on the LASA handwriting shapes (METHOD.md section 7).
+"""``teach-app bench lasa --data DIR``: fidelity on the LASA handwriting shapes (docs/method.md section 7).
 
 Protocol: 26 single-pattern shapes; train on demonstrations 1-4, reproduce from the starts of
 demonstrations 5-7; 100 samples per demonstration including the last; the file's velocities.

@@ -2,7 +2,7 @@
 
 Each builds its session with the scripted teacher (:mod:`teach_app.experiments.teacher`:
 gizmo targets -> IK -> the recorder, as a person's drag), learns with the app's own
-:func:`teach_app.fitting.fit_frames`, reproduces with :class:`teach_app.model.Reproducer`
+:func:`teach_app.learning.fitting.fit_frames`, reproduces with :class:`teach_app.model.Reproducer`
 through the IK, and prints its table. Options::
 
     --out DIR        write DIR/results.json, DIR/report.html and the SVG figures

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from teach_app.kinematics import Rig
+from teach_app.robot import Rig
 
 
 def track(rig: Rig, effector: str, targets: np.ndarray, q0: dict[str, float] | None = None

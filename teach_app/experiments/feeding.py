@@ -2,7 +2,7 @@
 
 ``teach-app experiment feeding [--out DIR] [--quick]``: the scripted teacher feeds Robota 4
 times with the plate and Robota moved between the demonstrations; the app's
-:func:`teach_app.fitting.fit_frames` learns one HMM of 4 states in the plate's frame and one
+:func:`teach_app.learning.fitting.fit_frames` learns one HMM of 4 states in the plate's frame and one
 in the mouth's. Reproductions for new layouts fuse the two frames' regressions
 (:class:`teach_app.model.Reproducer` with ``frames``) and are played through HOAP-3's IK.
 
@@ -21,11 +21,11 @@ import numpy as np
 from teach_app.experiments.common import format_table, track
 from teach_app.experiments.feeding_scene import (EFFECTOR, LANDMARKS, Layout, build_session, demonstrated_range,
                                                  random_layout, waypoint_positions)
-from teach_app.kinematics import load_rig
-from teach_app.fitting import fit_frames, store_results
+from teach_app.robot import load_rig
+from teach_app.learning.fitting import fit_frames, store_results
 from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
-from teach_app.training_data import FrameData, training_data
+from teach_app.learning.training_data import FrameData, training_data
 
 #: Reproducer options measured: the defaults (whatever they are), the gain following the
 #: best-explaining frame (the previous default), and the paper's exact form.

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from teach_app.experiments.teacher import ScriptedTeacher
-from teach_app.kinematics import Rig, load_rig
+from teach_app.robot import Rig, load_rig
 from teach_app.poses import matrix_to_pose
 from teach_app.session import Session
 

@@ -3,7 +3,7 @@
 ``teach-app experiment strokes [--out DIR] [--quick]``: the scripted teacher demonstrates 4
 topspin and 4 drive strokes in random order (no labels); one HMM over racket position and
 orientation relative to the ball (``training_data(orientation=True)``), K by BIC, fitted with
-the app's own :func:`teach_app.fitting.fit_frames`. Then reproductions from new random starts
+the app's own :func:`teach_app.learning.fitting.fit_frames`. Then reproductions from new random starts
 near the two start regions, through :class:`teach_app.model.Reproducer` and the WAM's IK.
 
 Measured: the Table I analogue (racket position and velocity at the impact, i.e. where it
@@ -21,14 +21,14 @@ import numpy as np
 from teach_app.experiments.common import format_table, mean_std, pm, track
 from teach_app.experiments.strokes_scene import (BALL, EFFECTOR, STROKES, StrokeStyle, build_session, racket_reference,
                                                  start_pose, stroke_path)
-from teach_app.kinematics import load_rig
-from teach_app.fitting import FitResult, fit_frames, store_results
+from teach_app.robot import load_rig
+from teach_app.learning.fitting import FitResult, fit_frames, store_results
 from teach_app.model import HMM, PAPER, Reproducer, basic_poles, extended_poles
 from teach_app.model.analysis import discrete_matrices, state_systems
 from teach_app.poses import matrix_to_quat, quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.session import Session
-from teach_app.training_data import FrameData, frame_data, orientations, rotation_vectors
+from teach_app.learning.training_data import FrameData, frame_data, orientations, rotation_vectors
 
 #: Reproducer options measured: the defaults (whatever they are), the previous defaults (no
 #: start offset, emission weight 0.03), and the paper's exact form.
@@ -53,7 +53,7 @@ class StrokesConfig:
 
 def fit_session(session: Session, candidates=range(1, 13)) -> FitResult:
     """K by BIC in the ball frame, position + orientation; the session's models become the
-    fit's (:func:`teach_app.fitting.store_results`, as the app stores them)."""
+    fit's (:func:`teach_app.learning.fitting.store_results`, as the app stores them)."""
     results = fit_frames(session, n_states=None, candidates=candidates, orientation=True)
     result = results[BALL]
     if not result.ok:

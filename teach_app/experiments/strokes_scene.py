@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from teach_app.experiments.teacher import ScriptedTeacher, minimum_jerk
-from teach_app.kinematics import Rig, load_rig
+from teach_app.robot import Rig, load_rig
 from teach_app.poses import matrix_to_pose
 from teach_app.session import Session
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teach_app.kinematics import Rig
+from teach_app.robot import Rig
 from teach_app.poses import matrix_to_pose
 from teach_app.recording import DemonstrationRecorder, Recording
 

@@ -2,7 +2,7 @@
 
 Encoding: :class:`HMM`, :func:`select_n_states`. Regression: :func:`gmr`. Reproduction:
 :class:`Reproducer` (with :class:`TaskFrame` for landmarks). Analysis: per-state poles and
-equilibria. Baseline: :class:`DMP`. Fidelity: the metrics of METHOD.md section 7.
+equilibria. Baseline: :class:`DMP`. Fidelity: the metrics of docs/method.md section 7.
 """
 
 from teach_app.model.analysis import (StatePoles, basic_poles, discrete_extended_poles, equilibria,

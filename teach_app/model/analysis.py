@@ -1,4 +1,4 @@
-"""Per-state linear-system analysis: poles and equilibria (METHOD.md section 3).
+"""Per-state linear-system analysis: poles and equilibria (docs/method.md section 3).
 
 Every HMM state i, read through Gaussian regression, is a linear system in task space:
 

@@ -18,8 +18,8 @@ import numpy as np
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
 from teach_app.model.hmm import HMM
-from teach_app.model.lean_rollout import lean_layout, rollout_one
-from teach_app.model.start_offset import StartFrame, goal_distances
+from teach_app.model._lean_rollout import lean_layout, rollout_one
+from teach_app.model._start_offset import StartFrame, goal_distances
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
 PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0,
@@ -139,7 +139,7 @@ def _log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarra
     log_norm = log_det - 0.5 * len(pos) * LOG_2PI
     if workspace is None:
         # The demonstrations' box, approximated by the states' 2-sigma boxes, enlarged by half
-        # its size per axis (METHOD.md section 3).
+        # its size per axis (docs/method.md section 3).
         sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
         lo, hi = (mu - 2 * sd).min(0), (mu + 2 * sd).max(0)
         lo, hi = lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
@@ -197,7 +197,7 @@ class Reproducer:
     frame_gain : (landmark frames) the gain follows the frame that explains the position worst
         ("max", default) or best ("min").
     goal_attractor : make the states where the demonstrations end (``HMM.finals``) stable
-        attractors at their centre (METHOD.md section 3's "last state as an attractor").
+        attractors at their centre (docs/method.md section 3's "last state as an attractor").
     workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
     """
 

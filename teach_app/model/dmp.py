@@ -1,4 +1,4 @@
-"""The DMP baseline of the paper's section V (METHOD.md section 6).
+"""The DMP baseline of the paper's section V (docs/method.md section 6).
 
 A dynamic movement primitive drives a spring-damper towards the goal with a forcing term that
 depends only on a phase ``s``, not on the state::

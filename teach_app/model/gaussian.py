@@ -114,7 +114,7 @@ def product(means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray
     Precisions add; the result is ``(mean (..., D), cov (..., D, D))``. Batched over leading axes.
     """
     eye = np.broadcast_to(np.eye(means.shape[-1]), covs.shape)
-    # This small D x D solve is the one factorisation a control step is allowed (METHOD.md).
+    # This small D x D solve is the one factorisation a control step is allowed (docs/method.md).
     prec = np.linalg.solve(covs, eye)
     total = prec.sum(-3)
     info = np.einsum("...fde,...fe->...d", prec, means)

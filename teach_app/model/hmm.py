@@ -12,8 +12,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.cluster.vq import kmeans2
 
-from teach_app.model.demos import DemoSet, floor_variances, kbins_labels, variances
-from teach_app.model.forward_backward import Posteriors, forward, forward_backward
+from teach_app.model._demos import DemoSet, floor_variances, kbins_labels, variances
+from teach_app.model._forward_backward import Posteriors, forward, forward_backward
 from teach_app.model.gaussian import cholesky, log_density_prec, precision_cholesky
 
 #: Probability added to every transition and prior at initialisation: a hard zero stays zero

@@ -1,4 +1,4 @@
-"""Fidelity measures of a reproduction against a demonstration (METHOD.md section 7).
+"""Fidelity measures of a reproduction against a demonstration (docs/method.md section 7).
 
 Trajectories are ``(T, P)`` arrays of positions (or velocities) in the same units; functions
 that compare sample by sample need the same ``T``, so resample first with :func:`resample`

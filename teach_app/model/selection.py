@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from teach_app.model.demos import check_demos
+from teach_app.model._demos import check_demos
 from teach_app.model.hmm import HMM
 
 

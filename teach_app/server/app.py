@@ -25,7 +25,7 @@ import numpy as np
 import viser
 
 from teach_app import SESSIONS_DIR
-from teach_app.kinematics import Rig, load_rig
+from teach_app.robot import Rig, load_rig
 from teach_app.poses import pose_to_matrix
 from teach_app.recording import DemonstrationRecorder, Recording
 from teach_app.server.demonstrating import Demonstrating

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teach_app.kinematics import Rig, load_rig
+from teach_app.robot import Rig, load_rig
 from teach_app.poses import matrix_to_pose
 from teach_app.recording import DemonstrationRecorder, Recording
 from teach_app.session import Session, save_session

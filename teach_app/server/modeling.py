@@ -23,13 +23,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import trimesh
 
-from teach_app.fitting import store_results
+from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
 from teach_app.server.reproduction import frame_matrix
 from teach_app.server.scene import set_pose
-from teach_app.training_data import session_frames
+from teach_app.learning.training_data import session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer

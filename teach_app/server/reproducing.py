@@ -30,13 +30,13 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from teach_app.kinematics import Rig, load_rig
+from teach_app.robot import Rig, load_rig
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import GizmoEvent
 from teach_app.server.modeling import call_listeners
 from teach_app.server.reproduction import Played, dmp_positions, roll_out
 from teach_app.session import SessionError
-from teach_app.training_data import frame_effector, mean_start, session_frames
+from teach_app.learning.training_data import frame_effector, mean_start, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer

@@ -14,12 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from teach_app.kinematics import Rig
+from teach_app.robot import Rig
 from teach_app.model import DMP, Reproducer, TaskFrame
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.session import Reproduction
-from teach_app.session_io import reproduction_csv_text
-from teach_app.training_data import WORLD, frame_data, orientations, rotation_vectors
+from teach_app.session.exchange import reproduction_csv_text
+from teach_app.learning.training_data import WORLD, frame_data, orientations, rotation_vectors
 
 #: A reproduction lasts this many times the demonstrations' mean duration.
 DURATION_FACTOR = 2.0
@@ -40,7 +40,7 @@ def task_frames(models: dict[str, Any], poses: dict[str, np.ndarray]) -> tuple[d
     (None for position models).
 
     Orientation models (P = 6) hold rotation vectors relative to ``q_landmark q_ref`` of their
-    frame (:mod:`teach_app.training_data`). All frames are expressed relative to the first
+    frame (:mod:`teach_app.learning.training_data`). All frames are expressed relative to the first
     frame's base ``C``: frame f's block is rotated by ``D = C^-1 q_landmark q_ref`` and shifted by
     ``log D`` (exact for one frame, first order in the rotation vector for the others).
     """

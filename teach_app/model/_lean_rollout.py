@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teach_app.model import undispatched
+from teach_app.model import _numerics
 
 #: Outside this range the weighted log-densities are shifted by their maximum before ``exp``
 #: (far start points); inside, the shift would cancel in the normalisation.
@@ -155,7 +155,7 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
     z2, log_n = np.empty(zp), np.empty(k)
     share, c1 = 1.0, 0.0
     hs[0] = lay.priors
-    dot, copyto, mul, exp = undispatched.dot, undispatched.copyto, np.multiply, np.exp
+    dot, copyto, mul, exp = _numerics.dot, _numerics.copyto, np.multiply, np.exp
     for t in range(n_steps + 1):
         if t in perturb:
             x_now += perturb[t]

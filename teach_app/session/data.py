@@ -1,8 +1,8 @@
 """The teaching session's data model: demonstrations, landmarks, learned models, reproductions.
 
-Pure data plus validation (:mod:`teach_app.session_checks`); files live in
-:mod:`teach_app.session_h5`, :mod:`teach_app.session_file` (HDF5) and
-:mod:`teach_app.session_io` (CSV/NPZ, paths). Import the public names from
+Pure data plus validation (:mod:`teach_app.session.checks`); files live in
+:mod:`teach_app.session.h5_write`, :mod:`teach_app.session.storage` (HDF5) and
+:mod:`teach_app.session.exchange` (CSV/NPZ, paths). Import the public names from
 :mod:`teach_app.session`.
 
 Units: seconds, metres, radians; poses are ``(7,)`` ``(x, y, z, qw, qx, qy, qz)`` in the world
@@ -22,7 +22,7 @@ import numpy as np
 
 import teach_app
 from teach_app.poses import pose_relative, quat_continuous
-from teach_app.session_checks import (
+from teach_app.session.checks import (
     MAX_CHANNELS, MAX_DEMONSTRATIONS, MAX_STATES, MAX_TEXT, PROB_TOL, SOURCES, SessionError,
     as_float_array, check_key, check_pose_map, check_robot_known, check_series_map,
     check_settings, check_text, check_time, digest, new_uid, now_iso,
@@ -388,10 +388,12 @@ class Session:
         return self.state_token() != stored
 
 
-def session_differences(a: Session, b: Session) -> list[str]:
-    """What differs between two sessions' contents (arrays compared bit for bit); [] if equal.
+def session_differences(a: Session, b: Session, *, atol: float = 0.0) -> list[str]:
+    """What differs between two sessions' contents; [] if equal.
 
-    Compares everything a file stores except ``modified``/``app_version`` (rewritten on save).
+    Arrays are compared bit for bit, or with ``atol > 0`` as equal when no entry differs by more
+    than ``atol`` (in the array's units). Compares everything a file stores except
+    ``modified``/``app_version`` (rewritten on save).
     """
     out: list[str] = []
 
@@ -401,7 +403,8 @@ def session_differences(a: Session, b: Session) -> list[str]:
                 out.append(f"{where}: one is None")
             return
         x, y = np.asarray(x), np.asarray(y)
-        if x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
+        if x.dtype != y.dtype or x.shape != y.shape or (
+                x.tobytes() != y.tobytes() and not (atol > 0 and np.all(np.abs(x - y) <= atol))):
             out.append(f"{where}: arrays differ ({x.dtype}{x.shape} vs {y.dtype}{y.shape})")
 
     def amap(x: Mapping, y: Mapping, where: str) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 
 from teach_app.model import HMM
 from teach_app.session import ModelRecord, Session
-from teach_app.training_data import FrameData, frame_data, session_frames
+from teach_app.learning.training_data import FrameData, frame_data, session_frames
 
 #: Hyper-parameters of :class:`teach_app.model.HMM` that a fit may set.
 HMM_OPTIONS = ("max_iter", "tol", "reg", "init", "left_to_right", "random_state")
@@ -102,8 +102,8 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
                **hmm_options: Any) -> dict[str, FitResult]:
     """Fit one HMM per frame; returns ``{frame: FitResult}`` in frame order.
 
-    ``source`` is a session (its frames by :func:`teach_app.training_data.session_frames`, with
-    ``orientation`` as in :func:`teach_app.training_data.frame_data`) or prepared frame data.
+    ``source`` is a session (its frames by :func:`teach_app.learning.training_data.session_frames`, with
+    ``orientation`` as in :func:`teach_app.learning.training_data.frame_data`) or prepared frame data.
     ``n_states=None`` picks K by BIC over ``candidates``; an int fixes it. ``hmm_options`` go to
     :class:`HMM` (see :data:`HMM_OPTIONS`).
 

@@ -1,4 +1,4 @@
-"""Task-space training data of a session: one data set per landmark frame (METHOD.md 1 and 4).
+"""Task-space training data of a session: one data set per landmark frame (docs/method.md 1 and 4).
 
 For every landmark frame (or the world frame ``"world"`` when the demonstrations recorded no
 landmark), each enabled demonstration becomes one ``(T, 2P)`` array ``[x, dx]``:
@@ -11,7 +11,7 @@ landmark), each enabled demonstration becomes one ``(T, 2P)`` array ``[x, dx]``:
   Sessions store poses only, not velocities; the landmark is still during a demonstration, so
   this equals ``R^T dx_world``.
 
-Orientation **(METHOD.md section 1, our choice)**: the rotation vector (log map) relative to a
+Orientation **(docs/method.md section 1, our choice)**: the rotation vector (log map) relative to a
 reference orientation ``q_ref``, the mean orientation (chordal L2 mean) of all samples of the
 frame: ``r = log(q_ref^-1 q)``, in the reference's axes. Any reproduced ``r`` maps back to the
 unit quaternion ``q = q_ref exp(r)``, so a reproduction always gives a valid orientation, and
@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from teach_app.recording import estimate_velocity
-from teach_app.rig_config import load_rig_config
+from teach_app.robot.config import load_rig_config
 from teach_app.session import Session, demonstration_in_frame
 
 #: Name of the frame used when the demonstrations recorded no landmark.

@@ -1,4 +1,4 @@
-"""Reading session files: validating schema 2 and migrating older schemas (see session_h5).
+"""Reading session files: validating schema 2 and migrating older schemas (see h5_write).
 
 Shapes, dtypes and declared sizes are checked before any array is read, so a damaged or
 hostile file cannot make us allocate without bound; every problem is a :class:`SessionError`
@@ -15,9 +15,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from teach_app.session_checks import MAX_CHANNELS, MAX_DEMONSTRATIONS, SessionError, check_key
-from teach_app.session_h5 import FORMAT, POSE_FIELDS, SCHEMA_VERSION, check_seal
-from teach_app.session_model import (
+from teach_app.session.checks import MAX_CHANNELS, MAX_DEMONSTRATIONS, SessionError, check_key
+from teach_app.session.h5_write import FORMAT, POSE_FIELDS, SCHEMA_VERSION, check_seal
+from teach_app.session.data import (
     Demonstration, ModelRecord, Reproduction, Session, checked_demonstration,
 )
 

@@ -20,13 +20,8 @@ from functools import cache
 
 import numpy as np
 
-from teach_app.model.undispatched import dot as dot_undispatched
-
-#: Entries of a transition matrix, of a scaled emission (relative to the sample's best state)
-#: or of a posterior below this are set to zero: they cannot matter at float64 precision, and
-#: products of them would otherwise decay into subnormal numbers.
-FLUSH = 1e-100
-_LOG_FLUSH = float(np.log(FLUSH))
+from teach_app.model._numerics import FLUSH, flush, flushed_exp
+from teach_app.model._numerics import dot as dot_undispatched
 _TINY = float(np.finfo(float).tiny)
 
 
@@ -269,13 +264,7 @@ def _scaled_emissions(log_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # HMM's densities already come state-major).
     by_state = np.ascontiguousarray(log_b.T)
     offset = by_state.max(0)
-    scaled = by_state - offset
-    # exp is ~10x slower on -inf and on arguments whose result underflows (most of them, for
-    # states far from a sample): those go just below the flush level first.
-    np.maximum(scaled, _LOG_FLUSH - 1.0, out=scaled)
-    np.exp(scaled, out=scaled)
-    # (A multiply by the mask: masked assignments are several times slower on such masks.)
-    np.multiply(scaled, scaled >= FLUSH, out=scaled)
+    scaled = flushed_exp(by_state - offset)
     b = np.empty((len(log_b) + 1, log_b.shape[1] + 1))
     b[:-1, :-1] = scaled.T
     b[:, -1] = 1.0
@@ -360,7 +349,7 @@ def forward_backward(log_b: np.ndarray, priors: np.ndarray, trans: np.ndarray, b
     gamma *= (1.0 / (gamma @ _ones(k + 1) + tiny))[:, None]
     # Entries negligible against their row would make the M-step's matmuls crawl on
     # subnormal numbers.
-    np.multiply(gamma, gamma >= FLUSH, out=gamma)
+    flush(gamma)
     # Where nothing was predicted (a dead row, a zero prior) gamma is zero too.
     ratio = np.divide(gamma, np.maximum(predicted, tiny, out=predicted), out=predicted)
     ratio[batch.starts] = 0.0

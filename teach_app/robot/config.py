@@ -132,7 +132,7 @@ def urdf_revolute_joints(urdf_path: Path) -> tuple[list[str], dict[str, tuple[fl
     try:
         root = ET.parse(urdf_path).getroot()
     except (OSError, ET.ParseError) as exc:
-        raise RigConfigError(f"cannot read URDF {urdf_path}: {exc}; run python -m teach_app.robots_gen") from None
+        raise RigConfigError(f"cannot read URDF {urdf_path}: {exc}; run python -m teach_app.robot.urdf_gen") from None
     names, limits = [], {}
     for joint in root.iter("joint"):
         if joint.get("type") == "revolute":

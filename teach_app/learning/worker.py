@@ -1,6 +1,6 @@
 """Background learning: one HMM per landmark frame, fitted in a spawn worker process.
 
-:class:`Learner` runs :func:`teach_app.fitting.fit_frames` (the pure fit: K by BIC or fixed,
+:class:`Learner` runs :func:`teach_app.learning.fitting.fit_frames` (the pure fit: K by BIC or fixed,
 progress, cancellation, failures turned into error results) in one ``spawn`` worker process
 so that the server's GIL stays free::
 
@@ -25,9 +25,10 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
-from teach_app.fitting import HMM_OPTIONS, FitCancelled, FitResult, check_n_states, fit_frames, frame_items
+from teach_app import BLAS_THREAD_VARIABLES, limit_blas_threads
+from teach_app.learning.fitting import HMM_OPTIONS, FitCancelled, FitResult, check_n_states, fit_frames, frame_items
 from teach_app.session import Session
-from teach_app.training_data import FrameData
+from teach_app.learning.training_data import FrameData
 
 __all__ = ["HMM_OPTIONS", "FitCancelled", "FitResult", "Learner", "PROGRESS_INTERVAL", "fit_frames"]
 
@@ -125,7 +126,18 @@ class Learner:
     def _new_executor(self) -> ProcessPoolExecutor:
         executor = ProcessPoolExecutor(max_workers=1, mp_context=self._context, initializer=_init_worker,
                                        initargs=(self._messages, self._latest))
-        executor.submit(_worker_pid)  # start and warm up the worker now
+        # The worker inherits the environment when it is spawned, which submit does at once:
+        # single-threaded BLAS there (teach_app.limit_blas_threads), the server's own unchanged.
+        saved = {name: os.environ.get(name) for name in BLAS_THREAD_VARIABLES}
+        limit_blas_threads()
+        try:
+            executor.submit(_worker_pid)  # start and warm up the worker now
+        finally:
+            for name, value in saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
         return executor
 
     # -- public API ---------------------------------------------------------------------------

@@ -15,17 +15,13 @@ from functools import cache
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
 
-from teach_app.model.forward_backward import Batch
+from teach_app.model._forward_backward import Batch
+from teach_app.model._numerics import SMALL_PRODUCT
 from teach_app.model.gaussian import LOG_2PI
 
 #: Demonstrations form separate groups (motion alternatives) when the last merge of their
 #: clustering is this many times higher than the one before it.
 GROUP_GAP = 3.0
-#: Multiply-adds of the largest product OpenBLAS computes with its small-matrix kernels, which
-#: skip copying (packing) the operands first: for the features' products (a few states,
-#: ~100 features, many samples) those are nearly twice as fast, so they run in blocks of
-#: samples of at most this size. (Elsewhere the blocks only cost a call or two each.)
-SMALL_PRODUCT = 1_000_000
 
 
 def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> list[np.ndarray]:

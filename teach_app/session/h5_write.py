@@ -1,8 +1,8 @@
 """The HDF5 layout of session files (schema 2): writing it, and its integrity seal.
 
 Only :class:`Session` -> bytes; reading (and migrating older schemas) is
-:mod:`teach_app.session_h5_read`, where files go (atomic save, journal) is
-:mod:`teach_app.session_file`. The layout is documented in the README ("Session files").
+:mod:`teach_app.session.h5_read`, where files go (atomic save, journal) is
+:mod:`teach_app.session.storage`. The layout is documented in the README ("Session files").
 
 Integrity: every file written here starts with a 512-byte HDF5 *user block* (ignored by
 h5py) holding a magic line and ``crc32=<hex> size=<bytes> save=<id>``; the CRC covers
@@ -23,8 +23,8 @@ import h5py
 import numpy as np
 
 import teach_app
-from teach_app.session_checks import SessionError
-from teach_app.session_model import Demonstration, Session
+from teach_app.session.checks import SessionError
+from teach_app.session.data import Demonstration, Session
 
 SCHEMA_VERSION = 2
 FORMAT = "teach_app session"

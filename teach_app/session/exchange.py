@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from teach_app.session_checks import SessionError
-from teach_app.session_file import MAX_UPLOAD_BYTES, journal_dir
-from teach_app.session_h5 import POSE_FIELDS
-from teach_app.session_model import Demonstration, Reproduction, checked_demonstration, new_uid
+from teach_app.session.checks import SessionError
+from teach_app.session.storage import MAX_UPLOAD_BYTES, journal_dir
+from teach_app.session.h5_write import POSE_FIELDS
+from teach_app.session.data import Demonstration, Reproduction, checked_demonstration, new_uid
 
 Source = str | os.PathLike | bytes
 

@@ -24,13 +24,13 @@ from typing import Any
 
 import h5py
 
-from teach_app.session_checks import SOURCES, SessionError, check_text, new_uid, now_iso
-from teach_app.session_h5 import check_seal, header_save_id, to_image
-from teach_app.session_h5_read import (
+from teach_app.session.checks import SOURCES, SessionError, check_text, new_uid, now_iso
+from teach_app.session.h5_write import check_seal, header_save_id, to_image
+from teach_app.session.h5_read import (
     Budget, attr, json_attr, load_json, open_image, parse_session, read_demos, read_sections,
     schema_of, text,
 )
-from teach_app.session_model import Demonstration, Session, StoreState
+from teach_app.session.data import Demonstration, Session, StoreState
 
 #: Default limit of :func:`session_from_bytes` (browser uploads).
 MAX_UPLOAD_BYTES = 200 * 2**20
