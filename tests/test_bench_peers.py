@@ -17,7 +17,8 @@ from movement_primitives.dmp._canonical_system import phase as lib_phase  # noqa
 from teach_app.bench import _peer_tasks as tasks  # noqa: E402
 from teach_app.bench import peers  # noqa: E402
 from teach_app.bench._lasa import DEFAULT_PATH  # noqa: E402
-from teach_app.bench._peers import METHODS, LibraryDMP, LibraryProMP, Ours, OwnDMP, build_peers, sample_mean  # noqa: E402
+from teach_app.bench._peers import (METHODS, LibraryDMP, LibraryProMP, Ours, OwnDMP, build_peers,  # noqa: E402
+                                   sample_mean)
 from teach_app.bench._synthetic import DT, reaching  # noqa: E402
 from teach_app.model import DMP, HMM  # noqa: E402
 
@@ -169,6 +170,18 @@ def test_lasa_shape_gives_every_peer_the_protocol():
         if name != "paper":   # the paper's form ends 20 mm off on Angle (10 of 26 shapes fail)
             assert row["final"] < 5.0, name
     assert r["ours"]["dtw"] < 1.5 * r["ours"]["floor"]
+
+
+@needs_lasa
+def test_diagnosis_rows_on_one_shape():
+    from teach_app.bench import _peer_diagnosis
+
+    rows = {r["variant"]: r for r in _peer_diagnosis.lasa(DEFAULT_PATH, ["Angle"])}
+    assert set(rows) == {"mp DMP", *_peer_diagnosis.VARIANTS}
+    for name, row in rows.items():
+        assert np.isfinite(row["dtw / floor"]) and row["dtw / floor"] > 0, name
+    assert rows["mp DMP"]["shapes <= mp DMP"] == 1
+    assert 0 < rows["defaults (K = 12)"]["field error / speed"] < 1
 
 
 @pytest.mark.slow

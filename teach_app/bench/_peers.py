@@ -72,7 +72,8 @@ class Ours:
         self.p = p
         self.reproducer = Reproducer(model, pos_dims=list(range(p)), vel_dims=list(range(p, 2 * p)), dt=dt, **kwargs)
 
-    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None, goal: np.ndarray | None = None) -> np.ndarray:
+    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None,
+                goal: np.ndarray | None = None) -> np.ndarray:
         if goal is not None:
             raise ValueError("our reproduction takes a moved landmark as a task frame, not as a goal "
                              "(Reproducer(models, frames=...))")
@@ -86,7 +87,8 @@ class OwnDMP:
         self.dmp = DMP(max(int(n_kernels), 2)).fit(positions(demos), dt)
         self.horizon = int(round(self.dmp.duration_ / dt))
 
-    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None, goal: np.ndarray | None = None) -> np.ndarray:
+    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None,
+                goal: np.ndarray | None = None) -> np.ndarray:
         x0 = _starts(x0, len(self.dmp.goal_))
         dmp = self.dmp
         if goal is not None:  # the same primitive, its spring pulling to the new goal
@@ -98,7 +100,8 @@ class OwnDMP:
 class LibraryDMP:
     """movement_primitives' ``DMP`` (``n_weights`` per dimension) on the sample-wise mean."""
 
-    def __init__(self, demos: Sequence[np.ndarray], dt: float, n_weights: int = 30, smooth_scaling: bool = True) -> None:
+    def __init__(self, demos: Sequence[np.ndarray], dt: float, n_weights: int = 30,
+                 smooth_scaling: bool = True) -> None:
         from movement_primitives.dmp import DMP as _DMP
 
         mean = sample_mean(demos)
@@ -109,7 +112,8 @@ class LibraryDMP:
         self.dmp.imitate(t, mean)
         self.goal = np.array(self.dmp.goal_y, dtype=np.float64)
 
-    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None, goal: np.ndarray | None = None) -> np.ndarray:
+    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None,
+                goal: np.ndarray | None = None) -> np.ndarray:
         x0 = _starts(x0, self.p)
         pushes = _push_table(perturb, n_steps, x0.shape)
         goal = self.goal if goal is None else np.asarray(goal, dtype=np.float64)
@@ -152,7 +156,8 @@ class LibraryProMP:
     def _mean(self, promp) -> np.ndarray:
         return promp.mean_trajectory(self.grid.copy())  # (the library scales its argument in place)
 
-    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None, goal: np.ndarray | None = None) -> np.ndarray:
+    def rollout(self, x0: np.ndarray, n_steps: int, perturb: Pushes = None,
+                goal: np.ndarray | None = None) -> np.ndarray:
         x0 = _starts(x0, self.p)
         pushes = _push_table(perturb, n_steps, x0.shape)
         index = np.minimum(np.arange(n_steps + 1), self.horizon)   # holds its end after its duration

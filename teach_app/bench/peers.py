@@ -117,6 +117,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--quick", action="store_true",
                         help=f"a few cases per task ({', '.join(QUICK_SHAPES)}, 5 cm pushes from one start, one "
                              "alternatives set, 3 layouts)")
+    parser.add_argument("--diagnose", action="store_true",
+                        help="instead: variants of our reproduction (K, gains, workspace) on LASA and the 5 cm pushes")
     parser.add_argument("--json", default=None, help="also write the JSON result to this file")
     args = parser.parse_args(argv)
     try:
@@ -124,6 +126,8 @@ def main(argv: list[str]) -> int:
     except ImportError:
         print("movement_primitives is not installed: pip install 'teach_app[test]' (it pins the version)")
         return 2
+    if args.diagnose:
+        return diagnose(args)
     extra: dict = {"reference": REFERENCE}
     rows: list[dict] = []
     try:
@@ -137,4 +141,17 @@ def main(argv: list[str]) -> int:
     rows += push_rows(reach, reach_model, (0.05,) if args.quick else PUSH_SIZES, 1 if args.quick else None)
     rows += synthetic_rows(reach, reach_model, args.quick)
     report("teach-app bench peers", rows, extra=extra, json_path=args.json)
+    return 0
+
+
+def diagnose(args: argparse.Namespace) -> int:
+    from teach_app.bench import _peer_diagnosis
+
+    try:
+        shapes = args.shapes or (list(QUICK_SHAPES) if args.quick else _lasa.single_pattern_shapes(args.data))
+        report("teach-app bench peers --diagnose: LASA", _peer_diagnosis.lasa(args.data, shapes))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"LASA left out: {exc}")
+    report("teach-app bench peers --diagnose: 5 cm pushes", _peer_diagnosis.pushes(reaching(4, seed=11)),
+           json_path=args.json)
     return 0
