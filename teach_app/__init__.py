@@ -9,6 +9,7 @@ Layers, bottom to top (a lower layer never imports a higher one)::
     learning/   training data, the fit, the background worker, the reproduction service
     server/     the viser app
     cli         the ``teach-app`` entry point
+    resources   where robots/, the example sessions, static/ and the user's sessions folder are
 
 ``docs/architecture.md`` draws the layers and the data flow.
 """
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import MutableMapping
-from pathlib import Path
 
 #: The BLAS thread-count variables :func:`limit_blas_threads` sets.
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -36,10 +36,16 @@ def limit_blas_threads(environ: MutableMapping[str, str] | None = None) -> None:
     for name in BLAS_THREAD_VARIABLES:
         environ.setdefault(name, "1")
 
+
+#: The version, defined here only (pyproject.toml reads it; ``teach-app --version`` prints it).
 __version__ = "0.1.0"
 
-#: The project's root folder (robots/, sessions/, static/ live there).
-ROOT = Path(__file__).resolve().parent.parent
-ROBOTS_DIR = ROOT / "robots"
-SESSIONS_DIR = ROOT / "sessions"
-STATIC_DIR = ROOT / "static"
+#: Names that moved to :mod:`teach_app.resources` (the data files are package data now).
+_MOVED = {"ROOT": "CHECKOUT", "ROBOTS_DIR": "ROBOTS_DIR", "SESSIONS_DIR": "SHIPPED_SESSIONS_DIR",
+          "STATIC_DIR": "STATIC_DIR"}
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        raise AttributeError(f"teach_app.{name} moved: use teach_app.resources.{_MOVED[name]}")
+    raise AttributeError(f"module 'teach_app' has no attribute {name!r}")

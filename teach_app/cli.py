@@ -11,7 +11,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from teach_app import SESSIONS_DIR, limit_blas_threads
+from teach_app import __version__, limit_blas_threads
+from teach_app.resources import SHIPPED_SESSIONS_DIR, default_sessions_dir
 
 
 def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,13 +21,24 @@ def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", choices=("wam", "hoap3"), default=None, help="robot to open (default: the session's)")
     parser.add_argument("--session", default=None, help="session file (.h5) to open")
     parser.add_argument("--new", action="store_true", help="start with an empty session instead of the example")
-    parser.add_argument("--sessions-dir", default=str(SESSIONS_DIR), help=f"folder for saved sessions (default {SESSIONS_DIR})")
+    parser.add_argument("--sessions-dir", default=None,
+                        help="folder for saved and autosaved sessions (default: $XDG_DATA_HOME/teach_app/sessions, "
+                             f"else ~/.local/share/teach_app/sessions; here {default_sessions_dir()})")
+
+
+def _folders() -> str:
+    return (f"Sessions are saved and autosaved to --sessions-dir, by default {default_sessions_dir()} "
+            "($XDG_DATA_HOME/teach_app/sessions, else ~/.local/share/teach_app/sessions). The example "
+            f"sessions shipped with teach_app are read-only, in {SHIPPED_SESSIONS_DIR}.")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="teach-app", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="teach-app", epilog=_folders(), description=(
+        "Robot programming by demonstration in the browser: the teaching page (serve, the default: "
+        "http://127.0.0.1:8080) and commands on session files."))
+    parser.add_argument("--version", action="version", version=f"teach-app {__version__}")
     sub = parser.add_subparsers(dest="command")
-    serve = sub.add_parser("serve", help="run the teaching server (the default)")
+    serve = sub.add_parser("serve", help="run the teaching server (the default)", epilog=_folders())
     _add_serve_arguments(serve)
     from teach_app.commands import add_arguments
 
@@ -44,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     limit_blas_threads()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
+    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version"):
         argv = ["serve", *argv]
     args = parser.parse_args(argv)
     if args.command == "bench":

@@ -12,7 +12,7 @@ Tests and user scripts drive the app through it exactly as a person would throug
         client.drag("/gizmos/wam/racket", path)          # 1 s, an update every 50 ms
         client.wait_for(lambda c: f"/demos/{n}" in c.nodes, timeout=5.0)  # the new one's line
         client.set("Session name", "strokes")
-        client.click("Save session")                     # -> sessions/strokes.h5
+        client.click("Save session")                     # -> <sessions folder>/strokes.h5
         client.wait_for(lambda c: "Saved strokes.h5" in c.gui_value("Status"), timeout=5.0)
 
 Protocol (viser 1.1.1, see ``viser/infra/_infra.py`` and the client's

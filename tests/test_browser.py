@@ -16,7 +16,7 @@ from urllib.parse import urlparse
 import numpy as np
 import pytest
 
-from teach_app import STATIC_DIR
+from teach_app.resources import STATIC_DIR
 from teach_app.testing import running_app
 
 CHROMIUM = shutil.which("chromium")

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from teach_app import STATIC_DIR
+from teach_app.resources import STATIC_DIR
 from teach_app.testing import running_app
 from test_browser import CHROMIUM, FLAGS, UPDATE_SCREENSHOT, _wait, close_toasts
 

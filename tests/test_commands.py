@@ -9,14 +9,14 @@ import sys
 
 import numpy as np
 
-from teach_app import SESSIONS_DIR
+from teach_app.resources import SHIPPED_SESSIONS_DIR
 from teach_app.cli import main
 from teach_app.kinematics import load_rig
 from teach_app.poses import pose_to_matrix
 from teach_app.session import ModelRecord, Session, load_session, read_demonstration_csv, save_session
 from teach_app.learning.training_data import mean_start
 
-FEEDING = SESSIONS_DIR / "hoap3_feeding.h5"
+FEEDING = SHIPPED_SESSIONS_DIR / "hoap3_feeding.h5"
 
 
 def _digest(path) -> str:

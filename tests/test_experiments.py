@@ -10,7 +10,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from teach_app import SESSIONS_DIR
+from teach_app.resources import SHIPPED_SESSIONS_DIR
 from teach_app.experiments import SHIPPED, run, write_shipped_session
 from teach_app.experiments.svg import Panel, figure, state_graph
 from teach_app.experiments.teacher import ScriptedTeacher
@@ -111,7 +111,7 @@ def test_shipped_session_is_what_the_generator_makes(name, tmp_path):
     on two machines). So arrays agree to 1e-6 in their units, and the settings' numbers to a
     relative 1e-7."""
     hint = f"regenerate it: teach-app experiment {name} --session sessions/{SHIPPED[name]}"
-    shipped = load_session(SESSIONS_DIR / SHIPPED[name])
+    shipped = load_session(SHIPPED_SESSIONS_DIR / SHIPPED[name])
     fresh = load_session(write_shipped_session(name, tmp_path / SHIPPED[name]))
     assert fresh.robot == shipped.robot and fresh.notes == shipped.notes
     assert len(fresh.demonstrations) == (8 if name == "strokes" else 4)
@@ -123,7 +123,7 @@ def test_shipped_session_is_what_the_generator_makes(name, tmp_path):
         def plain(settings):
             return {k: v for k, v in settings.items() if k != "seconds"}
         assert _close(plain(fresh.models[frame].settings), plain(shipped.models[frame].settings)), hint
-    assert (SESSIONS_DIR / SHIPPED[name]).stat().st_size < 3_000_000
+    assert (SHIPPED_SESSIONS_DIR / SHIPPED[name]).stat().st_size < 3_000_000
 
 
 def test_teacher_is_seeded_and_drags_at_the_browser_rate():

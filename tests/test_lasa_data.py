@@ -1,4 +1,5 @@
-"""The LASA reader, on the dataset read in place from ../shared/data/lasa (skipped when absent)."""
+"""The LASA reader, on the dataset read in place from $TEACH_APP_LASA or ../shared/data/lasa
+(skipped when absent)."""
 
 from __future__ import annotations
 
@@ -11,13 +12,18 @@ from teach_app.bench._lasa import DEFAULT_PATH, Demo, downsample, load_shape, si
 needs_data = pytest.mark.skipif(
     not DEFAULT_PATH.is_dir(),
     reason=f"LASA dataset not found at {DEFAULT_PATH} (it is never copied into the project; "
-           "put the .mat files there to run these tests)")
+           "put the .mat files there or set TEACH_APP_LASA=DIR to run these tests)")
 
 
-def test_default_path_is_beside_the_repository():
-    import teach_app
-    assert DEFAULT_PATH == teach_app.ROOT.parent / "shared" / "data" / "lasa"
-    assert not DEFAULT_PATH.is_relative_to(teach_app.ROOT)
+def test_default_path_is_the_variable_else_beside_the_repository(tmp_path):
+    from teach_app import resources
+    assert _lasa.default_path({"TEACH_APP_LASA": str(tmp_path)}) == tmp_path
+    beside = _lasa.default_path({"HOME": str(tmp_path)})
+    if resources.CHECKOUT is None:                              # an installed wheel
+        assert beside == tmp_path / ".local" / "share" / "teach_app" / "lasa"
+    else:
+        assert beside == resources.CHECKOUT.parent / "shared" / "data" / "lasa"
+        assert not beside.is_relative_to(resources.CHECKOUT)    # never inside the project
 
 
 def test_missing_folder_says_what_to_pass(tmp_path):

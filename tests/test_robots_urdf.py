@@ -12,7 +12,7 @@ import placo
 import pytest
 import yourdfpy
 
-from teach_app import ROBOTS_DIR
+from teach_app.resources import ROBOTS_DIR
 from teach_app.robot.urdf_gen import GENERATORS, generate
 
 N_SAMPLES = 200

@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from teach_app import SESSIONS_DIR
+from teach_app.resources import SHIPPED_SESSIONS_DIR
 from teach_app.kinematics import load_rig
 from teach_app.poses import matrix_to_pose
 from teach_app.session import load_session, session_to_bytes
@@ -207,7 +207,7 @@ def test_download_and_open_a_saved_session(app, tmp_path):
 
 def test_opens_on_the_example_session_and_never_writes_into_it(tmp_path):
     with running_app(robot="wam", sessions_dir=tmp_path) as app:
-        example = SESSIONS_DIR / "wam_strokes.h5"  # the shipped example the app opens on
+        example = SHIPPED_SESSIONS_DIR / "wam_strokes.h5"  # the shipped example the app opens on
         assert example.is_file() and len(app.session.demonstrations) >= 3
         before = example.read_bytes()
         rig = load_rig("wam")

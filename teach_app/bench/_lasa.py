@@ -1,8 +1,9 @@
 """Reader for the LASA handwriting dataset (Khansari-Zadeh and Billard, 2011), read in place.
 
 The ``.mat`` files are free for non-commercial academic use only and must not be
-redistributed: they are read from a folder given by path (by default
-``../shared/data/lasa`` beside the repository) and never copied into the project.
+redistributed: they are read from a folder given by path (by default ``$TEACH_APP_LASA``, else
+``../shared/data/lasa`` beside a checkout, else ``~/.local/share/teach_app/lasa``) and never
+copied into the project.
 
 Each file holds ``demos`` (1 x 7 cell array of structs with ``pos (2, 1000)``, ``vel``, ``acc``,
 ``t (1, 1000)`` seconds and ``dt``) and a file-level average ``dt``. Every shape ends on the
@@ -12,15 +13,32 @@ The leading underscore keeps this module out of the benchmark registry.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-import teach_app
+from teach_app import resources
 
-#: Default location: ``../shared/data/lasa`` relative to the repository.
-DEFAULT_PATH = teach_app.ROOT.parent / "shared" / "data" / "lasa"
+#: The environment variable that points the benchmarks and tests at the dataset's folder.
+ENV_VAR = "TEACH_APP_LASA"
+
+
+def default_path(environ: Mapping[str, str] | None = None) -> Path:
+    """``$TEACH_APP_LASA``, else ``../shared/data/lasa`` beside the checkout teach_app runs from,
+    else ``lasa`` in the per-user data folder (``~/.local/share/teach_app/lasa``)."""
+    environ = os.environ if environ is None else environ
+    if environ.get(ENV_VAR):
+        return Path(environ[ENV_VAR]).expanduser()
+    if resources.CHECKOUT is not None:
+        return resources.CHECKOUT.parent / "shared" / "data" / "lasa"
+    return resources.user_data_dir(environ) / "lasa"
+
+
+#: The folder read when none is given (:func:`default_path` at import).
+DEFAULT_PATH = default_path()
 N_SINGLE_PATTERN = 26
 N_DEMOS = 7
 
@@ -46,7 +64,7 @@ def _folder(path: str | Path | None) -> Path:
     folder = Path(DEFAULT_PATH if path is None else path)
     if not folder.is_dir():
         raise FileNotFoundError(f"LASA folder {folder} not found: pass the folder holding the "
-                                "dataset's .mat files (e.g. --data ../shared/data/lasa)")
+                                f"dataset's .mat files (--data DIR, or set {ENV_VAR}=DIR)")
     return folder
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-import teach_app
+from teach_app import resources
 from teach_app.bench import report
 from teach_app.poses import quat_multiply
 from teach_app.session import (
@@ -28,7 +28,7 @@ from teach_app.session import (
 
 def rig_names(robot: str) -> tuple[list[str], list[str]]:
     """(effector names, landmark names) from robots/<robot>/rig.toml."""
-    path = teach_app.ROBOTS_DIR / robot / "rig.toml"
+    path = resources.ROBOTS_DIR / robot / "rig.toml"
     rig = tomllib.loads(path.read_text()) if path.is_file() else {}
     effectors = list(rig.get("effectors", {})) or ["tool"]
     landmarks = [lm["name"] for lm in rig.get("landmarks", [])] or ["target"]

@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from teach_app import SESSIONS_DIR
+from teach_app.resources import SHIPPED_SESSIONS_DIR
 
 EXPERIMENTS = ("strokes", "feeding")
 #: File names of the shipped sessions in ``sessions/``.
@@ -159,7 +159,7 @@ def run(name: str, argv: Sequence[str]) -> int:
     parser.add_argument("--seed", type=int, help="another seed for the teacher's variability and the new "
                                                  "starts or layouts (default: the shipped session's)")
     parser.add_argument("--session", type=Path, help=f"also save the generated full session here "
-                                                     f"(the shipped one is {SESSIONS_DIR}/<{'|'.join(SHIPPED.values())}>)")
+                                                     f"(the shipped one is {SHIPPED_SESSIONS_DIR}/<{'|'.join(SHIPPED.values())}>)")
     args = parser.parse_args(list(argv))
     if name not in EXPERIMENTS:
         print(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)}", file=sys.stderr)

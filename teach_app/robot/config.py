@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from teach_app import ROBOTS_DIR
+from teach_app.resources import ROBOTS_DIR, require
 
 EffectorMode = Literal["position", "normal", "pose"]
 EFFECTOR_MODES = ("position", "normal", "pose")
@@ -184,6 +184,8 @@ def load_rig_config(name: str, robots_dir: Path = ROBOTS_DIR) -> RigConfig:
     path = folder / "rig.toml"
     if not path.is_file():
         known = sorted(p.parent.name for p in Path(robots_dir).glob("*/rig.toml"))
+        if not known or folder.is_dir():  # The installation lacks its robots (or this one's rig.toml).
+            require(path)
         raise RigConfigError(f"no rig {name!r}: {path} does not exist; choose one of {known}")
     with path.open("rb") as f:
         try:
@@ -191,7 +193,7 @@ def load_rig_config(name: str, robots_dir: Path = ROBOTS_DIR) -> RigConfig:
         except tomllib.TOMLDecodeError as exc:
             raise RigConfigError(f"{path}: {exc}") from None
     urdf_path = (folder / data.get("urdf", "robot.urdf")).resolve()
-    joint_names, joint_limits = urdf_revolute_joints(urdf_path)
+    joint_names, joint_limits = urdf_revolute_joints(require(urdf_path))
     ready = {str(k): float(v) for k, v in data.get("ready", {}).items()}
     unknown = set(ready) - set(joint_names)
     if unknown:
@@ -206,7 +208,7 @@ def load_rig_config(name: str, robots_dir: Path = ROBOTS_DIR) -> RigConfig:
         effectors[ename] = EffectorSpec(ename, str(spec.get("frame", ename)), mode, normal / np.linalg.norm(normal))
     companions = {}
     for cname, spec in data.get("companions", {}).items():
-        curdf = (Path(robots_dir) / spec.get("robot", cname) / "robot.urdf").resolve()
+        curdf = require((Path(robots_dir) / spec.get("robot", cname) / "robot.urdf").resolve())
         companions[cname] = Companion(cname, curdf, _pose(spec, f"companions.{cname}"))
     landmarks = {}
     for i, spec in enumerate(data.get("landmarks", [])):

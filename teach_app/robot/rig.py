@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import placo
 
-from teach_app import ROBOTS_DIR
+from teach_app.resources import ROBOTS_DIR
 from teach_app.robot.config import (Companion, EffectorSpec, Landmark, Prop, RigConfig, RigConfigError,
                                   load_rig_config)
 

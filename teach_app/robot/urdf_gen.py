@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teach_app import ROBOTS_DIR
+from teach_app.resources import CHECKOUT
 
 PI_2 = math.pi / 2
 
@@ -320,8 +320,15 @@ def generate(name: str) -> str:
     return GENERATORS[name]()
 
 
-def write_all(robots_dir: Path = ROBOTS_DIR) -> list[Path]:
-    """Write every ``robots_dir/<name>/robot.urdf``; returns the paths written."""
+def write_all(robots_dir: Path | None = None) -> list[Path]:
+    """Write every ``robots_dir/<name>/robot.urdf`` (default: the checkout's robots/; an installed
+    package's data is never rewritten); returns the paths written."""
+    if robots_dir is None:
+        if CHECKOUT is None:
+            raise ValueError("teach_app runs from an installed package, not a checkout: "
+                             "pass the folder to write (python -m teach_app.robot.urdf_gen DIR)")
+        robots_dir = CHECKOUT / "robots"
+    robots_dir = Path(robots_dir)
     paths = []
     for name in GENERATORS:
         path = robots_dir / name / "robot.urdf"
@@ -332,5 +339,5 @@ def write_all(robots_dir: Path = ROBOTS_DIR) -> list[Path]:
 
 
 if __name__ == "__main__":
-    for written in write_all(Path(sys.argv[1]) if len(sys.argv) > 1 else ROBOTS_DIR):
+    for written in write_all(Path(sys.argv[1]) if len(sys.argv) > 1 else None):
         print(written)

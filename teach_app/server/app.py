@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 import viser
 
-from teach_app import SESSIONS_DIR
 from teach_app.robot import Rig, load_rig
 from teach_app.poses import pose_to_matrix
 from teach_app.recording import DemonstrationRecorder, Recording
@@ -46,14 +45,15 @@ class TeachingServer(Demonstrating):
         robot: "wam" or "hoap3"; default the session's robot, else "wam".
         session: a session file to open; default the robot's example session.
         new: start with an empty session instead of the example.
-        sessions_dir: where sessions are saved, listed and autosaved.
+        sessions_dir: where sessions are saved, listed and autosaved (default the per-user folder,
+            :func:`teach_app.resources.default_sessions_dir`; never the shipped examples' folder).
         dt: step of recorded demonstrations, seconds.
         verbose: let viser print its banner and connection log.
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 8080, robot: str | None = None,
                  session: str | Path | None = None, new: bool = False,
-                 sessions_dir: str | Path = SESSIONS_DIR, dt: float = 0.01, verbose: bool = False) -> None:
+                 sessions_dir: str | Path | None = None, dt: float = 0.01, verbose: bool = False) -> None:
         if robot is not None and robot not in ROBOTS:
             raise ValueError(f"robot must be one of {ROBOTS}, not {robot!r}")
         self.store = SessionStore(sessions_dir)

@@ -1,8 +1,10 @@
 """Where the server's sessions live: the sessions folder, examples, saves and autosaves.
 
-A session opened from a shipped example is a template: saving or autosaving never writes
-into the example; the first autosave of a session without a file of its own creates
-``<robot>-<date>-<time>.h5`` in the sessions folder.
+The sessions folder is the user's own: ``--sessions-dir``, else the per-user data folder
+(:func:`teach_app.resources.default_sessions_dir`); it is never the shipped examples' folder or
+inside the package. A session opened from a shipped example (or a generated ``example_*.h5``) is
+a template: saving or autosaving never writes into it; the first autosave of a session without a
+file of its own creates ``<robot>-<date>-<time>.h5`` in the sessions folder.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from teach_app import SESSIONS_DIR
+from teach_app.resources import SHIPPED_SESSIONS_DIR, check_sessions_dir, default_sessions_dir, is_shipped
 from teach_app.session import (
     Session, SessionError, autosave, load_session, resolve_session_path, save_session,
     session_from_bytes, session_to_bytes,
@@ -25,11 +27,12 @@ class SessionStore:
     """Session files of one server.
 
     Args:
-        sessions_dir: folder for saves, autosaves and the generated example sessions.
+        sessions_dir: folder for saves, autosaves and the generated example sessions (default
+            the per-user folder; ValueError for the shipped examples' folder).
     """
 
-    def __init__(self, sessions_dir: str | Path = SESSIONS_DIR) -> None:
-        self.sessions_dir = Path(sessions_dir).expanduser().resolve()
+    def __init__(self, sessions_dir: str | Path | None = None) -> None:
+        self.sessions_dir = check_sessions_dir(default_sessions_dir() if sessions_dir is None else sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
         self._files: dict[int, Path] = {}  # id(session) -> the file it saves/autosaves to
         self._templates: set[int] = set()
@@ -52,26 +55,32 @@ class SessionStore:
             return self.new(robot)
         from teach_app.server.example import example_session_path
 
-        for shipped in (folder / name for folder in (self.sessions_dir, SESSIONS_DIR)
+        for shipped in (folder / name for folder in (self.sessions_dir, SHIPPED_SESSIONS_DIR)
                         for name in SHIPPED_EXAMPLES.get(robot, ())):
             if shipped.is_file():
                 try:
                     return self._adopt(load_session(shipped), shipped, template=True)
                 except SessionError as exc:
                     print(f"teach-app: ignoring the example {shipped}: {exc}")
+        if SHIPPED_EXAMPLES.get(robot):
+            print(f"teach-app: the example session {SHIPPED_EXAMPLES[robot][0]} is missing from this installation "
+                  f"(not in {SHIPPED_SESSIONS_DIR}); opening a generated example instead")
         path = example_session_path(robot, self.sessions_dir)
         return self._adopt(load_session(path), path, template=True)
 
     def load(self, name_or_path: str | Path) -> Session:
-        """Load a session file: a path, or a name in the sessions folder. Raises SessionError."""
+        """Load a session file: a path, or a name in the sessions folder or among the shipped
+        examples. Raises SessionError."""
         path = Path(name_or_path).expanduser()
         if not path.is_file():
             path = resolve_session_path(self.sessions_dir, str(name_or_path))
+            if not path.is_file() and path.name in self._examples():
+                path = SHIPPED_SESSIONS_DIR / path.name
         if not path.is_file():
             raise SessionError(f"there is no session file {path}; choose one of {self.list()}.")
         session = load_session(path)
         shipped = {name for names in SHIPPED_EXAMPLES.values() for name in names}
-        template = path.name in shipped or path.name.startswith("example_")
+        template = path.name in shipped or path.name.startswith("example_") or is_shipped(path)
         return self._adopt(session, path.resolve(), template=template)
 
     def save(self, session: Session, name: str | None = None) -> Path:
@@ -111,7 +120,15 @@ class SessionStore:
         return path.name if path is not None else f"{session.robot}-session.h5"
 
     def list(self) -> list[str]:
-        """Names (without .h5) of the session files in the sessions folder, newest first."""
+        """Names (without .h5) of the session files in the sessions folder, newest first, then
+        the shipped examples that no file of the folder hides."""
         files = [p for p in self.sessions_dir.glob("*.h5") if p.is_file() and not p.name.startswith(".")]
         files.sort(key=lambda p: p.stat().st_mtime, reverse=True)
-        return [p.stem for p in files]
+        own = [p.stem for p in files]
+        return own + [Path(name).stem for name in self._examples() if Path(name).stem not in own]
+
+    @staticmethod
+    def _examples() -> list[str]:
+        """File names of the shipped examples present in this installation."""
+        return [name for names in SHIPPED_EXAMPLES.values() for name in names
+                if (SHIPPED_SESSIONS_DIR / name).is_file()]

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-import teach_app
+from teach_app import resources
 
 #: Where a demonstration came from.
 SOURCES = ("drag", "script", "import")
@@ -64,7 +64,7 @@ _URDF_CACHE: dict[Path, tuple[int, tuple[str, ...]]] = {}
 
 def known_robots(robots_dir: Path | None = None) -> list[str]:
     """Names of the robots that have ``robots/<name>/robot.urdf``."""
-    base = Path(robots_dir or teach_app.ROBOTS_DIR)
+    base = Path(robots_dir or resources.ROBOTS_DIR)
     return sorted(p.parent.name for p in base.glob("*/robot.urdf"))
 
 
@@ -72,7 +72,7 @@ def robot_joint_names(robot: str, robots_dir: Path | None = None) -> tuple[str, 
     """Actuated (non-fixed) joint names of ``robot``'s URDF in file order, or ``None`` if it has
     no URDF (then joint names are not checked)."""
     check_robot_name(robot)
-    path = Path(robots_dir or teach_app.ROBOTS_DIR) / robot / "robot.urdf"
+    path = Path(robots_dir or resources.ROBOTS_DIR) / robot / "robot.urdf"
     try:
         mtime = path.stat().st_mtime_ns
     except OSError:
