@@ -78,7 +78,7 @@ def test_scene_props_and_landmarks(wam: Rig, hoap3: Rig) -> None:
     assert pedestal.pose[2, 3] + pedestal.size[2] / 2 == pytest.approx(0.75)  # base_link sits on it
     table = next(p for p in wam.props if p.name == "table_top")
     assert table.size[:2] == pytest.approx((2.74, 1.525)) and table.pose[2, 3] + table.size[2] / 2 == pytest.approx(0.76)
-    # The ball is 0.55-0.86 m from the shoulder (ROBOTS.md).
+    # The ball is 0.55-0.86 m from the shoulder (docs/robots.md).
     assert 0.55 < np.linalg.norm(wam.landmarks["ball"].pose[:3, 3] - [0, 0, 1.096]) < 0.86
     assert {"bench", "table_top", "plate"} <= {p.name for p in hoap3.props}
 

@@ -193,7 +193,7 @@ def test_each_state_heads_for_the_goal_of_its_own_chain():
 
 
 def test_one_paper_step_is_the_papers_equations(reach_model):
-    """A step of ``**PAPER`` by hand (METHOD.md section 3), from the rollout's own state at step
+    """A step of ``**PAPER`` by hand (docs/method.md section 3), from the rollout's own state at step
     t: h_t ~ (h_{t-1} A) N(x_t)^1, dx_hat = sum h (M x + v), x_hat = E[x | dx] = sum h (M' dx + v'),
     kV = 1/dt, kP from the log-likelihood fraction, semi-implicit Euler."""
     from teach_app.model.analysis import max_stable_kp

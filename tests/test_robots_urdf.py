@@ -157,7 +157,7 @@ def test_hoap3_structure_and_limits() -> None:
     assert set(drawn) | set(limits) <= set(urdf.joint_map)
     for frame in ("r_hand", "l_hand", "torso", "head", "spoon"):
         assert frame in urdf.link_map
-    # Zero pose: arms stretched forward, hands at (0.282, -/+0.111, 0.430) (ROBOTS.md).
+    # Zero pose: arms stretched forward, hands at (0.282, -/+0.111, 0.430) (docs/robots.md).
     urdf.update_cfg({j: 0.0 for j in limits})
     assert urdf.get_transform("r_hand", "base_link")[:3, 3] == pytest.approx([0.282, -0.111, 0.430], abs=1e-12)
     assert urdf.get_transform("l_hand", "base_link")[:3, 3] == pytest.approx([0.282, 0.111, 0.430], abs=1e-12)
