@@ -279,7 +279,7 @@ def landmarks():
 def test_the_forward_pull_keeps_fused_frames_from_stalling(landmarks):
     """K = 8 per frame on layouts drawn from the demonstrations' distribution: without the
     forward pull the position term and the desired velocity balance short of B on some
-    layouts (README, "Paper's form vs the defaults"); with it every reproduction ends on B."""
+    layouts (docs/benchmarks.md, "The paper's form against the defaults"); with it every reproduction ends on B."""
     models, _, drawn = landmarks
     _, with_pull = landmark_errors(models[8], drawn, {})
     _, without = landmark_errors(models[8], drawn, {"forward_pull": False})
@@ -300,7 +300,7 @@ def test_the_gain_follows_the_frame_that_explains_the_position_worst(landmarks):
     for gain, pick in (("max", np.max), ("min", np.min)):
         fraction = reps[gain]._fused_step(x, np.zeros_like(x), [None, None])[2]
         np.testing.assert_allclose(fraction, pick(per_frame, 0), rtol=1e-12)
-    # The default ends nearer B on every layout than "min" does on any (README's bench).
+    # The default ends nearer B on every layout than "min" does on any (docs/benchmarks.md).
     _, b_max = landmark_errors(models[12], inside[:5], {})
     _, b_min = landmark_errors(models[12], inside[:5], {"frame_gain": "min"})
     assert b_max.max() < b_min.min(), (b_max, b_min)

@@ -305,7 +305,7 @@ def test_newer_schema_says_upgrade(tmp_path, session):
 
 
 def test_a_file_written_with_plain_h5py_from_the_documented_layout_loads(tmp_path):
-    """Another tool can write a session: no seal needed (no user block), layout as in the README."""
+    """Another tool can write a session: no seal needed (no user block), layout as in docs/session-format.md."""
     t = np.arange(30) * 0.02
     racket = np.zeros((30, 7))
     racket[:, 0] = np.linspace(0.3, 0.6, 30)

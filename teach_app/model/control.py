@@ -26,18 +26,18 @@ PAPER = {"controller": "extended", "position_target": "conditional", "emission_w
          "forward_pull": False, "start_offset": False, "frame_gain": "min"}
 
 #: Default exponent on the position densities in the forward variable, chosen by measurement
-#: (README, "Paper's form vs the defaults"): with one model (positions seen through the start
-#: offset, so on the demonstrations' distribution) and per frame when fusing landmark frames
-#: (under a new layout a frame sees positions off its demonstrations wherever it does not
-#: constrain the motion, so its densities must weigh little).
+#: (docs/method.md section 3; numbers in docs/benchmarks.md): with one model (positions seen
+#: through the start offset, so on the demonstrations' distribution) and per frame when fusing
+#: landmark frames (under a new layout a frame sees positions off its demonstrations wherever
+#: it does not constrain the motion, so its densities must weigh little).
 EMISSION_WEIGHT = 0.1
 EMISSION_WEIGHT_FRAMES = 0.03
 
-#: Defaults of ``start_offset`` and ``frame_gain`` (README, "Paper's form vs the defaults").
+#: Defaults of ``start_offset`` and ``frame_gain`` (docs/method.md section 3; numbers in docs/benchmarks.md).
 START_OFFSET = True
 FRAME_GAIN = "max"
 
-#: Default of ``forward_pull`` (README, "Paper's form vs the defaults").
+#: Default of ``forward_pull`` (docs/method.md section 3; numbers in docs/benchmarks.md).
 FORWARD_PULL = True
 
 #: Added to the predicted state distribution so that a start point far from every state's

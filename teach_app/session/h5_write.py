@@ -2,7 +2,7 @@
 
 Only :class:`Session` -> bytes; reading (and migrating older schemas) is
 :mod:`teach_app.session.h5_read`, where files go (atomic save, journal) is
-:mod:`teach_app.session.storage`. The layout is documented in the README ("Session files").
+:mod:`teach_app.session.storage`. The layout is documented in docs/session-format.md.
 
 Integrity: every file written here starts with a 512-byte HDF5 *user block* (ignored by
 h5py) holding a magic line and ``crc32=<hex> size=<bytes> save=<id>``; the CRC covers

@@ -29,7 +29,7 @@ class PlaybackPanel:
                              "While it plays, drag the hand's gizmo to push the robot.")
             self.controller = gui.add_dropdown("Controller", ("extended", "basic"), initial_value=rep.controller,
                                                hint="extended: the acceleration controller of the paper's eq. 3-5 (with the measured "
-                                                    "defaults, README); basic: Euler on the GMR velocity.")
+                                                    "defaults, docs/method.md); basic: Euler on the GMR velocity.")
             self.dmp = gui.add_checkbox("Show DMP", rep.show_dmp, hint="Also draw a DMP reproduction from the same start.")
             self.reproduce = gui.add_button("Reproduce", hint="From the start point, with the landmarks where they are now.")
             self.items = gui.add_dropdown("Reproductions", ("-",), initial_value="-")
