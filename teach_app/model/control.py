@@ -9,7 +9,6 @@ when several landmark frames are fused.
 
 from __future__ import annotations
 
-import operator
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -18,7 +17,9 @@ import numpy as np
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
 from teach_app.model.hmm import HMM
+from teach_app.model._adaptive_gain import gain_fraction, log_likelihood_range
 from teach_app.model._lean_rollout import lean_layout, rollout_one
+from teach_app.model._rollout_inputs import rollout_inputs
 from teach_app.model._start_offset import StartFrame, goal_distances
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
@@ -129,31 +130,6 @@ class _StateBank:
         return h, s[:, :, 1], top
 
 
-def _log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarray, np.ndarray] | None,
-                          n_samples: int = 4096) -> tuple[float, float]:
-    """``(L_min, L_max)`` of L(x) = max_k log N(x; mu_k^x, Sigma_k^x): L_max at the best state's
-    centre, L_min over the workspace box (corners plus a seeded uniform sample)."""
-    mu = model.means[:, pos]
-    cov = model.covs[:, pos][:, :, pos]
-    prec, log_det = precision_cholesky(cov)
-    log_norm = log_det - 0.5 * len(pos) * LOG_2PI
-    if workspace is None:
-        # The demonstrations' box, approximated by the states' 2-sigma boxes, enlarged by half
-        # its size per axis (docs/method.md section 3).
-        sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
-        lo, hi = (mu - 2 * sd).min(0), (mu + 2 * sd).max(0)
-        lo, hi = lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
-    else:
-        lo, hi = (np.asarray(w, dtype=np.float64) for w in workspace)
-    p = len(pos)
-    corners = lo + (hi - lo) * ((np.arange(2 ** p)[:, None] >> np.arange(p)) & 1)
-    inside = lo + (hi - lo) * np.random.default_rng(0).random((n_samples, p))
-    pts = np.concatenate([corners, inside])
-    z = np.einsum("nkp,kpq->nkq", pts[:, None, :] - mu[None], prec)
-    like = (log_norm[None] - 0.5 * np.einsum("nkq,nkq->nk", z, z)).max(1)
-    return float(like.min()), float(log_norm.max())
-
-
 class Reproducer:
     """Reproductions of a learned motion from any start point.
 
@@ -243,7 +219,7 @@ class Reproducer:
         self._banks = [
             _StateBank.build(self.frames[name].model_to_world(m, self.pos_dims, self.vel_dims),
                              self.pos_dims, self.vel_dims,
-                             _log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
+                             log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
                              self.emission_weight, self.dt if goal_attractor else None)
             for name, m in models.items()]
         bank, first = self._banks[0], next(iter(models.values()))
@@ -276,18 +252,9 @@ class Reproducer:
         ``dx0`` defaults to zero. ``perturb`` maps a step index to a displacement ``(P,)`` or
         ``(B, P)`` added to the position at that step, before that step's command.
         """
-        x0 = np.asarray(x0, dtype=np.float64)
-        single = x0.ndim == 1
-        x = np.atleast_2d(x0).copy()
-        if x0.ndim > 2 or x.shape[1] != len(self.pos_dims):
-            raise ValueError(f"start points have shape {x0.shape}, {x.shape[-1]} coordinates; pass (P,) or (B, P) "
-                             f"with the model's P = {len(self.pos_dims)}")
+        single = np.ndim(x0) == 1
+        x, dx, n_steps, perturb = rollout_inputs(x0, n_steps, dx0, perturb, len(self.pos_dims))
         b, p = x.shape
-        if not np.all(np.isfinite(x)):
-            raise ValueError("start point contains NaN or inf")
-        n_steps = _step_count(n_steps)
-        dx = np.zeros_like(x) if dx0 is None else _start_velocity(dx0, x0.shape, x.shape)
-        perturb = _pushes(perturb, n_steps, x.shape)
         if single and self._lean is not None:
             # Same arithmetic, a third of the numpy calls (the step's cost is their overhead).
             return self._lean_rollout(x[0], dx[0], n_steps, perturb)
@@ -365,7 +332,7 @@ class Reproducer:
             start.s = left
             start.shift = left[:, None] * start.delta
             pos += start.shift
-        return vel, pos, _gain_fraction(bank, like), [h]
+        return vel, pos, gain_fraction(bank.l_max, bank.inv_range, like), [h]
 
     def _state_positions(self, bank: _StateBank, dx: np.ndarray) -> np.ndarray:
         if self.position_target == "conditional":
@@ -388,7 +355,7 @@ class Reproducer:
             pos_means.append(pos)
             vel_covs.append(_mixture_cov(h, state_vel, vel, bank.cov_dx))
             pos_covs.append(_mixture_cov(h, state_pos, pos, bank.cov_x))
-            fractions.append(_gain_fraction(bank, like))
+            fractions.append(gain_fraction(bank.l_max, bank.inv_range, like))
             new_h.append(h)
         vel, _ = product(np.stack(vel_means, 1), np.stack(vel_covs, 1))
         pos, _ = product(np.stack(pos_means, 1), np.stack(pos_covs, 1))
@@ -415,54 +382,6 @@ def _goal_attractor(a: np.ndarray, b: np.ndarray, cov: np.ndarray, mu_x: np.ndar
     b = (1 - weight)[:, None] * b + weight[:, None] * mu_x / tau[:, None]
     cov = (1 - weight)[:, None, None] * cov + weight[:, None, None] * cov_x / tau[:, None, None] ** 2
     return a, b, cov
-
-
-def _step_count(n_steps) -> int:
-    """``n_steps`` as an int >= 0, else a ValueError saying so."""
-    try:
-        n = operator.index(n_steps)
-    except TypeError:
-        n = -1
-    if n < 0:
-        raise ValueError(f"n_steps must be an integer >= 0 (the number of control steps), got {n_steps!r}")
-    return n
-
-
-def _start_velocity(dx0, start_shape: tuple[int, ...], shape: tuple[int, ...]) -> np.ndarray:
-    """``dx0`` as a finite ``shape`` array; it may be one ``(P,)`` velocity for every start."""
-    dx = np.asarray(dx0, dtype=np.float64)
-    if dx.shape not in (start_shape, shape[1:]):
-        raise ValueError(f"dx0 has shape {dx.shape}; pass the start point's shape {start_shape} "
-                         f"(or one velocity {shape[1:]} for every start)")
-    if not np.all(np.isfinite(dx)):
-        raise ValueError("dx0 contains NaN or inf; pass a finite start velocity")
-    return np.broadcast_to(dx, shape).copy()
-
-
-def _pushes(perturb: Mapping[int, np.ndarray] | None, n_steps: int, shape: tuple[int, int]) -> dict[int, np.ndarray]:
-    """``perturb`` checked: integer steps in 0..n_steps, finite ``(P,)`` or ``(B, P)`` displacements."""
-    out = {}
-    for key, value in (perturb or {}).items():
-        try:
-            step = operator.index(key)
-        except TypeError:
-            step = -1
-        if not 0 <= step <= n_steps:
-            raise ValueError(f"perturb key {key!r} is not a step of this rollout; pass integers in 0..{n_steps}")
-        v = np.asarray(value, dtype=np.float64)
-        if v.shape not in (shape[1:], shape):
-            raise ValueError(f"perturb[{key!r}] has shape {v.shape}; pass a displacement of shape {shape[1:]} "
-                             f"(the same for every start) or {shape} (one per start)")
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"perturb[{key!r}] contains NaN or inf; pass a finite displacement")
-        out[step] = v
-    return out
-
-
-def _gain_fraction(bank: _StateBank, like: np.ndarray) -> np.ndarray:
-    """(L_max - L(x)) / (L_max - L_min) clipped to [0, 1]: 0 on a state's centre, 1 far away."""
-    fraction = (bank.l_max - like) * bank.inv_range
-    return np.minimum(np.maximum(fraction, 0.0, out=fraction), 1.0, out=fraction)
 
 
 def _mixture_cov(h: np.ndarray, state_means: np.ndarray, mean: np.ndarray, state_covs: np.ndarray) -> np.ndarray:

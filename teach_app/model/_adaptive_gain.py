@@ -1,0 +1,45 @@
+"""The adaptive position gain of the extended controller (docs/method.md section 3).
+
+The gain is ``kP = kp_max * fraction``, the fraction growing from 0 where a state explains the
+position best to 1 where the model explains it worst: it follows the log-likelihood
+``L(x) = max_k log N(x; mu_k^x, Sigma_k^x)`` within its range over the workspace.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from teach_app.model.gaussian import LOG_2PI, precision_cholesky
+from teach_app.model.hmm import HMM
+
+
+def log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarray, np.ndarray] | None,
+                         n_samples: int = 4096) -> tuple[float, float]:
+    """``(L_min, L_max)`` of L(x) = max_k log N(x; mu_k^x, Sigma_k^x): L_max at the best state's
+    centre, L_min over the workspace box (corners plus a seeded uniform sample)."""
+    mu = model.means[:, pos]
+    cov = model.covs[:, pos][:, :, pos]
+    prec, log_det = precision_cholesky(cov)
+    log_norm = log_det - 0.5 * len(pos) * LOG_2PI
+    if workspace is None:
+        # The demonstrations' box, approximated by the states' 2-sigma boxes, enlarged by half
+        # its size per axis (docs/method.md section 3).
+        sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+        lo, hi = (mu - 2 * sd).min(0), (mu + 2 * sd).max(0)
+        lo, hi = lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
+    else:
+        lo, hi = (np.asarray(w, dtype=np.float64) for w in workspace)
+    p = len(pos)
+    corners = lo + (hi - lo) * ((np.arange(2 ** p)[:, None] >> np.arange(p)) & 1)
+    inside = lo + (hi - lo) * np.random.default_rng(0).random((n_samples, p))
+    pts = np.concatenate([corners, inside])
+    z = np.einsum("nkp,kpq->nkq", pts[:, None, :] - mu[None], prec)
+    like = (log_norm[None] - 0.5 * np.einsum("nkq,nkq->nk", z, z)).max(1)
+    return float(like.min()), float(log_norm.max())
+
+
+def gain_fraction(l_max: float, inv_range: float, like: np.ndarray) -> np.ndarray:
+    """``(L_max - L(x)) / (L_max - L_min)`` clipped to [0, 1] for ``like = L(x) (B,)``, with
+    ``inv_range = 1 / (L_max - L_min)``: 0 on a state's centre, 1 far away."""
+    fraction = (l_max - like) * inv_range
+    return np.minimum(np.maximum(fraction, 0.0, out=fraction), 1.0, out=fraction)
