@@ -323,8 +323,12 @@ def test_unfitted_model_says_to_fit_it_first(method):
 
 @pytest.mark.parametrize("max_iter", [0, -1])
 def test_max_iter_below_one_is_rejected(max_iter):
+    model = HMM(3, max_iter=max_iter)  # scikit-learn's convention: the constructor only stores
+    assert model.max_iter == max_iter and not hasattr(model, "means") and not hasattr(model, "n_iter_")
     with pytest.raises(ValueError, match="max_iter must be at least 1"):
-        HMM(3, max_iter=max_iter)
+        model.fit(reaching(2, seed=8))
+    with pytest.raises(ValueError, match="max_iter must be at least 1"):
+        HMM.from_params(**_params(), max_iter=max_iter)
 
 
 def _params(k: int = 3, d: int = 2) -> dict[str, np.ndarray]:

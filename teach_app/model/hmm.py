@@ -6,7 +6,7 @@ concatenated without their boundaries.
 
 from __future__ import annotations
 
-import math
+import numbers
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -21,6 +21,10 @@ from teach_app.model.gaussian import cholesky, log_density_prec, precision_chole
 TRANS_FLOOR = 1e-3
 #: How far from one given priors and transition rows may sum (numpy.isclose's default).
 _SUM_TOL = 1e-5 + 1e-8
+#: How far from symmetric given covariances may be, relative to their largest entry.
+_SYMMETRY_TOL = 1e-9
+#: The ways :meth:`HMM.fit` can start.
+INITS = ("kbins", "kmeans", "params")
 
 
 class HMM:
@@ -40,59 +44,49 @@ class HMM:
         (no motion alternatives then); the default starts left-to-right but ergodic.
     random_state : seed for k-means and for re-seeding empty states.
 
-    Learned attributes: ``priors (K,)``, ``trans (K, K)`` (rows sum to one), ``means (K, D)``,
-    ``covs (K, D, D)``, ``finals (K,)`` (where the demonstrations end, averaged over them),
-    ``log_likelihoods_`` (one per iteration), ``n_iter_``, ``converged_``.
+    The constructor only stores these (scikit-learn's convention); :meth:`fit` and
+    :meth:`from_params` check them.
+
+    Learned attributes (set by :meth:`fit`, or given to :meth:`from_params`): ``priors (K,)``,
+    ``trans (K, K)`` (rows sum to one), ``means (K, D)``, ``covs (K, D, D)``, ``finals (K,)``
+    (where the demonstrations end, averaged over them). :meth:`fit` also sets
+    ``log_likelihoods_`` (one per iteration), ``n_iter_`` and ``converged_``.
     """
 
     def __init__(self, n_states: int, *, max_iter: int = 100, tol: float = 1e-5, reg: float = 1e-3,
                  init: str = "kbins", left_to_right: bool = False, random_state: int = 0) -> None:
-        if int(n_states) < 1:
-            raise ValueError(f"n_states must be at least 1, got {n_states}")
-        if init not in ("kbins", "kmeans", "params"):
-            raise ValueError(f"init must be 'kbins', 'kmeans' or 'params', got {init!r}")
-        if reg < 0:
-            raise ValueError(f"reg must be >= 0, got {reg}")
-        if int(max_iter) < 1:
-            raise ValueError(f"max_iter must be at least 1, got {max_iter}")
-        self.n_states = int(n_states)
-        self.max_iter = int(max_iter)
-        self.tol = float(tol)
-        self.reg = float(reg)
+        self.n_states = n_states
+        self.max_iter = max_iter
+        self.tol = tol
+        self.reg = reg
         self.init = init
-        self.left_to_right = bool(left_to_right)
+        self.left_to_right = left_to_right
         self.random_state = random_state
-        self.log_likelihoods_: list[float] = []
-        self.n_iter_ = 0
-        self.converged_ = False
+
+    def _check_hyper_parameters(self) -> None:
+        """The constructor's arguments; a ``ValueError`` says which one to change."""
+        if not _is_count(self.n_states):
+            raise ValueError(f"n_states must be at least 1 (an integer), got {self.n_states!r}")
+        if not _is_count(self.max_iter):
+            raise ValueError(f"max_iter must be at least 1 (an integer), got {self.max_iter!r}")
+        if not isinstance(self.tol, numbers.Real):
+            raise ValueError(f"tol must be a number (a log-likelihood gain per sample), got {self.tol!r}")
+        if not isinstance(self.reg, numbers.Real) or not self.reg >= 0:
+            raise ValueError(f"reg must be >= 0, got {self.reg!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be 'kbins', 'kmeans' or 'params', got {self.init!r}")
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
     def from_params(cls, priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs: np.ndarray,
                     *, finals: np.ndarray | None = None, **hmm_kwargs) -> HMM:
         """An HMM with the given parameters (``priors (K,)``, ``trans (K, K)``, ``means (K, D)``,
-        ``covs (K, D, D)``, optionally ``finals (K,)``), ready to score, reproduce, or refine
-        with :meth:`em_step`."""
-        means = np.atleast_2d(np.asarray(means, dtype=np.float64))
-        if means.ndim != 2:
-            raise ValueError(f"means has shape {means.shape}; expected (K, D): one row per state")
-        k, d = means.shape
-        model = cls(k, **hmm_kwargs)
-        model.priors = _shaped("priors", priors, (k,), d)
-        model.trans = _shaped("trans", trans, (k, k), d)
-        model.means = means.copy()
-        model.covs = _shaped("covs", covs, (k, d, d), d)
-        model.finals = None if finals is None else _shaped("finals", finals, (k,), d)
-        for name in ("priors", "trans", "means", "covs"):
-            if not np.all(np.isfinite(getattr(model, name))):
-                raise ValueError(f"{name} contains NaN or inf")
-        if model.priors.min() < 0 or abs(model.priors.sum() - 1.0) > _SUM_TOL:
-            raise ValueError("priors must be non-negative and sum to 1")
-        if model.trans.min() < 0 or np.abs(model.trans.sum(1) - 1.0).max() > _SUM_TOL:
-            raise ValueError("every row of trans must be non-negative and sum to 1")
-        cholesky(model.covs, what="the given covariance (covs)",  # raises if not positive definite
-                 advice="pass symmetric positive-definite (D, D) matrices, e.g. add a small multiple "
-                        "of the identity")
+        ``covs (K, D, D)``, optionally ``finals (K,)``; checked by :func:`check_params`), ready
+        to score, reproduce, or refine with :meth:`em_step`."""
+        priors, trans, means, covs, finals = check_params(priors, trans, means, covs, finals)
+        model = cls(len(means), **hmm_kwargs)
+        model._check_hyper_parameters()
+        model.priors, model.trans, model.means, model.covs, model.finals = priors, trans, means, covs, finals
         return model
 
     @property
@@ -177,6 +171,7 @@ class HMM:
 
         ``callback(iteration, log_likelihood)`` is called after every iteration (progress bars).
         """
+        self._check_hyper_parameters()
         if self.init == "params" and not hasattr(self, "means"):
             raise ValueError('init="params" continues from given parameters: build the model with '
                              "HMM.from_params(...) or fit it once first")
@@ -241,13 +236,53 @@ class HMM:
         return first / first.sum(), counts / counts.sum(1, keepdims=True)
 
 
-def _shaped(name: str, value: np.ndarray, shape: tuple[int, ...], d: int) -> np.ndarray:
-    """``value`` as a float64 copy of ``shape``; a ``ValueError`` names the argument."""
-    array = np.asarray(value, dtype=np.float64)
-    if array.size != math.prod(shape):
-        raise ValueError(f"{name} has shape {array.shape}; expected {shape} for the K={shape[0]} states "
-                         f"and D={d} dimensions of `means`")
-    return array.reshape(shape).copy()
+def check_params(priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                 finals: np.ndarray | None = None, *, label: Callable[[str], str] = str
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Given HMM parameters as float64 copies, checked: ``priors (K,)`` and every row of
+    ``trans (K, K)`` non-negative and summing to one, ``means (K, D)``, ``covs (K, D, D)``
+    symmetric positive definite, optional ``finals (K,)``; real and finite. The one check of
+    parameters that were not fitted here (:meth:`HMM.from_params`, a session's stored models);
+    its ``ValueError`` names the argument as ``label(name)`` (e.g. "model 'ball' 'covs'")."""
+    means = np.atleast_2d(_real("means", means, label))
+    if means.ndim != 2:
+        raise ValueError(f"{label('means')} has shape {means.shape}; expected (K, D): one row per state")
+    k, d = means.shape
+
+    def shaped(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        array = _real(name, value, label)
+        if array.shape != shape:
+            raise ValueError(f"{label(name)} has shape {array.shape}; expected {shape} for the K={k} states "
+                             f"and D={d} dimensions of {label('means')}")
+        return array
+
+    priors, trans, covs = shaped("priors", priors, (k,)), shaped("trans", trans, (k, k)), shaped("covs", covs, (k, d, d))
+    finals = None if finals is None else shaped("finals", finals, (k,))
+    for name, array in (("priors", priors), ("trans", trans), ("means", means), ("covs", covs), ("finals", finals)):
+        if array is not None and not np.all(np.isfinite(array)):
+            raise ValueError(f"{label(name)} contains NaN or inf")
+    if priors.min() < 0 or abs(priors.sum() - 1.0) > _SUM_TOL:
+        raise ValueError(f"{label('priors')} must be non-negative and sum to 1")
+    if trans.min() < 0 or np.abs(trans.sum(1) - 1.0).max() > _SUM_TOL:
+        raise ValueError(f"{label('trans')} must be non-negative and sum to 1 per row")
+    if np.abs(covs - np.swapaxes(covs, 1, 2)).max() > _SYMMETRY_TOL * np.abs(covs).max():
+        raise ValueError(f"{label('covs')} are not symmetric")
+    cholesky(covs, what=f"the given covariance ({label('covs')})",  # raises if not positive definite
+             advice="pass symmetric positive-definite (D, D) matrices, e.g. add a small multiple of the identity")
+    return priors, trans, means, covs, finals
+
+
+def _real(name: str, value: np.ndarray, label: Callable[[str], str]) -> np.ndarray:
+    """``value`` as a float64 copy; a ``ValueError`` names it unless it holds real numbers."""
+    array = np.asarray(value)
+    if array.dtype.kind not in "fiu":
+        raise ValueError(f"{label(name)} must hold real numbers, not dtype {array.dtype}")
+    return np.array(array, dtype=np.float64)
+
+
+def _is_count(value: object) -> bool:
+    """Whether ``value`` is an integer >= 1 (a number of states or iterations)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1
 
 
 def _distinct_at_least(x: np.ndarray, wanted: int) -> int:
