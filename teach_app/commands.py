@@ -1,11 +1,12 @@
 """Headless commands on session files: ``teach-app fit``, ``teach-app reproduce``, ``teach-app export``.
 
-The same steps as the teaching page, without a browser: :func:`fit_session` learns one HMM per
-landmark frame (K by BIC or fixed) and stores the models in the session; :func:`reproduce_session`
-reproduces from a start point with the landmarks where the session has them, turns the motion
-into joint angles by IK and adds it to the session; :func:`export_session` writes the
-demonstrations (CSV or NPZ) and the reproductions' joint trajectories (CSV). A session file is
-only written where ``--out`` says, atomically (the previous file becomes ``.bak``).
+The same steps as the teaching page, without a browser: ``fit`` learns one HMM per landmark
+frame (K by BIC or fixed) and stores the models in the session
+(:func:`teach_app.learning.fitting.fit_session`); :func:`reproduce_session` reproduces from a
+start point with the landmarks where the session has them, turns the motion into joint angles
+by IK and adds it to the session; :func:`export_session` writes the demonstrations (CSV or NPZ)
+and the reproductions' joint trajectories (CSV). A session file is only written where
+``--out`` says, atomically (the previous file becomes ``.bak``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import numpy as np
 # The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
 # used, so that building the command line (``teach-app --help``) stays quick.
 if TYPE_CHECKING:
-    from teach_app.learning.fitting import FitResult
     from teach_app.server.reproduction import Played
     from teach_app.session import Session
 
@@ -28,18 +28,6 @@ if TYPE_CHECKING:
 #: reproduction; an orientation model (6 position dims) also needs "reference", and the default
 #: number of steps "n_samples" and "demonstrations".
 REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
-
-
-def fit_session(session: Session, *, n_states: int | None = None, orientation: bool = False,
-                **hmm_options) -> dict[str, FitResult]:
-    """Fit every frame of ``session``'s enabled demonstrations and make ``session.models`` the
-    models that could be fitted (as the teaching page does: a frame that is gone or whose fit
-    failed loses its old model); returns ``{frame: FitResult}`` (failed ones say why)."""
-    from teach_app.learning.fitting import fit_frames, store_results
-
-    results = fit_frames(session, n_states=n_states, orientation=orientation, **hmm_options)
-    store_results(session, results)
-    return results
 
 
 def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_steps: int | None = None,
@@ -132,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = load_session(args.session)
         if args.command == "fit":
+            from teach_app.learning.fitting import fit_session
+
             results = fit_session(session, n_states=args.states, orientation=args.orientation)
             for frame, r in results.items():
                 if r.ok:

@@ -19,7 +19,7 @@ from functools import partial
 
 from teach_app.bench import report, timeit_in_turns
 from teach_app.bench import timeit as _timeit
-from teach_app.model import HMM, Reproducer, select_n_states
+from teach_app.model import CANDIDATES, HMM, Reproducer, select_n_states
 
 
 # CPU time of this process: BLAS is single-threaded, and the machine may be shared.
@@ -77,7 +77,7 @@ def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
     fit = HMM(8)
     t_fit = timeit(lambda: fit.fit(demos), repeat=3, warmup=0)
     t0 = time.process_time()
-    best, _ = select_n_states(demos, range(1, 13))
+    best, _ = select_n_states(demos, CANDIDATES)
     t_sweep = time.process_time() - t0
     rows = [{"measure": "whole fit K=8 to convergence", "ours ms": t_fit * 1e3, "iterations": fit.n_iter_,
              "target ms": 500.0},

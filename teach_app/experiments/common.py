@@ -3,10 +3,24 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
+from teach_app.learning.fitting import FitResult, fit_session
 from teach_app.robot import Rig
+from teach_app.session import Session
+
+
+def fit_models(session: Session, experiment: str, **settings: Any) -> dict[str, FitResult]:
+    """The app's own fit of every frame, the models stored in the session
+    (:func:`teach_app.learning.fitting.fit_session` with ``settings``); an experiment needs
+    them all, so a frame without a model is a RuntimeError that says why."""
+    results = fit_session(session, **settings)
+    for frame, result in results.items():
+        if not result.ok:
+            raise RuntimeError(f"the {experiment} model of frame {frame!r} could not be fitted: {result.error}")
+    return results
 
 
 def track(rig: Rig, effector: str, targets: np.ndarray, q0: dict[str, float] | None = None

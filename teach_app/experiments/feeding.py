@@ -2,7 +2,7 @@
 
 ``teach-app experiment feeding [--out DIR] [--quick]``: the scripted teacher feeds Robota 4
 times with the plate and Robota moved between the demonstrations; the app's
-:func:`teach_app.learning.fitting.fit_frames` learns one HMM of 4 states in the plate's frame and one
+:func:`teach_app.learning.fitting.fit_session` learns one HMM of 4 states in the plate's frame and one
 in the mouth's. Reproductions for new layouts fuse the two frames' regressions
 (:class:`teach_app.model.Reproducer` with ``frames``) and are played through HOAP-3's IK.
 
@@ -18,11 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teach_app.experiments.common import format_table, track
+from teach_app.experiments.common import fit_models, format_table, track
 from teach_app.experiments.feeding_scene import (EFFECTOR, LANDMARKS, Layout, build_session, demonstrated_range,
                                                  random_layout, waypoint_positions)
 from teach_app.robot import load_rig
-from teach_app.learning.fitting import fit_frames, store_results
 from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
 from teach_app.learning.training_data import FrameData, training_data
@@ -33,6 +32,8 @@ VARIANTS = {"default": {}, "frame_gain=min": {"frame_gain": "min"}, "paper": dic
 #: The issue's target: the spoon passes within this of the plate and ends within it of the mouth.
 TARGET = 0.02
 N_STATES = 4
+#: How the app's fit learns the feeding: one HMM of :data:`N_STATES` states per landmark frame.
+FIT = {"n_states": N_STATES}
 
 
 @dataclass
@@ -46,16 +47,6 @@ class FeedingConfig:
     @classmethod
     def quick(cls) -> FeedingConfig:
         return cls(n_layouts=3, outside_scales=(2.0,), n_outside=2)
-
-
-def fit_session(session: Session) -> dict[str, HMM]:
-    """One HMM of :data:`N_STATES` states per landmark frame; stored in the session."""
-    fits = fit_frames(session, n_states=N_STATES)
-    for frame, fit in fits.items():
-        if not fit.ok:
-            raise RuntimeError(f"the feeding model of frame {frame!r} could not be fitted: {fit.error}")
-    store_results(session, fits)
-    return {frame: fit.model() for frame, fit in fits.items()}
 
 
 def frames_of(poses: dict[str, np.ndarray]) -> dict[str, TaskFrame]:
@@ -130,7 +121,7 @@ def table_text(results: dict) -> str:
 def run(cfg: FeedingConfig) -> tuple[dict, dict]:
     """The whole experiment; returns ``(results, artefacts)`` (artefacts: arrays for figures)."""
     session = build_session(cfg.n_demonstrations, seed=cfg.seed)
-    models = fit_session(session)
+    models = {frame: fit.model() for frame, fit in fit_models(session, "feeding", **FIT).items()}
     data = {d.frame: d for d in training_data(session)}
     rig = load_rig("hoap3")
     rng = np.random.default_rng(cfg.seed + 100)

@@ -3,7 +3,7 @@
 ``teach-app experiment strokes [--out DIR] [--quick]``: the scripted teacher demonstrates 4
 topspin and 4 drive strokes in random order (no labels); one HMM over racket position and
 orientation relative to the ball (``training_data(orientation=True)``), K by BIC, fitted with
-the app's own :func:`teach_app.learning.fitting.fit_frames`. Then reproductions from new random starts
+the app's own :func:`teach_app.learning.fitting.fit_session`. Then reproductions from new random starts
 near the two start regions, through :class:`teach_app.model.Reproducer` and the WAM's IK.
 
 Measured: the Table I analogue (racket position and velocity at the impact, i.e. where it
@@ -18,16 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teach_app.experiments.common import format_table, mean_std, pm, track
+from teach_app.experiments.common import fit_models, format_table, mean_std, pm, track
 from teach_app.experiments.strokes_scene import (BALL, EFFECTOR, STROKES, StrokeStyle, build_session, racket_reference,
                                                  start_pose, stroke_path)
 from teach_app.robot import load_rig
-from teach_app.learning.fitting import FitResult, fit_frames, store_results
-from teach_app.model import HMM, PAPER, Reproducer, basic_poles, extended_poles
+from teach_app.model import CANDIDATES, HMM, PAPER, Reproducer, basic_poles, extended_poles
 from teach_app.model.analysis import discrete_matrices, state_systems
 from teach_app.poses import matrix_to_quat, quat_to_matrix
 from teach_app.recording import estimate_velocity
-from teach_app.session import Session
 from teach_app.learning.training_data import FrameData, frame_data, orientations, rotation_vectors
 
 #: Reproducer options measured: the defaults (whatever they are), the previous defaults (no
@@ -35,13 +33,16 @@ from teach_app.learning.training_data import FrameData, frame_data, orientations
 VARIANTS = {"default": {}, "no start offset": {"start_offset": False, "emission_weight": 0.03}, "paper": dict(PAPER)}
 #: A transition above this is an edge of the state graph (the paper's Fig. 5).
 EDGE = 0.1
+#: How the app's fit learns the strokes (with the config's candidates): K by BIC in the ball
+#: frame, position and orientation.
+FIT = {"n_states": None, "orientation": True}
 
 
 @dataclass
 class StrokesConfig:
     n_per_stroke: int = 4
     n_reproductions: int = 10
-    candidates: tuple[int, ...] = tuple(range(1, 13))
+    candidates: tuple[int, ...] = CANDIDATES
     seed: int = 7
     #: Also measured: starts spread wider than the demonstrations' (metres, radians).
     wide_starts: tuple[float, float] = (0.025, 0.05)
@@ -49,17 +50,6 @@ class StrokesConfig:
     @classmethod
     def quick(cls) -> StrokesConfig:
         return cls(n_per_stroke=2, n_reproductions=4, candidates=(4, 6, 8))
-
-
-def fit_session(session: Session, candidates=range(1, 13)) -> FitResult:
-    """K by BIC in the ball frame, position + orientation; the session's models become the
-    fit's (:func:`teach_app.learning.fitting.store_results`, as the app stores them)."""
-    results = fit_frames(session, n_states=None, candidates=candidates, orientation=True)
-    result = results[BALL]
-    if not result.ok:
-        raise RuntimeError(f"the strokes model could not be fitted: {result.error}")
-    store_results(session, results)
-    return result
 
 
 def state_kinds(model: HMM, data: FrameData, kinds: list[str]) -> list[str]:
@@ -209,7 +199,7 @@ def table_text(impacts: dict) -> str:
 def run(cfg: StrokesConfig) -> tuple[dict, dict]:
     """The whole experiment; returns ``(results, artefacts)`` (artefacts: arrays for figures)."""
     session, kinds = build_session(cfg.n_per_stroke, seed=cfg.seed)
-    fit = fit_session(session, cfg.candidates)
+    fit = fit_models(session, "strokes", candidates=cfg.candidates, **FIT)[BALL]
     data = frame_data(session, BALL, orientation=True)
     model = fit.model()
     rig = load_rig("wam")

@@ -2,14 +2,15 @@
 
 :func:`fit_frames` is pure (no processes, no threads): progress through a callback,
 cancellation through a polled callable, a quick preview model before the BIC search, and every
-failure of a frame turned into a :class:`FitResult` that says why.
+failure of a frame turned into a :class:`FitResult` that says why. The search over K is
+:func:`teach_app.model.select_n_states`, with its progress and cancel hooks.
 :mod:`teach_app.learning` runs it in a background process; :func:`store_results` puts a finished
-fit's models into a session, as the teaching page does.
+fit's models into a session, as the teaching page does; :func:`fit_session` does both at once
+(``teach-app fit``, the experiments).
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from teach_app.model import HMM
+from teach_app.model import CANDIDATES, HMM, select_n_states
 from teach_app.session import ModelRecord, Session
 from teach_app.learning.training_data import FrameData, frame_data, session_frames
 
@@ -29,74 +30,82 @@ class FitCancelled(Exception):
     """Raised out of :func:`fit_frames` when its ``cancel()`` returns True."""
 
 
+def _learned(name: str, doc: str) -> property:
+    return property(lambda self: None if self.learned is None else getattr(self.learned, name), doc=doc)
+
+
 @dataclass
 class FitResult:
     """The model learned in one frame, or why there is none.
 
     Attributes:
         frame: landmark name or "world".
-        n_states: the K used (0 when the fit failed).
-        priors, trans, means, covs, finals: HMM parameters ``(K,)``, ``(K, K)``, ``(K, D)``,
-            ``(K, D, D)``, ``(K,)``; None when the fit failed.
-        bic: ``{K: bic}`` for every candidate that could be fitted.
-        log_likelihoods: the EM log-likelihood curve of the chosen model, one per iteration.
-        settings: JSON-ready dict: dims, dt, effector, orientation reference, HMM options,
-            how K was chosen, candidates that failed, notes on left-out demonstrations, seconds.
+        learned: the model as the session stores it (:class:`ModelRecord`: the HMM's arrays,
+            its finals, and the fit's settings: dims, dt, effector, orientation reference, HMM
+            options, how K was chosen, ``bic``, ``log_likelihoods``, candidates that failed,
+            notes on left-out demonstrations, seconds); None when the fit failed.
         error: a message for the user when no model could be fitted, else None.
         provisional: a quick preview (K fixed) delivered while the BIC search goes on.
+        context: the settings of a fit that failed (a model's are ``learned.settings``).
+
+    ``priors``, ``trans``, ``means``, ``covs``, ``finals`` (``(K,)``, ``(K, K)``, ``(K, D)``,
+    ``(K, D, D)``, ``(K,)``) are the learned model's, None when the fit failed.
     """
 
     frame: str
-    n_states: int = 0
-    priors: np.ndarray | None = None
-    trans: np.ndarray | None = None
-    means: np.ndarray | None = None
-    covs: np.ndarray | None = None
-    finals: np.ndarray | None = None
-    bic: dict[int, float] = field(default_factory=dict)
-    log_likelihoods: list[float] = field(default_factory=list)
-    settings: dict[str, Any] = field(default_factory=dict)
+    learned: ModelRecord | None = None
     error: str | None = None
     provisional: bool = False
+    context: dict[str, Any] = field(default_factory=dict)
+
+    priors = _learned("priors", "``(K,)`` initial state probabilities")
+    trans = _learned("trans", "``(K, K)`` transition probabilities")
+    means = _learned("means", "``(K, D)`` state means")
+    covs = _learned("covs", "``(K, D, D)`` state covariances")
+    finals = _learned("finals", "``(K,)`` where the demonstrations end")
 
     @property
     def ok(self) -> bool:
-        return self.error is None
+        return self.error is None and self.learned is not None
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return self.learned.settings if self.learned is not None else self.context
+
+    @property
+    def n_states(self) -> int:
+        """The K used (0 when the fit failed)."""
+        return 0 if self.learned is None else len(self.learned.priors)
+
+    @property
+    def bic(self) -> dict[int, float]:
+        """``{K: bic}`` for every candidate that could be fitted."""
+        return {int(k): float(v) for k, v in self.settings.get("bic", {}).items()}
+
+    @property
+    def log_likelihoods(self) -> list[float]:
+        """The EM log-likelihood curve of the chosen model, one per iteration."""
+        return [float(v) for v in self.settings.get("log_likelihoods", [])]
 
     def model(self) -> HMM:
         """The fitted :class:`HMM` (raises ``ValueError`` with the error of a failed fit)."""
-        if not self.ok:
-            raise ValueError(f"frame {self.frame!r} has no model: {self.error}")
-        return HMM.from_params(self.priors, self.trans, self.means, self.covs, finals=self.finals)
+        return self.record().hmm()
 
     def record(self) -> ModelRecord:
-        """The :class:`ModelRecord` to store with ``session.set_model(frame, ...)``."""
-        self.model()  # the same error for a failed fit
-        settings = dict(self.settings, bic={str(k): v for k, v in self.bic.items()},
-                        log_likelihoods=list(self.log_likelihoods), finals=np.asarray(self.finals).tolist())
-        return ModelRecord(self.priors, self.trans, self.means, self.covs, settings)
+        """The :class:`ModelRecord` to store with ``session.set_model(frame, ...)`` (raises
+        ``ValueError`` with the error of a failed fit)."""
+        if not self.ok:
+            raise ValueError(f"frame {self.frame!r} has no model: {self.error}")
+        return self.learned
 
     @classmethod
     def from_record(cls, frame: str, record: ModelRecord) -> FitResult:
-        """The inverse of :meth:`record` (e.g. for a model loaded with a session)."""
-        settings = dict(record.settings)
-        bic = {int(k): float(v) for k, v in settings.pop("bic", {}).items()}
-        log_likelihoods = [float(v) for v in settings.pop("log_likelihoods", [])]
-        finals = settings.pop("finals", None)
-        return cls(frame, len(record.priors), np.array(record.priors), np.array(record.trans),
-                   np.array(record.means), np.array(record.covs),
-                   None if finals is None else np.asarray(finals, dtype=np.float64), bic, log_likelihoods, settings)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> FitResult:
-        return cls(**d)
+        """The result of a stored model (e.g. one loaded with a session)."""
+        return cls(frame, record)
 
 
 def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: int | None = None,
-               candidates: Iterable[int] = range(1, 13), progress: Callable[[dict], None] | None = None,
+               candidates: Iterable[int] = CANDIDATES, progress: Callable[[dict], None] | None = None,
                cancel: Callable[[], bool] | None = None, preview_states: int | None = None,
                on_preview: Callable[[dict[str, FitResult]], None] | None = None, orientation: bool = False,
                **hmm_options: Any) -> dict[str, FitResult]:
@@ -132,20 +141,26 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         return {it.frame: FitResult(it.frame, error="no candidate number of states given") for it in items}
     frames = [it for it in items if isinstance(it, FrameData)]
     first = [preview] if preview is not None else []
-    rest = [k for k in ks if k != preview]
     job = _Job(n_states is None, hmm_options, progress, cancel)
     for f in frames:
         job.plan(f, first)
     for f in frames:
-        job.plan(f, rest)
+        job.plan(f, [k for k in ks if k != preview])
     if first:
-        for f in frames:
-            job.fit(f, preview)
-        on_preview({f.frame: job.result(f, first, provisional=True) for f in frames})
-    for f in frames:
-        for k in rest:
-            job.fit(f, k)
-    return {it.frame: it if isinstance(it, FitResult) else job.result(it, ks) for it in items}
+        on_preview({f.frame: job.select(f, first, provisional=True) for f in frames})
+    fitted = {f.frame: job.select(f, ks) for f in frames}
+    return {it.frame: it if isinstance(it, FitResult) else fitted[it.frame] for it in items}
+
+
+def fit_session(session: Session, *, n_states: int | None = None, candidates: Iterable[int] = CANDIDATES,
+                orientation: bool = False, **hmm_options: Any) -> dict[str, FitResult]:
+    """Fit every frame of ``session``'s enabled demonstrations (:func:`fit_frames`) and make
+    ``session.models`` the models that could be fitted (:func:`store_results`, as the teaching
+    page does: a frame that is gone or whose fit failed loses its old model); returns
+    ``{frame: FitResult}`` (failed ones say why)."""
+    results = fit_frames(session, n_states=n_states, candidates=candidates, orientation=orientation, **hmm_options)
+    store_results(session, results)
+    return results
 
 
 def store_results(session: Session, results: Mapping[str, FitResult]) -> None:
@@ -198,8 +213,7 @@ class _Job:
         self.max_iter = max(int(hmm_options.get("max_iter", 100)), 1)
         self.start: dict[tuple[str, int], float] = {}  # (frame, K) -> weight of the fits before
         self.total = 0.0
-        self.models: dict[tuple[str, int], tuple[HMM, float]] = {}  # (frame, K) -> (model, BIC)
-        self.failed: dict[tuple[str, int], str] = {}
+        self.outcomes: dict[tuple[str, int], tuple[HMM | str, float]] = {}  # (frame, K) -> (model or error, BIC)
         self.seconds: dict[str, float] = {}
 
     def plan(self, data: FrameData, ks: list[int]) -> None:
@@ -217,34 +231,33 @@ class _Job:
         if self.cancel is not None and self.cancel():
             raise FitCancelled
 
-    def fit(self, data: FrameData, k: int) -> None:
-        def step(iteration: int, ll: float) -> None:
-            self._check_cancel()
-            self._report(data, k, iteration, log_likelihood=ll)
+    def select(self, data: FrameData, ks: list[int], provisional: bool = False) -> FitResult:
+        """The best of ``data``'s fits with ``ks`` states (lowest BIC), by
+        :func:`select_n_states`; a K fitted before (the preview's) is not fitted again."""
+        def fitted(k: int, model: HMM | str, bic: float) -> None:
+            self.outcomes[(data.frame, k)] = (model, bic)
+            if isinstance(model, str):
+                self._report(data, k, self.max_iter, error=model)
+            else:
+                self._report(data, k, self.max_iter, bic=bic, n_iter=model.n_iter_)
 
-        self._check_cancel()
         start = time.perf_counter()
         try:
-            model = HMM(k, **self.hmm_options).fit(data.demos, callback=step)
-            bic = model.bic(data.demos)
-            if not math.isfinite(bic):
-                raise ValueError("non-finite BIC")
-        except FitCancelled:
-            raise
-        except Exception as exc:  # this K does not suit the data (or the options): a message
-            message = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-            self.failed[(data.frame, k)] = message
-            self._report(data, k, self.max_iter, error=message)
-        else:
-            self.models[(data.frame, k)] = (model, float(bic))
-            self._report(data, k, self.max_iter, bic=float(bic), n_iter=model.n_iter_)
+            best, bic = select_n_states(
+                data.demos, ks, on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
+                on_fit=fitted, cancel=self._check_cancel, **self.hmm_options,
+                fitted={k: self.outcomes[(data.frame, k)] for k in ks if (data.frame, k) in self.outcomes})
+        except ValueError as exc:  # no K could be fitted, or the demonstrations were refused before any
+            for k in ks:
+                if (data.frame, k) not in self.outcomes:
+                    fitted(k, str(exc), float("nan"))
+            best, bic = None, {}
         self.seconds[data.frame] = self.seconds.get(data.frame, 0.0) + time.perf_counter() - start
+        return self.result(data, ks, best, bic, provisional)
 
-    def result(self, data: FrameData, ks: list[int], provisional: bool = False) -> FitResult:
-        """The best of the fits with ``ks`` states (lowest BIC)."""
-        fits = {k: self.models[(data.frame, k)] for k in ks if (data.frame, k) in self.models}
-        failed = {str(k): self.failed[(data.frame, k)] for k in ks if (data.frame, k) in self.failed}
-        bic = {k: b for k, (_, b) in fits.items()}
+    def result(self, data: FrameData, ks: list[int], best: HMM | None, bic: dict[int, float],
+               provisional: bool) -> FitResult:
+        failed = {str(k): m for k in ks if isinstance(m := self.outcomes[(data.frame, k)][0], str)}
         settings = {
             "frame": data.frame, "effector": data.effector, "pos_dims": list(data.pos_dims),
             "vel_dims": list(data.vel_dims), "dt": float(data.dt), "orientation": data.orientation,
@@ -254,11 +267,10 @@ class _Job:
             "demonstrations": list(data.names), "notes": list(data.notes), "n_samples": data.n_samples,
             "seconds": self.seconds.get(data.frame, 0.0),
         }
-        if not fits:
+        if best is None:
             reasons = "; ".join(f"K={k}: {msg}" for k, msg in failed.items())
-            return FitResult(data.frame, bic=bic, settings=settings, provisional=provisional,
-                             error=f"no model could be fitted in frame {data.frame!r} ({reasons})")
-        best = fits[min(bic, key=bic.get)][0]
-        settings.update(n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_))
-        return FitResult(data.frame, best.n_states, best.priors, best.trans, best.means, best.covs,
-                         best.finals, bic, list(best.log_likelihoods_), settings, provisional=provisional)
+            return FitResult(data.frame, error=f"no model could be fitted in frame {data.frame!r} ({reasons})",
+                             provisional=provisional, context=settings)
+        settings.update(n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_),
+                        bic={str(k): b for k, b in bic.items()}, log_likelihoods=list(best.log_likelihoods_))
+        return FitResult(data.frame, ModelRecord.from_model(best, **settings), provisional=provisional)

@@ -9,7 +9,8 @@ so that the server's GIL stays free::
         ...
         learner.submit(session)        # newer data: the stale job stops and is never delivered
 
-Only plain arrays, lists and dicts cross between the processes.
+Frame data go to the worker as plain dicts of arrays; results come back as :class:`FitResult`
+(a :class:`teach_app.session.ModelRecord` of plain arrays, or an error).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from typing import Any
 
 from teach_app import BLAS_THREAD_VARIABLES, limit_blas_threads
 from teach_app.learning.fitting import HMM_OPTIONS, FitCancelled, FitResult, check_n_states, fit_frames, frame_items
+from teach_app.model import CANDIDATES
 from teach_app.session import Session
 from teach_app.learning.training_data import FrameData
 
@@ -52,7 +54,7 @@ def _worker_pid() -> int:
 
 
 def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -> None:
-    """Fit, then put ``("result", job, {frame: FitResult dict})`` on the queue, after the
+    """Fit, then put ``("result", job, {frame: FitResult})`` on the queue, after the
     job's progress messages (one process, one queue: they arrive in order). A superseded job
     stops at its next EM iteration and puts nothing."""
     messages, latest = _worker["messages"], _worker["latest"]
@@ -64,11 +66,11 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
             last[0] = now
             messages.put(("progress", job, info))
 
-    items: list[FrameData | FitResult] = [FitResult.from_dict(f) if "error" in f else FrameData.from_dict(f)
-                                          for f in frames]
+    items: list[FrameData | FitResult] = [FitResult(f["frame"], error=f["error"]) if "error" in f
+                                          else FrameData.from_dict(f) for f in frames]
 
-    def merged(fitted: dict[str, FitResult]) -> dict[str, dict]:
-        return {i.frame: (i if isinstance(i, FitResult) else fitted[i.frame]).to_dict() for i in items}
+    def merged(fitted: dict[str, FitResult]) -> dict[str, FitResult]:
+        return {i.frame: i if isinstance(i, FitResult) else fitted[i.frame] for i in items}
 
     try:
         fitted = fit_frames([i for i in items if isinstance(i, FrameData)], progress=progress,
@@ -80,7 +82,7 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
     except Exception as exc:  # fit_frames turns failures into results; this is the last guard
         message = f"the fit failed: {type(exc).__name__}: {exc}"
         log.debug("job %d failed\n%s", job, traceback.format_exc())
-        results = {i.frame: FitResult(i.frame, error=message).to_dict() for i in items}
+        results = {i.frame: FitResult(i.frame, error=message) for i in items}
     messages.put(("result", job, results))
 
 
@@ -162,8 +164,9 @@ class Learner:
         for name in ("n_states", "preview_states"):
             if settings.get(name) is not None:
                 check_n_states(settings[name])
-        settings["candidates"] = [check_n_states(k) for k in settings.get("candidates", range(1, 13))]
-        frames = [item.to_dict() for item in frame_items(source, orientation)]
+        settings["candidates"] = [check_n_states(k) for k in settings.get("candidates", CANDIDATES)]
+        frames = [{"frame": item.frame, "error": item.error} if isinstance(item, FitResult) else item.to_dict()
+                  for item in frame_items(source, orientation)]
         with self._lock:
             if self._closed:
                 raise RuntimeError("the learner is shut down: create a new Learner")
@@ -238,7 +241,7 @@ class Learner:
         with self._lock:
             self._broken = True
         message = f"the learning process stopped ({type(exc).__name__}: {exc}); fit again"
-        self._deliver_result(job, {f["frame"]: FitResult(f["frame"], error=message).to_dict() for f in frames})
+        self._deliver_result(job, {f["frame"]: FitResult(f["frame"], error=message) for f in frames})
 
     def _drain(self) -> None:
         while True:
@@ -271,7 +274,7 @@ class Learner:
             except Exception:
                 log.exception("on_progress callback failed")
 
-    def _deliver_result(self, job: int, body: dict[str, dict], final: bool = True) -> None:
+    def _deliver_result(self, job: int, body: dict[str, FitResult], final: bool = True) -> None:
         with self._lock:
             if job != self._job or job <= self._finished or self._closed:
                 return
@@ -280,6 +283,6 @@ class Learner:
             if self.on_result is None:
                 return
             try:
-                self.on_result(job, {f: FitResult.from_dict(r) for f, r in body.items()})
+                self.on_result(job, dict(body))
             except Exception:
                 log.exception("on_result callback failed")

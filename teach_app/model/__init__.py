@@ -14,10 +14,10 @@ from teach_app.model.gmr import gmr
 from teach_app.model.hmm import HMM
 from teach_app.model.metrics import (direction_error, dtw_distance, final_error, resample, rmse,
                                      swept_error_area, velocity_rmse)
-from teach_app.model.selection import select_n_states
+from teach_app.model.selection import CANDIDATES, select_n_states
 
 __all__ = [
-    "DMP", "DMPRollout", "HMM", "PAPER", "Reproducer", "Rollout", "StatePoles", "TaskFrame", "basic_poles",
+    "CANDIDATES", "DMP", "DMPRollout", "HMM", "PAPER", "Reproducer", "Rollout", "StatePoles", "TaskFrame", "basic_poles",
     "direction_error", "discrete_extended_poles", "dtw_distance", "equilibria", "extended_poles",
     "final_error", "gmr", "max_stable_kp", "pole_table", "resample", "rmse", "select_n_states",
     "swept_error_area", "velocity_rmse",

@@ -25,6 +25,7 @@ import trimesh
 
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
+from teach_app.model import CANDIDATES
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
 from teach_app.server.reproduction import frame_matrix
@@ -36,8 +37,6 @@ if TYPE_CHECKING:
 
 #: Ellipsoids are drawn at this many standard deviations.
 N_STD = 1.5
-#: Candidates of the BIC search.
-CANDIDATES = tuple(range(1, 13))
 _SPHERE = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
 
 

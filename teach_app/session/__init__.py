@@ -12,8 +12,9 @@ Split by concern: :mod:`teach_app.session.checks` (validation, ``SessionError``)
 :mod:`teach_app.session.data` (dataclasses), :mod:`teach_app.session.h5_write` (the HDF5 layout)
 and :mod:`teach_app.session.h5_read` (validating reader, migration),
 :mod:`teach_app.session.storage` (atomic save, journal, load), :mod:`teach_app.session.exchange`
-(CSV/NPZ import/export, path confinement). Every error is a :class:`SessionError` (a
-``ValueError``) whose message names the field and the problem.
+(CSV/NPZ import/export, path confinement), :mod:`teach_app.session.compare` (what differs
+between two sessions). Every error is a :class:`SessionError` (a ``ValueError``) whose message
+names the field and the problem.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from teach_app.session.exchange import (
 )
 from teach_app.session.data import (
     Demonstration, ModelRecord, Reproduction, Session, demonstration_in_frame,
-    session_differences,
 )
+from teach_app.session.compare import session_differences
 
 __all__ = [
     "MAX_UPLOAD_BYTES", "SCHEMA_VERSION", "Demonstration", "ModelRecord", "Reproduction",

@@ -28,10 +28,9 @@ MAX_DEMONSTRATIONS = 10_000
 MAX_CHANNELS = 512
 MAX_STATES = 1_000
 MAX_TEXT = 1_000_000
-#: Tolerances: unit quaternions, uniform time step (relative to the step), stochastic rows.
+#: Tolerances: unit quaternions, uniform time step (relative to the step).
 UNIT_TOL = 1e-6
 STEP_TOL = 1e-6
-PROB_TOL = 1e-6
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.:@\-]{0,63}$")
 _ROBOT_RE = re.compile(r"^[a-z0-9_]{1,32}$")

@@ -23,7 +23,7 @@ import numpy as np
 import teach_app
 from teach_app.poses import pose_relative, quat_continuous
 from teach_app.session.checks import (
-    MAX_CHANNELS, MAX_DEMONSTRATIONS, MAX_STATES, MAX_TEXT, PROB_TOL, SOURCES, SessionError,
+    MAX_CHANNELS, MAX_DEMONSTRATIONS, MAX_STATES, MAX_TEXT, SOURCES, SessionError,
     as_float_array, check_key, check_pose_map, check_robot_known, check_series_map,
     check_settings, check_text, check_time, digest, new_uid, now_iso,
     robot_joint_names,
@@ -98,6 +98,7 @@ class ModelRecord:
         means: ``(K, D)`` state means.
         covs: ``(K, D, D)`` state covariances (symmetric positive definite).
         settings: JSON-serialisable dict (n_states, dims, regularisation, BIC values, ...).
+        finals: ``(K,)`` where the demonstrations end (``HMM.finals``), or None if unknown.
     """
 
     priors: np.ndarray
@@ -105,37 +106,39 @@ class ModelRecord:
     means: np.ndarray
     covs: np.ndarray
     settings: dict = field(default_factory=dict)
+    finals: np.ndarray | None = None
 
     @classmethod
     def from_model(cls, model: Any, **settings: Any) -> "ModelRecord":
-        """The record of a fitted model with ``priors``/``trans``/``means``/``covs`` (e.g. an HMM)."""
-        return cls(np.array(model.priors, dtype=float), np.array(model.trans, dtype=float),
-                   np.array(model.means, dtype=float), np.array(model.covs, dtype=float), settings)
+        """The record (float64 copies) of a fitted model with ``priors``/``trans``/``means``/``covs``
+        and maybe ``finals`` (e.g. an HMM)."""
+        finals = getattr(model, "finals", None)
+        return cls(*(np.array(a, dtype=float) for a in (model.priors, model.trans, model.means, model.covs)),
+                   settings, None if finals is None else np.array(finals, dtype=float))
+
+    def hmm(self) -> Any:
+        """The :class:`teach_app.model.HMM` of these parameters (``ValueError`` if they are invalid)."""
+        from teach_app.model import HMM  # the session package opens without the model's scipy
+
+        return HMM.from_params(self.priors, self.trans, self.means, self.covs, finals=self.finals)
 
     def checked(self, where: str = "model") -> "ModelRecord":
-        """A validated float64 copy (raises SessionError)."""
-        priors = as_float_array(self.priors, f"{where} 'priors'", (None,))
-        k = priors.shape[0]
-        if not 1 <= k <= MAX_STATES:
-            raise SessionError(f"{where} 'priors' has {k} states; use 1 to {MAX_STATES}.")
-        trans = as_float_array(self.trans, f"{where} 'trans'", (k, k))
-        means = as_float_array(self.means, f"{where} 'means'", (k, None))
-        d = means.shape[1]
-        if not 1 <= d <= MAX_CHANNELS:
-            raise SessionError(f"{where} 'means' has {d} dimensions; use 1 to {MAX_CHANNELS}.")
-        covs = as_float_array(self.covs, f"{where} 'covs'", (k, d, d))
-        for arr, label in ((priors, "priors"), (trans, "trans")):
-            if (arr < 0).any() or np.abs(arr.sum(axis=-1) - 1).max() > PROB_TOL:
-                raise SessionError(f"{where} {label!r} must be non-negative and sum to 1"
-                                   f"{' per row' if arr.ndim == 2 else ''}.")
-        scale = np.abs(covs).max()
-        if np.abs(covs - covs.transpose(0, 2, 1)).max() > 1e-9 * scale:
-            raise SessionError(f"{where} 'covs' are not symmetric.")
+        """A validated float64 copy (raises SessionError): the session's limits on K and D,
+        the model's own check of given parameters (:func:`teach_app.model.hmm.check_params`),
+        settings that JSON can store."""
+        from teach_app.model.hmm import check_params
+
+        shape = np.shape(self.means)
+        if len(shape) == 2 and not (1 <= shape[0] <= MAX_STATES and 1 <= shape[1] <= MAX_CHANNELS):
+            raise SessionError(f"{where} 'means' has shape {shape}; use 1 to {MAX_STATES} states of 1 to "
+                               f"{MAX_CHANNELS} dimensions.")
         try:
-            np.linalg.cholesky(covs)
-        except np.linalg.LinAlgError:
-            raise SessionError(f"{where} 'covs' are not positive definite.") from None
-        return ModelRecord(priors, trans, means, covs, check_settings(self.settings, f"{where} 'settings'"))
+            arrays = check_params(self.priors, self.trans, self.means, self.covs, self.finals,
+                                  label=lambda name: f"{where} {name!r}")
+        except ValueError as exc:
+            raise SessionError(f"{exc}.") from None
+        *arrays, finals = arrays
+        return ModelRecord(*arrays, check_settings(self.settings, f"{where} 'settings'"), finals)
 
 
 @dataclass(eq=False)
@@ -386,61 +389,3 @@ class Session:
         """True when the session holds changes that no save or autosave has stored yet."""
         stored = self.store.token if self.store is not None else getattr(self, "_clean_token", None)
         return self.state_token() != stored
-
-
-def session_differences(a: Session, b: Session, *, atol: float = 0.0) -> list[str]:
-    """What differs between two sessions' contents; [] if equal.
-
-    Arrays are compared bit for bit, or with ``atol > 0`` as equal when no entry differs by more
-    than ``atol`` (in the array's units). Compares everything a file stores except
-    ``modified``/``app_version`` (rewritten on save).
-    """
-    out: list[str] = []
-
-    def arr(x: Any, y: Any, where: str) -> None:
-        if x is None or y is None:
-            if (x is None) != (y is None):
-                out.append(f"{where}: one is None")
-            return
-        x, y = np.asarray(x), np.asarray(y)
-        if x.dtype != y.dtype or x.shape != y.shape or (
-                x.tobytes() != y.tobytes() and not (atol > 0 and np.all(np.abs(x - y) <= atol))):
-            out.append(f"{where}: arrays differ ({x.dtype}{x.shape} vs {y.dtype}{y.shape})")
-
-    def amap(x: Mapping, y: Mapping, where: str) -> None:
-        if list(x) != list(y):
-            out.append(f"{where}: keys {list(x)} vs {list(y)}")
-            return
-        for k in x:
-            arr(x[k], y[k], f"{where}[{k!r}]")
-
-    for attr in ("robot", "notes", "created"):
-        if getattr(a, attr) != getattr(b, attr):
-            out.append(f"{attr}: {getattr(a, attr)!r} vs {getattr(b, attr)!r}")
-    amap(a.landmarks, b.landmarks, "landmarks")
-    if len(a.demonstrations) != len(b.demonstrations):
-        out.append(f"demonstrations: {len(a.demonstrations)} vs {len(b.demonstrations)}")
-    for i, (x, y) in enumerate(zip(a.demonstrations, b.demonstrations)):
-        for attr in ("name", "source", "enabled", "uid"):
-            if getattr(x, attr) != getattr(y, attr):
-                out.append(f"demonstration {i} {attr}: {getattr(x, attr)!r} vs {getattr(y, attr)!r}")
-        arr(x.t, y.t, f"demonstration {i} t")
-        for attr in ("poses", "joints", "landmarks"):
-            amap(getattr(x, attr), getattr(y, attr), f"demonstration {i} {attr}")
-    if list(a.models) != list(b.models):
-        out.append(f"models: {list(a.models)} vs {list(b.models)}")
-    for k in set(a.models) & set(b.models):
-        for attr in ("priors", "trans", "means", "covs"):
-            arr(getattr(a.models[k], attr), getattr(b.models[k], attr), f"model {k!r} {attr}")
-        if a.models[k].settings != b.models[k].settings:
-            out.append(f"model {k!r} settings differ")
-    if len(a.reproductions) != len(b.reproductions):
-        out.append(f"reproductions: {len(a.reproductions)} vs {len(b.reproductions)}")
-    for i, (x, y) in enumerate(zip(a.reproductions, b.reproductions)):
-        if x.name != y.name or x.settings != y.settings:
-            out.append(f"reproduction {i} name/settings differ")
-        arr(x.t, y.t, f"reproduction {i} t")
-        arr(x.x, y.x, f"reproduction {i} x")
-        arr(x.start, y.start, f"reproduction {i} start")
-        amap(x.joints, y.joints, f"reproduction {i} joints")
-    return out

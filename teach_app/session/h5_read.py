@@ -197,7 +197,11 @@ def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Bu
             arrays = {key: array(g, key, f"{where} '{key}'", budget, nd)
                       for key, nd in (("priors", 1), ("trans", 2), ("means", 2), ("covs", 3))}
             settings = load_json(text(g, "settings", f"{where} 'settings'", budget), f"{where} 'settings'", dict)
-            session.set_model(check_key(frame, "model frame"), ModelRecord(**arrays, settings=settings))
+            # Files before the finals dataset kept them in the settings (migrated here).
+            finals = settings.pop("finals", None)
+            if "finals" in g:
+                finals = array(g, "finals", f"{where} 'finals'", budget, 1)
+            session.set_model(check_key(frame, "model frame"), ModelRecord(**arrays, settings=settings, finals=finals))
     if "reproductions" in sections:
         rg = get(f, "reproductions", "group 'reproductions'", h5py.Group)
         keys = _numbered(rg, "group 'reproductions'")
