@@ -40,6 +40,10 @@ def limit_blas_threads(environ: MutableMapping[str, str] | None = None) -> None:
 #: The version, defined here only (pyproject.toml reads it; ``teach-app --version`` prints it).
 __version__ = "0.1.0"
 
+#: The robots one can teach (folders of robots/ whose rig.toml has effectors); the first is the
+#: default. Robota, HOAP-3's companion, has none.
+ROBOTS: tuple[str, ...] = ("wam", "hoap3")
+
 #: Names that moved to :mod:`teach_app.resources` (the data files are package data now).
 _MOVED = {"ROOT": "CHECKOUT", "ROBOTS_DIR": "ROBOTS_DIR", "SESSIONS_DIR": "SHIPPED_SESSIONS_DIR",
           "STATIC_DIR": "STATIC_DIR"}

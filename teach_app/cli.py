@@ -11,14 +11,14 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from teach_app import __version__, limit_blas_threads
+from teach_app import ROBOTS, __version__, limit_blas_threads
 from teach_app.resources import SHIPPED_SESSIONS_DIR, default_sessions_dir
 
 
 def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
     parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port moves to the next free one)")
-    parser.add_argument("--robot", choices=("wam", "hoap3"), default=None, help="robot to open (default: the session's)")
+    parser.add_argument("--robot", choices=ROBOTS, default=None, help="robot to open (default: the session's)")
     parser.add_argument("--session", default=None, help="session file (.h5) to open")
     parser.add_argument("--new", action="store_true", help="start with an empty session instead of the example")
     parser.add_argument("--sessions-dir", default=None,

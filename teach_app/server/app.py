@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from teach_app import ROBOTS
 from teach_app.robot import Rig, load_rig
 from teach_app.poses import pose_to_matrix
 from teach_app.recording import DemonstrationRecorder, Recording
@@ -33,7 +34,6 @@ from teach_app.server.scene import RigScene, set_pose, build_scene, draw_demonst
 from teach_app.server.store import SessionStore
 from teach_app.session import Session, SessionError
 
-ROBOTS = ("wam", "hoap3")
 
 
 class TeachingServer(Demonstrating):
@@ -42,7 +42,7 @@ class TeachingServer(Demonstrating):
     Args:
         host, port: where to listen; a busy port moves to the next free one (see :attr:`port`);
             ``port=0`` picks a free ephemeral port.
-        robot: "wam" or "hoap3"; default the session's robot, else "wam".
+        robot: one of :data:`teach_app.ROBOTS`; default the session's robot, else the first.
         session: a session file to open; default the robot's example session.
         new: start with an empty session instead of the example.
         sessions_dir: where sessions are saved, listed and autosaved (default the per-user folder,
@@ -90,7 +90,7 @@ class TeachingServer(Demonstrating):
                 raise SessionError(f"{session} is a {opened.robot} session, not {robot}; drop --robot or "
                                    "pick a session of that robot.")
         else:
-            opened = self.store.initial(robot or "wam", new=self.new)
+            opened = self.store.initial(robot or ROBOTS[0], new=self.new)
         from teach_app.server.panels import default_panels  # Panels import the app's module.
 
         self.panels = [cls(self) for cls in default_panels()]

@@ -9,7 +9,7 @@ import viser
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
-from teach_app.server.app import ROBOTS
+from teach_app import ROBOTS
 
 
 class TeachPanel:
