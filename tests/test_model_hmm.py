@@ -314,6 +314,40 @@ def test_bic_sweep_takes_a_single_array_and_rejects_empty_input():
         select_n_states([], [1, 2])
 
 
+def test_bic_sweep_hooks_report_reuse_fits_and_cancel():
+    demos = reaching(2, seed=6)
+    iterations, done = [], {}
+    best, scores = select_n_states(demos, [1, 2, 3], on_iteration=lambda k, i, ll: iterations.append((k, i, ll)),
+                                   on_fit=lambda k, model, bic: done.__setitem__(k, (model, bic)))
+    assert list(done) == [1, 2, 3] and scores == {k: bic for k, (_, bic) in done.items()}
+    assert [i for k, i, _ in iterations if k == 3] == list(range(1, done[3][0].n_iter_ + 1))
+    assert all(np.isfinite(ll) for *_, ll in iterations)
+    # A K fitted before is taken as it is (not fitted nor reported again); a failed one stays out.
+    again = {}
+    best2, scores2 = select_n_states(demos, [1, 2, 3], fitted={2: done[2], 3: ("too few samples", float("nan"))},
+                                     on_fit=lambda k, model, bic: again.__setitem__(k, model))
+    assert list(again) == [1] and scores2 == {1: scores[1], 2: scores[2]}
+    assert best2 is (done[2][0] if scores[2] < scores[1] else again[1])
+
+    class Stop(Exception):
+        pass
+
+    def cancel():
+        if len(iterations) >= 3:
+            raise Stop
+    iterations.clear()
+    with pytest.raises(Stop):
+        select_n_states(demos, [2, 3], on_iteration=lambda k, i, ll: iterations.append(i), cancel=cancel)
+    assert iterations == [1, 2, 3]
+
+
+def test_from_params_rejects_asymmetric_covariances():
+    params = _params()
+    params["covs"][2, 0, 1] += 0.5
+    with pytest.raises(ValueError, match="covs are not symmetric"):
+        HMM.from_params(**params)
+
+
 @pytest.mark.parametrize("method", ["score", "posteriors", "bic", "em_step"])
 def test_unfitted_model_says_to_fit_it_first(method):
     demos = reaching(2, seed=8)

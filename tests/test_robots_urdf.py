@@ -221,3 +221,12 @@ def test_all_urdfs_load_in_viser_without_mesh_files() -> None:
                 handle.update_cfg(np.zeros(len(urdf.actuated_joint_names)))
     finally:
         server.stop()
+
+
+def test_the_robots_one_can_teach_are_the_rigs_with_effectors() -> None:
+    import tomllib
+
+    from teach_app import ROBOTS as TEACHABLE
+
+    with_effectors = {p.parent.name for p in ROBOTS_DIR.glob("*/rig.toml") if tomllib.loads(p.read_text()).get("effectors")}
+    assert set(TEACHABLE) == with_effectors and len(TEACHABLE) == len(set(TEACHABLE)) and TEACHABLE[0] == "wam"

@@ -136,6 +136,34 @@ def test_models_and_reproductions_are_validated(session):
         Session.new("wam").add_reproduction(Reproduction("r", r.t, r.x, {"elbow9": r.t}))
 
 
+def test_finals_are_a_dataset_and_files_with_finals_in_the_settings_migrate(tmp_path, session):
+    from teach_app.session import seal_file
+
+    frame, m = next(iter(session.models.items()))
+    finals = np.arange(1.0, len(m.priors) + 1) / np.arange(1.0, len(m.priors) + 1).sum()
+    s = Session.new("wam")
+    s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs, {"n_states": 6}, finals))
+    with pytest.raises(SessionError, match=f"model {frame!r} 'finals' has shape"):
+        s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs, {}, finals[:-1]))
+    path = save_session(s, tmp_path / "s.h5")
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f[f"models/{frame}/finals"][()], finals)
+        assert json.loads(f[f"models/{frame}/settings"][()]) == {"n_states": 6}
+    np.testing.assert_array_equal(load_session(path).models[frame].finals, finals)
+    # A file of before: the finals in the settings JSON, no dataset.
+    with h5py.File(path, "r+") as f:
+        del f[f"models/{frame}/finals"], f[f"models/{frame}/settings"]
+        f.create_dataset(f"models/{frame}/settings", data=json.dumps({"n_states": 6, "finals": finals.tolist()}),
+                         dtype=h5py.string_dtype())
+    seal_file(path)
+    old = load_session(path).models[frame]
+    np.testing.assert_array_equal(old.finals, finals)
+    assert old.settings == {"n_states": 6}
+    assert load_session(save_session(Session.new("wam"), tmp_path / "empty.h5")).models == {}
+    s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs))  # no finals: none stored
+    assert load_session(save_session(s, tmp_path / "none.h5")).models[frame].finals is None
+
+
 def test_demonstration_in_frame_matches_matrices(session):
     demo = session.demonstrations[2]
     rel = demonstration_in_frame(demo, "racket", "ball")
