@@ -24,6 +24,16 @@ if TYPE_CHECKING:
     from teach_app.server.reproduction import Played
     from teach_app.session import Session
 
+def __getattr__(name: str):
+    # ``teach_app.commands.fit_session`` is the fit's own function, imported when first asked
+    # for (it needs scipy; building the command line must not).
+    if name == "fit_session":
+        from teach_app.learning.fitting import fit_session
+
+        return fit_session
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 #: The fit's settings (:attr:`teach_app.learning.fitting.FitResult.settings`) a stored model needs for a
 #: reproduction; an orientation model (6 position dims) also needs "reference", and the default
 #: number of steps "n_samples" and "demonstrations".
