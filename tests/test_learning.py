@@ -269,6 +269,8 @@ def test_learner_fits_with_bic(learner_and_events):
     back = FitResult.from_record(frame, stored)
     assert back.bic == result.bic and back.log_likelihoods == result.log_likelihoods
     np.testing.assert_array_equal(back.finals, result.finals)
+    np.testing.assert_array_equal(back.ends, result.ends)  # the reproduction's goal (HMM.ends)
+    np.testing.assert_array_equal(back.model().ends, result.ends)
     np.testing.assert_array_equal(back.covs, result.covs)
 
 

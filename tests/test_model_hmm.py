@@ -392,3 +392,26 @@ def test_from_params_blames_the_given_covariance_not_the_data():
     assert "degenerate" not in str(err.value) and "demonstrations" not in str(err.value)
     model = HMM.from_params(**_params())  # the same parameters, positive definite, are accepted
     assert model.covs.shape == (3, 2, 2) and model.priors.shape == (3,)
+
+
+def test_ends_are_where_the_demonstrations_end_and_travel_with_a_frame():
+    from teach_app.model import TaskFrame
+
+    demos = reaching(4, seed=11)
+    model = HMM(8).fit(demos)
+    last = np.array([d[-1] for d in demos])
+    gamma = np.array([g[-1] for g in model.posteriors(demos)])  # (M, K) at the last samples
+    # Per state, the last samples weighted by the posterior there (one E-step later than the
+    # fit's, so to the convergence tolerance); the state's mean where none ended.
+    ended = gamma.sum(0) > 1e-3
+    np.testing.assert_allclose(model.ends[ended], (gamma.T @ last)[ended] / gamma.sum(0)[ended, None], atol=1e-5)
+    final = int(np.argmax(model.finals))
+    np.testing.assert_allclose(model.ends[final], last.mean(0), atol=1e-6)  # every reach ends at the origin
+    assert np.linalg.norm(model.means[final, :2] - last.mean(0)[:2]) > 1e-3   # where the state's mean is not
+    frame = TaskFrame(np.array([1.0, 2.0]), np.array([[0.0, -1.0], [1.0, 0.0]]))
+    world = frame.model_to_world(model, [0, 1], [2, 3])
+    np.testing.assert_allclose(world.ends[:, :2], frame.to_world(model.ends[:, :2]), atol=1e-12)
+    np.testing.assert_allclose(world.ends[:, 2:], model.ends[:, 2:] @ frame.rotation.T, atol=1e-12)
+    with pytest.raises(ValueError, match="ends has shape"):
+        HMM.from_params(model.priors, model.trans, model.means, model.covs, ends=model.ends[:, :2])
+    assert HMM.from_params(model.priors, model.trans, model.means, model.covs).ends is None

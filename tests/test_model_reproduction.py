@@ -66,17 +66,21 @@ def test_the_one_start_loop_computes_what_the_batched_step_does(reach_model, for
     assert rep._lean is not None and (rep._to_goal is not None) == start_offset
     sd = np.sqrt(np.diagonal(model.covs, axis1=1, axis2=2))[:, :2].max(0)
     starts = [demos[0][0, :2] * scale, demos[2][0, :2] * scale + 2 * sd, model.means[:, :2].max(0) + 100 * sd]
-    for x0 in starts:
+    for i, x0 in enumerate(starts):
         push = {120: np.array([0.05, -0.05]) * scale}
+        # The far start's path amplifies rounding, ~1.8x per step for a few steps where the
+        # steep gain ramp (control.GAIN_REACH) meets the forward variable switching states
+        # (its first ~60 steps agree to 1e-13): 1000x the tolerance there.
+        at = tol * (1000.0 if i == 2 else 1.0)
         one = rep.rollout(x0, 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
         ref = rep.rollout(x0[None], 300, dx0=np.array([0.1, 0.0]) * scale, perturb=push)
         # From 100 sd away the start offset is let go at the fastest allowed rate, at speeds
         # ~10x the demonstrations': compare dx relative to its size there.
         # (beta = 1: the sharper forward variable amplifies rounding; tol 10 -> 1e-8.)
-        np.testing.assert_allclose(one.x, ref.x[0], rtol=0, atol=tol * 1e-9 * scale)
-        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=tol * 1e-7, atol=tol * 1e-8 * scale)
-        np.testing.assert_allclose(one.h, ref.h[0], rtol=0, atol=tol * 1e-9)
-        np.testing.assert_allclose(one.kp, ref.kp[0], rtol=tol * 1e-9, atol=tol * 1e-6)
+        np.testing.assert_allclose(one.x, ref.x[0], rtol=0, atol=at * 1e-9 * scale)
+        np.testing.assert_allclose(one.dx, ref.dx[0], rtol=at * 1e-7, atol=at * 1e-8 * scale)
+        np.testing.assert_allclose(one.h, ref.h[0], rtol=0, atol=at * 1e-9)
+        np.testing.assert_allclose(one.kp, ref.kp[0], rtol=at * 1e-9, atol=at * 1e-6)
     assert Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **PAPER)._lean is None
 
 
@@ -167,7 +171,10 @@ def test_a_start_offset_is_carried_and_let_go_at_the_goal(reach_model):
     shifted = x0 + 0.03 * across
     ref = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT).rollout(x0, 300)
     for start_offset in (True, False):
-        rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, start_offset=start_offset)
+        # Without the offset, the paper's gain shape (the default one leaves an error within two
+        # standard deviations of the states alone, so the offset would linger for other reasons).
+        gain = None if start_offset else "paper"
+        rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, start_offset=start_offset, gain=gain)
         ro = rep.rollout(shifted, 300)
         middle = np.median((ro.x[50:100] - ref.x[50:100]) @ across)
         assert np.linalg.norm(ro.x[-1] - goal) < 0.02, start_offset
@@ -304,3 +311,69 @@ def test_the_gain_follows_the_frame_that_explains_the_position_worst(landmarks):
     _, b_max = landmark_errors(models[12], inside[:5], {})
     _, b_min = landmark_errors(models[12], inside[:5], {"frame_gain": "min"})
     assert b_max.max() < b_min.min(), (b_max, b_min)
+
+
+def test_the_default_ends_on_where_the_demonstrations_ended_even_after_a_push():
+    """The goal attractor (docs/peers.md): pushed 5 cm across the path mid-motion, the default
+    comes back within 1 cm of the demonstrations in under 0.3 s and ends on their end; without
+    the attractor it settles beside it (HMM-GMR has no convergence guarantee)."""
+    from scipy.spatial import cKDTree
+
+    demos = reaching(4, seed=11)
+    model = select_n_states(demos, range(2, 13))[0]
+    goal = np.mean([d[-1, :2] for d in demos], 0)
+    x0 = demos[0][0, :2]
+    tangent = demos[0][90, :2] - demos[0][88, :2]
+    push = {90: 0.05 * np.array([-tangent[1], tangent[0]]) / np.linalg.norm(tangent)}
+    tree = cKDTree(np.concatenate([d[:, :2] for d in demos]))
+    ends = {}
+    for name, kwargs in (("default", {}), ("no attractor", {"goal_attractor": False})):
+        ro = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, **kwargs).rollout(x0, 400, perturb=push)
+        ends[name] = np.linalg.norm(ro.x[-1] - goal)
+        if name == "default":
+            back = np.flatnonzero(tree.query(ro.x[90:])[0] < 0.01)
+            assert len(back) and back[0] * DT < 0.3, back[:3]
+    assert ends["default"] < 1e-6 and ends["no attractor"] > 2e-3, ends
+
+
+def test_without_learned_ends_the_goal_is_the_final_states_rest_point(reach_model):
+    from teach_app.model._goal import state_goals
+    from teach_app.model.gaussian import regression
+
+    demos, model = reach_model
+    bare = HMM.from_params(model.priors, model.trans, model.means, model.covs, finals=model.finals)
+    rest = regression(model.means, model.covs, [2, 3], [0, 1])[1]   # E[x | dx = 0] per state
+    np.testing.assert_allclose(state_goals(bare, [0, 1], [2, 3]), rest, atol=1e-15)
+    np.testing.assert_allclose(state_goals(model, [0, 1], [2, 3]), model.ends[:, :2], atol=1e-15)
+    final = int(np.argmax(model.finals))
+    end = Reproducer(bare, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT).rollout(demos[0][0, :2], 400).x[-1]
+    assert np.linalg.norm(end - rest[final]) < 1e-6
+
+
+def test_the_default_gain_leaves_the_demonstrations_spread_alone(reach_model):
+    """kP = kp_max clip((L_max - 2 - L(x)) / (0.25 (L_max - L_min)), 0, 1), L_min over the box of
+    the states' centres: zero within two standard deviations of the best state, by hand."""
+    from teach_app.model import control
+    from teach_app.model.gaussian import log_density
+
+    demos, model = reach_model
+    pos = [0, 1]
+    mu, cov = model.means[:, pos], model.covs[:, pos][:, :, pos]
+    # (Without the start offset, which moves the point the densities see.)
+    rep = Reproducer(model, pos_dims=pos, vel_dims=[2, 3], dt=DT, start_offset=False)
+    bank = rep._banks[0]
+    corners = np.array([[mu[:, 0].min(), mu[:, 1].min()], [mu[:, 0].max(), mu[:, 1].max()],
+                        [mu[:, 0].min(), mu[:, 1].max()], [mu[:, 0].max(), mu[:, 1].min()]])
+    l_max = log_density(mu[:, None], mu, cov).diagonal().max()
+    assert np.isclose(bank.l_max, l_max, rtol=1e-12)
+    assert bank.l_min <= log_density(corners, mu, cov).max(1).min() + 1e-9
+    push = {60: np.array([0.04, -0.04])}
+    for ro in (rep.rollout(demos[1][0, :2], 200, perturb=push),
+               rep.rollout(demos[1][0, :2][None], 200, perturb=push)):   # the lean and the batched paths
+        x, kp = np.atleast_3d(ro.x.reshape(-1, 201, 2))[0], ro.kp.reshape(-1, 201)[0]
+        like = log_density(x, mu, cov).max(1)
+        want = rep.kp_max * np.clip((l_max - control.GAIN_MARGIN - like) / (control.GAIN_REACH * (l_max - bank.l_min)), 0, 1)
+        np.testing.assert_allclose(kp[:200], want[:200], rtol=1e-9, atol=1e-9 * rep.kp_max)
+        assert np.any(kp == 0) and kp[61] > 0.01 * rep.kp_max   # off after the push, on the data before
+    paper = Reproducer(model, pos_dims=pos, vel_dims=[2, 3], dt=DT, gain="paper")._banks[0]
+    assert paper.l_top == paper.l_max and paper.l_min < bank.l_min

@@ -3,7 +3,7 @@
 Variants of our reproduction that differ in one thing from the defaults — the number of
 states (the model selection), the controller's position gain (``kp_max``, and the workspace
 box whose worst log-likelihood ``L_min`` scales the adaptive gain), no position loop at all
-(the velocity field alone), the goal attractor — measured on the LASA protocol and on the
+(the velocity field alone), the gain's shape, the goal attractor — measured on the LASA protocol and on the
 5 cm pushes, next to movement_primitives' DMP. Nothing here changes a default.
 """
 
@@ -32,7 +32,9 @@ VARIANTS: dict[str, Variant] = {
     "kp_max = 0 (the velocity field alone)": (12, lambda dt, pos: {"kp_max": 0.0}),
     "kp_max = 0.25 / dt^2": (12, lambda dt, pos: {"kp_max": 0.25 / dt**2}),
     "workspace = the training positions' box": (12, lambda dt, pos: {"workspace": (pos.min(0), pos.max(0))}),
-    "goal attractor": (12, lambda dt, pos: {"goal_attractor": True}),
+    "without the goal attractor": (12, lambda dt, pos: {"goal_attractor": False}),
+    "the paper's gain shape and box": (12, lambda dt, pos: {"gain": "paper"}),
+    "neither (the defaults before issue 17)": (12, lambda dt, pos: {"goal_attractor": False, "gain": "paper"}),
 }
 
 
@@ -94,7 +96,8 @@ def pushes(demos: Sequence[np.ndarray], size: float = 0.05) -> list[dict]:
     n = 2 * int(np.mean([len(d) for d in demos]))
     rows = []
     for variant in ("defaults (K = 12)", "kp_max = 0.25 / dt^2", "workspace = the training positions' box",
-                    "goal attractor"):
+                    "without the goal attractor", "the paper's gain shape and box",
+                    "neither (the defaults before issue 17)"):
         peer = Ours(model, DT, **VARIANTS[variant][1](DT, pos))
         ro = peer.reproducer.rollout(starts, n, perturb=table)
         first, _ = recovery(path.distance(ro.x), at, DT)

@@ -27,7 +27,8 @@ VARIANTS: dict[str, dict] = {
     "paper, emission weight 0.03": {**PAPER, "emission_weight": 0.03},
     "defaults, emission weight 1": {"emission_weight": 1.0},
     "defaults without forward pull": {"forward_pull": False},
-    "defaults + goal attractor": {"goal_attractor": True},
+    "defaults without goal attractor": {"goal_attractor": False},
+    "defaults with the paper's gain": {"gain": "paper"},
     "basic controller": {"controller": "basic"},
 }
 FAIL_UNITS = 5.0  # a reproduction ending further than this (mm) from the target failed

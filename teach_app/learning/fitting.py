@@ -63,6 +63,7 @@ class FitResult:
     means = _learned("means", "``(K, D)`` state means")
     covs = _learned("covs", "``(K, D, D)`` state covariances")
     finals = _learned("finals", "``(K,)`` where the demonstrations end")
+    ends = _learned("ends", "``(K, D)`` where the demonstrations ended per state (the reproduction's goal)")
 
     @property
     def ok(self) -> bool:

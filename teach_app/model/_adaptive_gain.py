@@ -2,7 +2,18 @@
 
 The gain is ``kP = kp_max * fraction``, the fraction growing from 0 where a state explains the
 position best to 1 where the model explains it worst: it follows the log-likelihood
-``L(x) = max_k log N(x; mu_k^x, Sigma_k^x)`` within its range over the workspace.
+``L(x) = max_k log N(x; mu_k^x, Sigma_k^x)`` within its range over the workspace, as
+``clip((L_top - L(x)) / R, 0, 1)``. Two shapes (``Reproducer(gain=...)``):
+
+- "paper": ``L_top = L_max``, ``R = L_max - L_min``, W the demonstrations' box (the states'
+  2-sigma boxes) enlarged by half per axis;
+- "margin" (the default with one model, docs/peers.md): ``L_top = L_max - GAIN_MARGIN`` (no
+  pull within two standard deviations of the best state: the demonstrations' own spread is
+  not an error), ``R = GAIN_REACH (L_max - L_min)``, W the box of the states' centres (the
+  region the demonstrations cover). The paper's form made the gain 0.3 % of ``kp_max`` half a
+  second after a 5 cm push (13 of 24 pushed reaches never came back within 1 cm).
+
+Both cost the same per step: ``L_top`` and ``1 / R`` are two constants of the bank.
 """
 
 from __future__ import annotations
@@ -12,16 +23,29 @@ import numpy as np
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky
 from teach_app.model.hmm import HMM
 
+#: The default shape with one model. With landmark frames each frame keeps "paper" (measured:
+#: the margin gain passes A up to 3.2 cm off in the first 5 layouts of ``bench fidelity``,
+#: against 1.2 cm).
+GAIN = "margin"
+#: 2 nats: a position two standard deviations from the best state's centre.
+GAIN_MARGIN = 2.0
+#: A quarter: the measured balance of LASA's shapes (a weak pull near the data) and a push's
+#: recovery (a strong one off it); docs/peers.md has the variants.
+GAIN_REACH = 0.25
+
 
 def log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarray, np.ndarray] | None,
-                         n_samples: int = 4096) -> tuple[float, float]:
+                         gain: str = GAIN, n_samples: int = 4096) -> tuple[float, float]:
     """``(L_min, L_max)`` of L(x) = max_k log N(x; mu_k^x, Sigma_k^x): L_max at the best state's
-    centre, L_min over the workspace box (corners plus a seeded uniform sample)."""
+    centre, L_min over the workspace box (corners plus a seeded uniform sample); by default the
+    box of ``gain``'s shape (see the module's docstring)."""
     mu = model.means[:, pos]
     cov = model.covs[:, pos][:, :, pos]
     prec, log_det = precision_cholesky(cov)
     log_norm = log_det - 0.5 * len(pos) * LOG_2PI
-    if workspace is None:
+    if workspace is None and gain == "margin":
+        lo, hi = mu.min(0), mu.max(0)
+    elif workspace is None:
         # The demonstrations' box, approximated by the states' 2-sigma boxes, enlarged by half
         # its size per axis (docs/method.md section 3).
         sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
@@ -38,8 +62,8 @@ def log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarray
     return float(like.min()), float(log_norm.max())
 
 
-def gain_fraction(l_max: float, inv_range: float, like: np.ndarray) -> np.ndarray:
-    """``(L_max - L(x)) / (L_max - L_min)`` clipped to [0, 1] for ``like = L(x) (B,)``, with
-    ``inv_range = 1 / (L_max - L_min)``: 0 on a state's centre, 1 far away."""
-    fraction = (l_max - like) * inv_range
+def gain_fraction(l_top: float, inv_range: float, like: np.ndarray) -> np.ndarray:
+    """``(L_top - L(x)) / R`` clipped to [0, 1] for ``like = L(x) (B,)``, with
+    ``inv_range = 1 / R``: 0 on a state's centre, 1 far away."""
+    fraction = (l_top - like) * inv_range
     return np.minimum(np.maximum(fraction, 0.0, out=fraction), 1.0, out=fraction)

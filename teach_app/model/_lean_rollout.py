@@ -10,7 +10,7 @@ about a dozen calls per step:
   every state, the whitened position ``z_k = L_k^T (x - s delta - mu_k)`` (whose squared norm is
   the position log-density), the state's velocity estimate ``E[dx | x - s delta]``, its centre,
   its distance to the goal, and ``(x - s delta) . delta``. The ``delta`` rows of that matrix
-  are always zero (the offset enters through the ``s`` row and the ``mu . delta`` column):
+  are always zero (the offset enters through the ``s`` row and the ``target . delta`` column):
   they exist only because the matmul's input ``[x, delta, 1, s]`` is a view of the step's one
   buffer, in which ``delta`` sits between ``x`` and the constant for the controller's update;
 - one matmul sums the weighted squared norms per state, with the log-normaliser;
@@ -44,8 +44,8 @@ _SUM_RANGE = 1e6
 class LeanLayout:
     """A state bank rearranged for :func:`rollout_one`; columns of ``w (2P + 2, C)``:
 
-    ``[z_1 .. z_K (K P) | 1 | (x - s delta) . delta | per state: to_goal, 1, mu . delta,
-    E[dx | x] (P), mu (P)]``, rows ``[x (P), delta (P), 1, s]``; the rows and columns that
+    ``[z_1 .. z_K (K P) | 1 | (x - s delta) . delta | per state: to_goal, 1, target . delta,
+    E[dx | x] (P), target (P)]`` (``target`` the state's position target, ``bank.target_x``), rows ``[x (P), delta (P), 1, s]``; the rows and columns that
     depend on the start offset ``delta`` are filled per rollout by :func:`_with_offset`. The
     ``delta`` rows ``p .. 2p`` are always zero: they exist only because the input
     ``[x, delta, 1, s]`` is a view of :func:`rollout_one`'s buffer, where ``delta`` lies between
@@ -60,11 +60,11 @@ class LeanLayout:
     s: np.ndarray
     priors: np.ndarray
     trans: np.ndarray
-    mu_x: np.ndarray
+    target_x: np.ndarray
     n_states: int
     n_pos: int
     beta: float
-    l_max: float
+    l_top: float  # the gain is 0 above this log-density (bank.l_top)
     inv_range: float
 
     @property
@@ -89,14 +89,14 @@ def lean_layout(bank, to_goal: np.ndarray | None = None) -> LeanLayout:
     tail[one, :, 1] = 1.0
     tail[:p, :, 3:p + 3] = w_x[:, :, 1]
     tail[one, :, 3:p + 3] = c_x[:, 1]
-    tail[one, :, p + 3:] = bank.mu_x
+    tail[one, :, p + 3:] = bank.target_x  # the position target
     w[:, zp + 1:] = tail.reshape(2 * p + 2, -1)
     beta = bank.emission_weight
     s = np.zeros((zp, k))
     s[np.arange(zp - 1), np.repeat(np.arange(k), p)] = -0.5 * beta
     s[zp - 1] = beta * bank.log_norm
-    return LeanLayout(w=w, s=s, priors=bank.priors_floored, trans=bank.trans_floored, mu_x=bank.mu_x.copy(),
-                      n_states=k, n_pos=p, beta=beta, l_max=bank.l_max, inv_range=bank.inv_range)
+    return LeanLayout(w=w, s=s, priors=bank.priors_floored, trans=bank.trans_floored, target_x=bank.target_x.copy(),
+                      n_states=k, n_pos=p, beta=beta, l_top=bank.l_top, inv_range=bank.inv_range)
 
 
 def _with_offset(lay: LeanLayout, delta: np.ndarray) -> np.ndarray:
@@ -105,7 +105,7 @@ def _with_offset(lay: LeanLayout, delta: np.ndarray) -> np.ndarray:
     w = lay.w.copy()
     w[:p, zp] = delta
     tail = w[:, zp + 1:].reshape(2 * p + 2, k, 2 * p + 3)
-    tail[2 * p, :, 2] = lay.mu_x @ delta
+    tail[2 * p, :, 2] = lay.target_x @ delta
     # GMR sees x - s delta: the share's row is minus delta through the position rows.
     w[2 * p + 1] = -delta @ w[:p]
     return w
@@ -145,7 +145,7 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
     kps = [0.0] * (n_steps + 1)
     coef = np.empty((2, 4))
     s_mat, trans, beta = lay.s, lay.trans, lay.beta
-    l_max, inv_range = lay.l_max, lay.inv_range
+    l_top, inv_range = lay.l_top, lay.inv_range
     ref2 = None if speed_ref is None else speed_ref * speed_ref
     # Every intermediate has its buffer, every view of one is taken once, and np.dot(out=)
     # is used for its lower overhead than matmul's on vectors this small (positional `out`:
@@ -174,7 +174,7 @@ def rollout_one(lay: LeanLayout, x0: np.ndarray, dx0: np.ndarray, n_steps: int, 
         h *= exp(log_n, log_n)
         dot(h, tail, head)
         to_go, total, pd = buf[:3].tolist()
-        fraction = min(max((l_max - top / beta) * inv_range, 0.0), 1.0)
+        fraction = min(max((l_top - top / beta) * inv_range, 0.0), 1.0)
         kp = kp_max * fraction
         kps[t] = kp
         if not 1.0 / _SUM_RANGE < total < _SUM_RANGE:

@@ -17,14 +17,16 @@ import numpy as np
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
 from teach_app.model.hmm import HMM
-from teach_app.model._adaptive_gain import gain_fraction, log_likelihood_range
+from teach_app.model._adaptive_gain import GAIN, GAIN_MARGIN, GAIN_REACH, gain_fraction, log_likelihood_range
+from teach_app.model._goal import goal_attractor as _goal_attractor
 from teach_app.model._lean_rollout import lean_layout, rollout_one
 from teach_app.model._rollout_inputs import rollout_inputs
 from teach_app.model._start_offset import StartFrame, goal_distances
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
 PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0,
-         "forward_pull": False, "start_offset": False, "frame_gain": "min"}
+         "forward_pull": False, "start_offset": False, "frame_gain": "min", "goal_attractor": False,
+         "gain": "paper"}
 
 #: Default exponent on the position densities in the forward variable, chosen by measurement
 #: (docs/method.md section 3; numbers in docs/benchmarks.md): with one model (positions seen
@@ -40,6 +42,13 @@ FRAME_GAIN = "max"
 
 #: Default of ``forward_pull`` (docs/method.md section 3; numbers in docs/benchmarks.md).
 FORWARD_PULL = True
+
+#: Default of ``goal_attractor`` with one model (docs/peers.md): HMM-GMR has no convergence
+#: guarantee, and without it a reproduction settles beside the goal (0.6 cm on the reaching
+#: task). Not with landmark frames: there a frame in which the demonstrations ended in
+#: varying places would pull towards their average (measured: 4 cm off B on one layout of
+#: ``bench fidelity``, against 0.7 cm worst without), and the fusion already stops on B.
+GOAL_ATTRACTOR = True
 
 #: Added to the predicted state distribution so that a start point far from every state's
 #: successors still gets finite, normalisable weights (it then falls back to plain GMR).
@@ -69,12 +78,14 @@ class _StateBank:
     c_x: np.ndarray           # (K * 2P,)
     w_dx: np.ndarray          # (P, K * P): position-given-velocity regression^T
     c_dx: np.ndarray          # (K * P,)
-    mu_x: np.ndarray          # (K, P)
+    mu_x: np.ndarray          # (K, P) the position densities' centres
+    target_x: np.ndarray      # (K, P) the position target per state: mu_x, or the goal where motions end
     cov_dx: np.ndarray        # (K, P, P) Cov[dx | x] per state
     cov_x: np.ndarray         # (K, P, P) Cov[x | dx] per state
     l_max: float              # best log-density the model can give a position
     l_min: float              # worst over the workspace
-    inv_range: float          # 1 / (l_max - l_min)
+    l_top: float              # the gain is 0 above this log-density: l_max (paper), less a margin
+    inv_range: float          # 1 / the log-density span over which the gain rises to kp_max
     emission_weight: float = 1.0  # exponent on the position densities in the forward variable
     # With the prediction floor: h (A + f) = h A + f for a normalised h, so the floor comes
     # with the product.
@@ -87,15 +98,15 @@ class _StateBank:
 
     @classmethod
     def build(cls, model: HMM, pos: list[int], vel: list[int], l_range: tuple[float, float],
-              emission_weight: float = 1.0, attractor_dt: float | None = None) -> _StateBank:
+              emission_weight: float = 1.0, attractor_dt: float | None = None, *, gain: str = GAIN) -> _StateBank:
         k, p = len(model.means), len(pos)
         mu_x = model.means[:, pos]
         prec, log_det = precision_cholesky(model.covs[:, pos][:, :, pos])
         a_v, b_v, cov_dx = regression(model.means, model.covs, pos, vel)
         finals = getattr(model, "finals", None)
-        if attractor_dt is not None and finals is not None:
-            a_v, b_v, cov_dx = _goal_attractor(a_v, b_v, cov_dx, mu_x, model.covs[:, pos][:, :, pos], finals,
-                                               np.diag(model.trans), attractor_dt)
+        target_x = mu_x
+        if attractor_dt is not None and finals is not None and np.max(finals) > 0:
+            a_v, b_v, cov_dx, target_x = _goal_attractor(model, pos, vel, a_v, b_v, cov_dx, finals, attractor_dt)
         a_x, b_x, cov_x = regression(model.means, model.covs, vel, pos)
         w_x = np.concatenate([prec, np.swapaxes(a_v, 1, 2)], axis=2)           # (K, P, 2P)
         c_x = np.concatenate([-np.einsum("kp,kpq->kq", mu_x, prec), b_v], axis=1)  # (K, 2P)
@@ -104,8 +115,9 @@ class _StateBank:
             log_norm=log_det - 0.5 * p * LOG_2PI,
             w_x=np.ascontiguousarray(w_x.transpose(1, 0, 2).reshape(p, k * 2 * p)), c_x=c_x.reshape(-1),
             w_dx=np.ascontiguousarray(np.swapaxes(a_x, 1, 2).transpose(1, 0, 2).reshape(p, k * p)),
-            c_dx=b_x.reshape(-1), mu_x=mu_x, cov_dx=cov_dx, cov_x=cov_x,
-            l_max=l_range[1], l_min=l_range[0], inv_range=1.0 / max(l_range[1] - l_range[0], 1e-12),
+            c_dx=b_x.reshape(-1), mu_x=mu_x, target_x=np.ascontiguousarray(target_x), cov_dx=cov_dx, cov_x=cov_x,
+            l_max=l_range[1], l_min=l_range[0], l_top=l_range[1] - (GAIN_MARGIN if gain == "margin" else 0.0),
+            inv_range=1.0 / max((l_range[1] - l_range[0]) * (GAIN_REACH if gain == "margin" else 1.0), 1e-12),
             emission_weight=emission_weight)
 
     def weights(self, x: np.ndarray, h_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -172,22 +184,38 @@ class Reproducer:
         position minus the remaining offset; the frame's own velocity is added.
     frame_gain : (landmark frames) the gain follows the frame that explains the position worst
         ("max", default) or best ("min").
-    goal_attractor : make the states where the demonstrations end (``HMM.finals``) stable
-        attractors at their centre (docs/method.md section 3's "last state as an attractor").
-    workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain.
+    goal_attractor : in the states where the demonstrations end (``HMM.finals``), the velocity
+        field and the position target become a stable attractor on the goal, where the
+        demonstrations ended (``HMM.ends``; for a model without them, the state's position
+        given zero velocity), so the reproduction ends on the end of the chain the forward
+        variable follows; motion alternatives keep their own goals (docs/method.md section 3's
+        "last state as an attractor"). Default (None): :data:`GOAL_ATTRACTOR` with one model,
+        off when landmark frames are fused.
+    gain : the adaptive position gain's shape, ``kP(x) = kp_max clip((L_top - L(x)) / R, 0, 1)``:
+        "margin" or "paper" (``L_top = L_max``, ``R = L_max - L_min``; see
+        ``model/_adaptive_gain.py``). Default (None): "margin" with one model, "paper" per frame
+        when landmark frames are fused (each frame sees positions off its demonstrations
+        wherever it does not constrain the motion, so a frame's margin gain would pull towards
+        states the motion has no reason to visit).
+    workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain (default: the
+        box of the states' centres with ``gain="margin"``, the paper's box with "paper").
     """
 
     def __init__(self, model: HMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
                  controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
                  kv: float | None = None, position_target: str = "mean",
-                 emission_weight: float | None = None, goal_attractor: bool = False,
+                 emission_weight: float | None = None, goal_attractor: bool | None = None,
                  forward_pull: bool = FORWARD_PULL, start_offset: bool = START_OFFSET,
                  frame_gain: str = FRAME_GAIN,
-                 workspace: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 workspace: tuple[np.ndarray, np.ndarray] | None = None, gain: str | None = None) -> None:
         if controller not in ("extended", "basic"):
             raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
         if position_target not in ("conditional", "mean"):
             raise ValueError(f"position_target must be 'conditional' or 'mean', got {position_target!r}")
+        if gain is None:
+            gain = GAIN if isinstance(model, HMM) or len(model) == 1 else "paper"
+        if gain not in ("margin", "paper"):
+            raise ValueError(f"gain must be 'margin' or 'paper', got {gain!r}")
         if frame_gain not in ("max", "min"):
             raise ValueError(f"frame_gain must be 'max' or 'min', got {frame_gain!r}")
         if not dt > 0:
@@ -213,14 +241,17 @@ class Reproducer:
         if not 0.0 < emission_weight <= 1.0:
             raise ValueError(f"emission_weight must be in (0, 1], got {emission_weight}")
         self.emission_weight = float(emission_weight)
+        if goal_attractor is None:
+            goal_attractor = GOAL_ATTRACTOR and len(models) == 1
+        self.goal_attractor, self.gain = bool(goal_attractor), gain
         self.forward_pull = bool(forward_pull)
         self.start_offset, self.frame_gain = bool(start_offset), frame_gain
         self.kp_max = self._default_kp_max() if kp_max is None else float(kp_max)
         self._banks = [
             _StateBank.build(self.frames[name].model_to_world(m, self.pos_dims, self.vel_dims),
                              self.pos_dims, self.vel_dims,
-                             log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None),
-                             self.emission_weight, self.dt if goal_attractor else None)
+                             log_likelihood_range(m, self.pos_dims, workspace if len(models) == 1 else None, gain),
+                             self.emission_weight, self.dt if goal_attractor else None, gain=gain)
             for name, m in models.items()]
         bank, first = self._banks[0], next(iter(models.values()))
         offset = self.start_offset and len(self._banks) == 1
@@ -320,7 +351,7 @@ class Reproducer:
         bank = self._banks[0]
         h, state_vel, like = bank.weights(x if start is None else x - start.shift, hs[0])
         vel = np.vecmat(h, state_vel)
-        pos = h @ bank.mu_x if self.position_target == "mean" else np.vecmat(h, self._state_positions(bank, dx))
+        pos = h @ bank.target_x if self.position_target == "mean" else np.vecmat(h, self._state_positions(bank, dx))
         if start is not None:
             # The offset left is the share of the distance to the goal still to go under the
             # forward variable, never growing back; the frame's own motion adds its velocity.
@@ -332,12 +363,12 @@ class Reproducer:
             start.s = left
             start.shift = left[:, None] * start.delta
             pos += start.shift
-        return vel, pos, gain_fraction(bank.l_max, bank.inv_range, like), [h]
+        return vel, pos, gain_fraction(bank.l_top, bank.inv_range, like), [h]
 
     def _state_positions(self, bank: _StateBank, dx: np.ndarray) -> np.ndarray:
         if self.position_target == "conditional":
             return (dx @ bank.w_dx + bank.c_dx).reshape(len(dx), -1, dx.shape[1])
-        return np.broadcast_to(bank.mu_x, (len(dx),) + bank.mu_x.shape)
+        return np.broadcast_to(bank.target_x, (len(dx),) + bank.target_x.shape)
 
     def _fused_step(self, x: np.ndarray, dx: np.ndarray, hs: list[np.ndarray | None], start: None = None):
         """Every frame's GMR as a Gaussian in the world, fused by a product of Gaussians. The gain
@@ -355,33 +386,12 @@ class Reproducer:
             pos_means.append(pos)
             vel_covs.append(_mixture_cov(h, state_vel, vel, bank.cov_dx))
             pos_covs.append(_mixture_cov(h, state_pos, pos, bank.cov_x))
-            fractions.append(gain_fraction(bank.l_max, bank.inv_range, like))
+            fractions.append(gain_fraction(bank.l_top, bank.inv_range, like))
             new_h.append(h)
         vel, _ = product(np.stack(vel_means, 1), np.stack(vel_covs, 1))
         pos, _ = product(np.stack(pos_means, 1), np.stack(pos_covs, 1))
         gain = np.max if self.frame_gain == "max" else np.min
         return vel, pos, gain(fractions, axis=0), new_h
-
-
-def _goal_attractor(a: np.ndarray, b: np.ndarray, cov: np.ndarray, mu_x: np.ndarray, cov_x: np.ndarray,
-                    finals: np.ndarray, stay: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Make the states where the demonstrations end attract to their centre.
-
-    HMM-GMR has no convergence guarantee: a final state's regression may leave the goal, or
-    settle beside it. Its linear system is blended, by how often the demonstrations end there,
-    into ``dx = (mu - x) / tau`` with ``tau`` half the state's expected duration, so a
-    reproduction that reaches the last state stops on the goal. The pull is only as certain
-    as the goal: its velocity covariance is ``Sigma_x / tau^2``, so when landmark frames are
-    fused, the frame in which the demonstrations ended consistently decides where to stop.
-    """
-    weight = finals / max(finals.max(), 1e-12)
-    tau = np.maximum(0.5 * dt / np.maximum(1.0 - stay, 1e-6), 2.0 * dt)
-    p = a.shape[1]
-    pull = -np.eye(p)[None] / tau[:, None, None]
-    a = (1 - weight)[:, None, None] * a + weight[:, None, None] * pull
-    b = (1 - weight)[:, None] * b + weight[:, None] * mu_x / tau[:, None]
-    cov = (1 - weight)[:, None, None] * cov + weight[:, None, None] * cov_x / tau[:, None, None] ** 2
-    return a, b, cov
 
 
 def _mixture_cov(h: np.ndarray, state_means: np.ndarray, mean: np.ndarray, state_covs: np.ndarray) -> np.ndarray:

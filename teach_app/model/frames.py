@@ -72,6 +72,8 @@ class TaskFrame:
         transform[np.ix_(vel, vel)] = self.rotation
         offset[pos] = self.origin
         means, covs = affine(model.means, model.covs, transform, offset)
+        ends = getattr(model, "ends", None)
         world = HMM.from_params(model.priors, model.trans, means, 0.5 * (covs + np.swapaxes(covs, 1, 2)),
-                                finals=getattr(model, "finals", None))
+                                finals=getattr(model, "finals", None),
+                                ends=None if ends is None else ends @ transform.T + offset)
         return world

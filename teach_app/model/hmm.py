@@ -49,7 +49,9 @@ class HMM:
 
     Learned attributes (set by :meth:`fit`, or given to :meth:`from_params`): ``priors (K,)``,
     ``trans (K, K)`` (rows sum to one), ``means (K, D)``, ``covs (K, D, D)``, ``finals (K,)``
-    (where the demonstrations end, averaged over them). :meth:`fit` also sets
+    (where the demonstrations end, averaged over them), ``ends (K, D)`` (per state, the mean of
+    the demonstrations' last samples weighted by how likely each ended there, the state's mean
+    where none did: a reproduction's goal; None when not known). :meth:`fit` also sets
     ``log_likelihoods_`` (one per iteration), ``n_iter_`` and ``converged_``.
     """
 
@@ -79,14 +81,16 @@ class HMM:
     # -- construction ---------------------------------------------------------------------
     @classmethod
     def from_params(cls, priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                    *, finals: np.ndarray | None = None, **hmm_kwargs) -> HMM:
+                    *, finals: np.ndarray | None = None, ends: np.ndarray | None = None, **hmm_kwargs) -> HMM:
         """An HMM with the given parameters (``priors (K,)``, ``trans (K, K)``, ``means (K, D)``,
-        ``covs (K, D, D)``, optionally ``finals (K,)``; checked by :func:`check_params`), ready
+        ``covs (K, D, D)``, optionally ``finals (K,)`` and ``ends (K, D)``; checked by
+        :func:`check_params`), ready
         to score, reproduce, or refine with :meth:`em_step`."""
         priors, trans, means, covs, finals = check_params(priors, trans, means, covs, finals)
         model = cls(len(means), **hmm_kwargs)
         model._check_hyper_parameters()
         model.priors, model.trans, model.means, model.covs, model.finals = priors, trans, means, covs, finals
+        model.ends = None if ends is None else checked_ends(ends, means.shape)
         return model
 
     @property
@@ -151,6 +155,7 @@ class HMM:
             self.trans = np.where(rows[:, None] > 0, post.xi_sum / np.where(rows > 0, rows, 1.0)[:, None], self.trans)
         first, last = np.ones(len(post.first)) @ post.first, np.ones(len(post.last)) @ post.last
         self.priors, self.finals = first / first.sum(), last / last.sum()
+        self.ends = _ends(post.last, data.x[data.batch.ends], means)
         self.means, self.covs = means, covs
         return float(post.log_likelihood.sum())
 
@@ -270,6 +275,27 @@ def check_params(priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs:
     cholesky(covs, what=f"the given covariance ({label('covs')})",  # raises if not positive definite
              advice="pass symmetric positive-definite (D, D) matrices, e.g. add a small multiple of the identity")
     return priors, trans, means, covs, finals
+
+
+def _ends(last: np.ndarray, x_last: np.ndarray, means: np.ndarray) -> np.ndarray:
+    """``(K, D)``: per state the mean of the sequences' last samples ``x_last (M, D)`` weighted by
+    ``last (M, K)`` (gamma at them); ``means`` for a state no sequence ends in."""
+    weight = last.sum(0)
+    ended = weight > 1e-12
+    ends = means.copy()
+    ends[ended] = (last.T @ x_last)[ended] / weight[ended, None]
+    return ends
+
+
+def checked_ends(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Given ``ends`` as a float64 ``(K, D)`` copy, real and finite (else a ``ValueError``)."""
+    array = _real("ends", ends, str)
+    if array.shape != shape:
+        raise ValueError(f"ends has shape {array.shape}; expected {shape} for the K={shape[0]} states "
+                         f"and D={shape[1]} dimensions of means")
+    if not np.all(np.isfinite(array)):
+        raise ValueError("ends contains NaN or inf")
+    return array
 
 
 def _real(name: str, value: np.ndarray, label: Callable[[str], str]) -> np.ndarray:

@@ -99,6 +99,8 @@ class ModelRecord:
         covs: ``(K, D, D)`` state covariances (symmetric positive definite).
         settings: JSON-serialisable dict (n_states, dims, regularisation, BIC values, ...).
         finals: ``(K,)`` where the demonstrations end (``HMM.finals``), or None if unknown.
+        ends: ``(K, D)`` where the demonstrations ended per state (``HMM.ends``, the
+            reproduction's goal), or None if unknown (files before it).
     """
 
     priors: np.ndarray
@@ -107,26 +109,28 @@ class ModelRecord:
     covs: np.ndarray
     settings: dict = field(default_factory=dict)
     finals: np.ndarray | None = None
+    ends: np.ndarray | None = None
 
     @classmethod
     def from_model(cls, model: Any, **settings: Any) -> "ModelRecord":
         """The record (float64 copies) of a fitted model with ``priors``/``trans``/``means``/``covs``
         and maybe ``finals`` (e.g. an HMM)."""
-        finals = getattr(model, "finals", None)
+        finals, ends = getattr(model, "finals", None), getattr(model, "ends", None)
         return cls(*(np.array(a, dtype=float) for a in (model.priors, model.trans, model.means, model.covs)),
-                   settings, None if finals is None else np.array(finals, dtype=float))
+                   settings, None if finals is None else np.array(finals, dtype=float),
+                   None if ends is None else np.array(ends, dtype=float))
 
     def hmm(self) -> Any:
         """The :class:`teach_app.model.HMM` of these parameters (``ValueError`` if they are invalid)."""
         from teach_app.model import HMM  # the session package opens without the model's scipy
 
-        return HMM.from_params(self.priors, self.trans, self.means, self.covs, finals=self.finals)
+        return HMM.from_params(self.priors, self.trans, self.means, self.covs, finals=self.finals, ends=self.ends)
 
     def checked(self, where: str = "model") -> "ModelRecord":
         """A validated float64 copy (raises SessionError): the session's limits on K and D,
         the model's own check of given parameters (:func:`teach_app.model.hmm.check_params`),
         settings that JSON can store."""
-        from teach_app.model.hmm import check_params
+        from teach_app.model.hmm import check_params, checked_ends
 
         shape = np.shape(self.means)
         if len(shape) == 2 and not (1 <= shape[0] <= MAX_STATES and 1 <= shape[1] <= MAX_CHANNELS):
@@ -137,8 +141,12 @@ class ModelRecord:
                                   label=lambda name: f"{where} {name!r}")
         except ValueError as exc:
             raise SessionError(f"{exc}.") from None
+        try:
+            ends = None if self.ends is None else checked_ends(self.ends, arrays[2].shape)
+        except ValueError as exc:
+            raise SessionError(f"{where} {exc}.") from None
         *arrays, finals = arrays
-        return ModelRecord(*arrays, check_settings(self.settings, f"{where} 'settings'"), finals)
+        return ModelRecord(*arrays, check_settings(self.settings, f"{where} 'settings'"), finals, ends)
 
 
 @dataclass(eq=False)

@@ -201,7 +201,9 @@ def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Bu
             finals = settings.pop("finals", None)
             if "finals" in g:
                 finals = array(g, "finals", f"{where} 'finals'", budget, 1)
-            session.set_model(check_key(frame, "model frame"), ModelRecord(**arrays, settings=settings, finals=finals))
+            ends = array(g, "ends", f"{where} 'ends'", budget, 2) if "ends" in g else None
+            session.set_model(check_key(frame, "model frame"),
+                              ModelRecord(**arrays, settings=settings, finals=finals, ends=ends))
     if "reproductions" in sections:
         rg = get(f, "reproductions", "group 'reproductions'", h5py.Group)
         keys = _numbered(rg, "group 'reproductions'")
