@@ -381,3 +381,22 @@ def test_disk_errors_become_session_errors(tmp_path, session, monkeypatch):
     assert os.listdir(journal_dir(path)) == []  # the failed entry's temporary file is removed
     with pytest.raises(SessionError, match="folder .* does not exist"):
         save_session(session, tmp_path / "nowhere" / "s.h5")
+
+
+def test_ends_are_a_dataset_checked_and_absent_in_older_files(tmp_path, session):
+    frame, m = next(iter(session.models.items()))
+    ends = np.asarray(m.means) + 0.01
+    s = Session.new("wam")
+    s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs, {"n_states": 6}, m.finals, ends))
+    with pytest.raises(SessionError, match=f"model {frame!r} ends has shape"):
+        s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs, {}, m.finals, ends[:-1]))
+    with pytest.raises(SessionError, match="ends contains NaN"):
+        s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs, {}, m.finals, ends * np.nan))
+    path = save_session(s, tmp_path / "s.h5")
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f[f"models/{frame}/ends"][()], ends)
+    loaded = load_session(path).models[frame]
+    np.testing.assert_array_equal(loaded.ends, ends)
+    np.testing.assert_array_equal(loaded.hmm().ends, ends)   # the reproduction's goal comes back
+    s.set_model(frame, ModelRecord(m.priors, m.trans, m.means, m.covs))   # a model of before: none stored
+    assert load_session(save_session(s, tmp_path / "none.h5")).models[frame].ends is None
