@@ -28,6 +28,7 @@ from teach_app.session.checks import (
     check_settings, check_text, check_time, digest, new_uid, now_iso,
     robot_joint_names,
 )
+from teach_app.session.model_settings import check_model_settings, check_reproduction_settings
 
 
 @dataclass(eq=False)
@@ -97,7 +98,8 @@ class ModelRecord:
         trans: ``(K, K)`` transition probabilities (rows sum to 1).
         means: ``(K, D)`` state means.
         covs: ``(K, D, D)`` state covariances (symmetric positive definite).
-        settings: JSON-serialisable dict (n_states, dims, regularisation, BIC values, ...).
+        settings: JSON-serialisable dict (n_states, dims, regularisation, BIC values, ...);
+            the keys a fit writes are checked (:mod:`teach_app.session.model_settings`).
         finals: ``(K,)`` where the demonstrations end (``HMM.finals``), or None if unknown.
         ends: ``(K, D)`` where the demonstrations ended per state (``HMM.ends``, the
             reproduction's goal), or None if unknown (files before it).
@@ -146,7 +148,10 @@ class ModelRecord:
         except ValueError as exc:
             raise SessionError(f"{where} {exc}.") from None
         *arrays, finals = arrays
-        return ModelRecord(*arrays, check_settings(self.settings, f"{where} 'settings'"), finals, ends)
+        k, d = arrays[2].shape
+        settings = check_model_settings(check_settings(self.settings, f"{where} 'settings'"), k, d,
+                                        f"{where} 'settings'")
+        return ModelRecord(*arrays, settings, finals, ends)
 
 
 @dataclass(eq=False)
@@ -182,7 +187,9 @@ class Reproduction:
         start = None if self.start is None else as_float_array(self.start, f"{where} 'start'", (None,))
         if start is not None and start.shape != (x.shape[1],):
             raise SessionError(f"{where} 'start' has {start.shape[0]} values; 'x' has {x.shape[1]} columns.")
-        return Reproduction(self.name, t, x, joints, start, check_settings(self.settings, f"{where} 'settings'"))
+        settings = check_reproduction_settings(check_settings(self.settings, f"{where} 'settings'"),
+                                               x.shape[1], f"{where} 'settings'")
+        return Reproduction(self.name, t, x, joints, start, settings)
 
 
 def demonstration_in_frame(demo: Demonstration, effector: str, landmark: str | None = None) -> np.ndarray:

@@ -33,6 +33,7 @@ from teach_app.session.checks import SessionError
 from teach_app.session.storage import MAX_UPLOAD_BYTES, journal_dir
 from teach_app.session.h5_write import POSE_FIELDS
 from teach_app.session.data import Demonstration, Reproduction, checked_demonstration, new_uid
+from teach_app.session.regular import check_regular, read_regular_file
 
 Source = str | os.PathLike | bytes
 
@@ -43,12 +44,9 @@ def _read_source(source: Source, max_bytes: int, what: str) -> tuple[bytes, str]
     else:
         path = Path(source)
         label = path.name
-        try:
-            if path.stat().st_size > max_bytes:
-                raise SessionError(f"{label} is larger than the {max_bytes / 2**20:.0f} MB import limit.")
-            data = path.read_bytes()
-        except OSError as exc:
-            raise SessionError(f"cannot read {path}: {exc.strerror or exc}.") from None
+        if check_regular(path, "import file").st_size > max_bytes:
+            raise SessionError(f"{label} is larger than the {max_bytes / 2**20:.0f} MB import limit.")
+        data = read_regular_file(path, max_bytes=max_bytes, what="import file")
     if len(data) > max_bytes:
         raise SessionError(f"{label} is larger than the {max_bytes / 2**20:.0f} MB import limit.")
     return data, label

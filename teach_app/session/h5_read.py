@@ -1,8 +1,10 @@
 """Reading session files: validating schema 2 and migrating older schemas (see h5_write).
 
-Shapes, dtypes and declared sizes are checked before any array is read, so a damaged or
-hostile file cannot make us allocate without bound; every problem is a :class:`SessionError`
-naming the field.
+The file's structure is inspected first (:mod:`teach_app.session.h5_inspect`: no links,
+virtual or external data, filters or unwritten data), then shapes, dtypes and declared sizes
+are checked before any array is read, so a damaged or hostile file cannot make us allocate
+without bound or read anything outside it; every problem is a :class:`SessionError` naming
+the field.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import h5py
 import numpy as np
 
 from teach_app.session.checks import MAX_CHANNELS, MAX_DEMONSTRATIONS, SessionError, check_key
+from teach_app.session.h5_inspect import inspect_file
 from teach_app.session.h5_write import FORMAT, POSE_FIELDS, SCHEMA_VERSION, check_seal
 from teach_app.session.data import (
     Demonstration, ModelRecord, Reproduction, Session, checked_demonstration,
@@ -273,7 +276,15 @@ READERS: dict[int, Callable[[h5py.File, Budget], Session]] = {1: _read_v1, 2: _r
 
 
 def open_image(data: bytes | memoryview) -> h5py.File:
-    return h5py.File(io.BytesIO(data), "r")
+    """The file in the image ``data``, once its structure has passed
+    :func:`~teach_app.session.h5_inspect.inspect_file` (nothing of its data read before)."""
+    f = h5py.File(io.BytesIO(data), "r")
+    try:
+        inspect_file(f, data)
+    except BaseException:
+        f.close()
+        raise
+    return f
 
 
 def schema_of(f: h5py.File) -> int:

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import re
+import stat
 import zlib
 from typing import Any
 
@@ -82,11 +84,16 @@ def check_seal(data: bytes | memoryview, where: str) -> str | None:
 
 def header_save_id(path: Any) -> str | None:
     """The save id in a file's header without reading the rest (None if absent/unsealed)."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(USERBLOCK)
+    try:  # non-blocking, and only a regular file: the path may name a FIFO or a device
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError:
         return None
+    try:
+        head = os.read(fd, USERBLOCK) if stat.S_ISREG(os.fstat(fd).st_mode) else b""
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
     m = _SEAL_RE.match(head, len(MAGIC)) if head.startswith(MAGIC) else None
     return m.group(3).decode() if m else None
 

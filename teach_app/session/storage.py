@@ -31,6 +31,7 @@ from teach_app.session.h5_read import (
     schema_of, text,
 )
 from teach_app.session.data import Demonstration, Session, StoreState
+from teach_app.session.regular import read_regular_file
 
 #: Default limit of :func:`session_from_bytes` (browser uploads).
 MAX_UPLOAD_BYTES = 200 * 2**20
@@ -305,7 +306,7 @@ def _fold_journal(session: Session, path: Path, save_id: str | None) -> tuple[in
     for name in names:
         entry = folder / name
         try:
-            data = entry.read_bytes()
+            data = read_regular_file(entry, what="autosave entry")
             check_seal(data, name)
             with open_image(data) as f:
                 if attr(f, "kind", "entry") != "journal":
@@ -336,20 +337,18 @@ def _fold_journal(session: Session, path: Path, save_id: str | None) -> tuple[in
 def load_session(path: str | os.PathLike) -> Session:
     """Load, validate and return the session in ``path``, folding in its autosave journal.
 
-    Raises only :class:`SessionError` (one sentence: the field and the problem). Removes
+    Raises only :class:`SessionError` (one sentence: the field and the problem). Only a
+    regular file is opened (a FIFO, device or folder is refused before opening it). Removes
     temporary files of interrupted saves. ``session.recovered`` lists what was recovered or
     cleaned; ``session.recovered_from_autosave`` is True if the journal held newer work.
     """
     path = Path(path)
     with _lock(path):
         messages = clean_temporary_files(path)
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
+        if not os.path.exists(path):
             hint = f"; its backup {backup_path(path).name} exists" if backup_path(path).is_file() else ""
-            raise SessionError(f"there is no session file {path}{hint}.") from None
-        except OSError as exc:
-            raise SessionError(f"cannot read session file {path}: {exc.strerror or exc}.") from None
+            raise SessionError(f"there is no session file {path}{hint}.")
+        data = read_regular_file(path, what="session file")  # FIFOs, devices, folders: refused
         session, save_id = parse_session(data, path.name)
         seq, journal_messages = _fold_journal(session, path, save_id)
         session.path = path
