@@ -13,11 +13,18 @@ from collections.abc import Sequence
 
 from teach_app import ROBOTS, __version__, limit_blas_threads
 from teach_app.resources import SHIPPED_SESSIONS_DIR, default_sessions_dir
+from teach_app.cli_checks import host_address, origin, port_number
 
 
 def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port moves to the next free one)")
+    parser.add_argument("--host", type=host_address, default="127.0.0.1",
+                        help="interface to bind (default 127.0.0.1: this machine only; 0.0.0.0: every interface)")
+    parser.add_argument("--port", type=port_number, default=8080,
+                        help="port from 0 to 65535 (default 8080; a busy port moves to the next free one; 0: any free port)")
+    parser.add_argument("--allow-origin", type=origin, action="append", default=[], metavar="ORIGIN",
+                        help="also accept the web page ORIGIN (e.g. http://192.168.1.5:8080, as the browser "
+                             "shows it; * for any page): only for deliberate remote use, since a page allowed "
+                             "here can read and drive the session (default: only this server's own page)")
     parser.add_argument("--robot", choices=ROBOTS, default=None, help="robot to open (default: the session's)")
     parser.add_argument("--session", default=None, help="session file (.h5) to open")
     parser.add_argument("--new", action="store_true", help="start with an empty session instead of the example")
@@ -58,7 +65,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version"):
         argv = ["serve", *argv]
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv)  # bad options: a sentence and exit 2, before anything starts
+    try:
+        return _run(parser, args)
+    except KeyboardInterrupt:
+        print("teach-app: interrupted.", file=sys.stderr)
+        return 130
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.command == "bench":
         from teach_app import bench
 

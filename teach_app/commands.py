@@ -18,6 +18,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from teach_app.cli_checks import bounded_int, finite_float
+from teach_app.session.checks import MAX_REPRODUCTION_STEPS, MAX_STATES
+
 # The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
 # used, so that building the command line (``teach-app --help``) stays quick.
 if TYPE_CHECKING:
@@ -106,14 +109,16 @@ def add_arguments(sub) -> None:
     """The ``fit``, ``reproduce`` and ``export`` sub-commands of ``teach-app``."""
     fit = sub.add_parser("fit", help="learn one HMM per landmark frame of a session file")
     fit.add_argument("session", help="session file (.h5)")
-    fit.add_argument("--states", type=int, default=None, help="number of states K (default: by BIC over 1..12)")
+    fit.add_argument("--states", type=bounded_int(1, MAX_STATES, "the number of states"), default=None,
+                     help="number of states K (default: by BIC over 1..12)")
     fit.add_argument("--orientation", action="store_true", help="also learn the hand's orientation")
     fit.add_argument("--out", default=None, help="save the session with its models here (may be the same file)")
     rep = sub.add_parser("reproduce", help="reproduce a session's motion from a start point, with IK")
     rep.add_argument("session", help="session file (.h5) with models (see `teach-app fit`)")
-    rep.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+    rep.add_argument("--start", type=finite_float, nargs=3, metavar=("X", "Y", "Z"), default=None,
                      help="start point in the world, m (default: the demonstrations' mean start)")
-    rep.add_argument("--steps", type=int, default=None, help="control steps (default: twice the demonstrations' mean length)")
+    rep.add_argument("--steps", type=bounded_int(1, MAX_REPRODUCTION_STEPS, "the number of steps"), default=None,
+                     help=f"control steps, 1 to {MAX_REPRODUCTION_STEPS} (default: twice the demonstrations' mean length)")
     rep.add_argument("--controller", choices=("extended", "basic"), default="extended")
     rep.add_argument("--csv", default=None, help="write the joint trajectory (time,<joint>...) here")
     rep.add_argument("--out", default=None, help="save the session with the reproduction here")
@@ -159,6 +164,20 @@ def run(args: argparse.Namespace) -> int:
         if args.out:
             print(f"saved {save_session(session, args.out)}")
         return 0
-    except (SessionError, ValueError, OSError) as exc:
-        print(f"teach-app {args.command}: {exc}", file=sys.stderr)
+    except (SessionError, ValueError) as exc:
+        print(f"teach-app {args.command}: {_sentence(str(exc))}", file=sys.stderr)
         return 2
+    except OSError as exc:  # writing --out/--csv: a sentence, not Python's "[Errno 2] ..."
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"teach-app {args.command}: cannot write{where}: {(exc.strerror or str(exc)).lower()}.", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a bug: still one sentence, and the exit status says it failed
+        print(f"teach-app {args.command}: failed unexpectedly ({type(exc).__name__}: {_sentence(str(exc))}) "
+              "Please report this.", file=sys.stderr)
+        return 1
+
+
+def _sentence(text: str) -> str:
+    """``text`` as one sentence: a full stop at the end."""
+    text = " ".join(text.split())
+    return text if text.endswith((".", "!", "?")) else text + "."

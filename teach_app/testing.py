@@ -32,6 +32,7 @@ import time
 import uuid as uuid_module
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
+from urllib.parse import urlsplit
 
 import msgspec.msgpack
 import numpy as np
@@ -80,6 +81,13 @@ def _replace_placeholders(obj: Any, view: memoryview, offsets: list[tuple[int, i
     return obj
 
 
+def page_origin(url: str) -> str:
+    """The ``Origin`` a browser sends for the page at ``url`` (``ws://h:p/x`` -> ``http://h:p``)."""
+    parts = urlsplit(url)
+    scheme = {"ws": "http", "wss": "https"}.get(parts.scheme, parts.scheme or "http")
+    return f"{scheme}://{parts.netloc}"
+
+
 def _quat_matrix(wxyz: Sequence[float]) -> np.ndarray:
     w, x, y, z = np.asarray(wxyz, dtype=float) / np.linalg.norm(wxyz)
     return np.array([
@@ -95,6 +103,9 @@ class HeadlessClient:
     Args:
         url: the page address, e.g. ``"http://127.0.0.1:8080"`` (``ws://`` also accepted).
         timeout: seconds to wait for the connection and the initial scene replay.
+        origin: the ``Origin`` header to send, as a browser showing the page does; default the
+            page's own origin (the server refuses other pages' origins, see
+            :mod:`teach_app.server.guards`); ``None`` sends none.
 
     Attributes (all kept up to date from the server's messages by a receiver thread):
         nodes: scene node name -> properties: ``type`` (message class), ``position (3,)``,
@@ -105,10 +116,12 @@ class HeadlessClient:
         downloads: file name -> bytes of every file the server sent to this client.
     """
 
-    def __init__(self, url: str, *, timeout: float = 20.0) -> None:
+    def __init__(self, url: str, *, timeout: float = 20.0, origin: str | None = "") -> None:
         ws_url = url.replace("http://", "ws://").replace("https://", "wss://")
         if not ws_url.startswith(("ws://", "wss://")):
             ws_url = "ws://" + ws_url
+        if origin == "":
+            origin = page_origin(ws_url)
         self.url = url
         self._cond = threading.Condition(threading.RLock())
         self._nodes: dict[str, dict[str, Any]] = {}
@@ -123,7 +136,7 @@ class HeadlessClient:
         self._decompressor = zstandard.ZstdDecompressor()
         self._ws = websockets.sync.client.connect(
             ws_url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-            compression=None, open_timeout=timeout,
+            compression=None, open_timeout=timeout, origin=origin,
         )
         self._receiver = threading.Thread(target=self._receive_loop, name="headless-client", daemon=True)
         self._receiver.start()

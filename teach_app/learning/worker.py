@@ -44,9 +44,23 @@ PROGRESS_INTERVAL = 0.02
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(messages: Any, latest: Any) -> None:
-    """Pool initializer: the queue and the latest-job counter arrive by inheritance."""
+#: How often the worker checks that the process that started it is still there (seconds).
+PARENT_CHECK_INTERVAL = 0.25
+
+
+def _init_worker(messages: Any, latest: Any, parent: int | None = None) -> None:
+    """Pool initializer: the queue and the latest-job counter arrive by inheritance. The
+    worker ends itself when ``parent`` (the server) is gone, also after a crash or a SIGKILL
+    of the server, when nobody is left to shut the pool down."""
     _worker["messages"], _worker["latest"] = messages, latest
+    if parent is not None:
+        threading.Thread(target=_watch_parent, args=(parent,), name="learner-parent-watch", daemon=True).start()
+
+
+def _watch_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(PARENT_CHECK_INTERVAL)
+    os._exit(0)  # orphaned: the job (if any) has nobody to deliver to
 
 
 def _worker_pid() -> int:
@@ -127,7 +141,7 @@ class Learner:
 
     def _new_executor(self) -> ProcessPoolExecutor:
         executor = ProcessPoolExecutor(max_workers=1, mp_context=self._context, initializer=_init_worker,
-                                       initargs=(self._messages, self._latest))
+                                       initargs=(self._messages, self._latest, os.getpid()))
         # The worker inherits the environment when it is spawned, which submit does at once:
         # single-threaded BLAS there (teach_app.limit_blas_threads), the server's own unchanged.
         saved = {name: os.environ.get(name) for name in BLAS_THREAD_VARIABLES}

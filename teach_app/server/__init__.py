@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -29,7 +30,8 @@ def __getattr__(name: str):  # Lazy: importing the package must not start placo 
 def serve(args: argparse.Namespace) -> int:
     """Run the server with the CLI's ``--host --port --robot --session --new --sessions-dir``.
 
-    Prints the URL actually used (a busy port moves to the next free one), blocks until
+    Prints the URL actually used (a busy port moves to the next free one); only that page
+    (and ``--allow-origin`` pages) may connect. Blocks until
     Ctrl-C or SIGTERM, then autosaves unsaved work and stops cleanly. Returns the exit code.
     """
     from teach_app.server.app import TeachingServer
@@ -38,9 +40,14 @@ def serve(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     try:
         app = TeachingServer(host=args.host, port=args.port, robot=args.robot, session=args.session,
-                             new=args.new, sessions_dir=args.sessions_dir)
-    except (SessionError, ValueError, OSError) as exc:
-        print(f"teach-app: {exc}")
+                             new=args.new, sessions_dir=args.sessions_dir,
+                             allow_origins=getattr(args, "allow_origin", ()))
+    except (SessionError, ValueError) as exc:
+        print(f"teach-app: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"teach-app: cannot start: {exc.strerror or exc}{where}.", file=sys.stderr)
         return 2
     if app.port != args.port and args.port != 0:
         print(f"teach-app: port {args.port} is busy; using {app.port}.")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +30,10 @@ from teach_app.poses import pose_to_matrix
 from teach_app.recording import DemonstrationRecorder, Recording
 from teach_app.server.demonstrating import Demonstrating
 from teach_app.server.drags import EventWorker, GizmoEvent
+from teach_app.server.guards import protect
 from teach_app.server.scene import RigScene, set_pose, build_scene, draw_demonstrations, frame_camera
 from teach_app.server.store import SessionStore
-from teach_app.session import Session, SessionError
+from teach_app.session import MAX_UPLOAD_BYTES, Session, SessionError
 
 
 
@@ -49,11 +50,14 @@ class TeachingServer(Demonstrating):
             :func:`teach_app.resources.default_sessions_dir`; never the shipped examples' folder).
         dt: step of recorded demonstrations, seconds.
         verbose: let viser print its banner and connection log.
+        allow_origins: web page origins (``http://host:port``, or ``"*"``) allowed to connect
+            besides this server's own page (see :mod:`teach_app.server.guards`).
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 8080, robot: str | None = None,
                  session: str | Path | None = None, new: bool = False,
-                 sessions_dir: str | Path | None = None, dt: float = 0.01, verbose: bool = False) -> None:
+                 sessions_dir: str | Path | None = None, dt: float = 0.01, verbose: bool = False,
+                 allow_origins: Sequence[str] = ()) -> None:
         if robot is not None and robot not in ROBOTS:
             raise ValueError(f"robot must be one of {ROBOTS}, not {robot!r}")
         self.store = SessionStore(sessions_dir)
@@ -79,10 +83,16 @@ class TeachingServer(Demonstrating):
         self._replay_thread: threading.Thread | None = None
         self.last_recording: Recording | None = None
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        # Only this server's page may connect; only offered values and bounded uploads pass.
+        self.guard = protect(self.server, allow_origins=allow_origins, max_upload_bytes=MAX_UPLOAD_BYTES,
+                             on_refused=lambda client_id, text: self.notify(text, client_id=client_id, error=True))
         self.server.gui.configure_theme(show_share_button=False, control_width="medium",
                                         titlebar_content=None)
         self.server.scene.set_up_direction("+z")
         self._worker = EventWorker(self._handle_event)
+        # A closed tab releases its drag and its demonstration (after its last queued events).
+        self.server.on_client_disconnect(
+            lambda client: self._worker.call(lambda: self._release_client(client.client_id)))
 
         if session is not None:
             opened = self.store.load(Path(session))
@@ -169,6 +179,7 @@ class TeachingServer(Demonstrating):
                     self.store.autosave(self.session)
                 except (SessionError, OSError) as exc:
                     print(f"autosave failed: {exc}")
+        self.guard.close()
         self.server.stop()
 
     def rig_for(self, robot: str) -> Rig:
@@ -367,6 +378,12 @@ class TeachingServer(Demonstrating):
     def open_session(self, name_or_path: str | Path, *, discard: bool = True, client_id: int | None = None) -> bool:
         """Open a saved session (a name in the sessions folder, or a path)."""
         return self._replace_session(lambda: self.store.load(name_or_path), f"open {Path(str(name_or_path)).name}",
+                                     client_id, discard)
+
+    def open_saved_session(self, name: str, *, discard: bool = True, client_id: int | None = None) -> bool:
+        """Open the session listed as ``name`` in the sessions folder (what the page's "Open
+        session" does; a name that is not listed now, or a path, is refused)."""
+        return self._replace_session(lambda: self.store.load_listed(name), f"open {str(name)[:100]}",
                                      client_id, discard)
 
     def _replace_session(self, read: Callable[[], Session], what: str, client_id: int | None, discard: bool) -> bool:

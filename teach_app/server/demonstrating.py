@@ -215,6 +215,25 @@ class Demonstrating:
             self._manual_owner = None
             return self._finish_recording(client_id)
 
+    def _release_client(self, client_id: int) -> None:
+        """A tab closed (runs on the drag worker, after its last events): end its drag and the
+        demonstration it was recording, which is stored as Stop demonstration would store it
+        (nothing recorded is lost), so the other tabs can drag again."""
+        with self._lock:
+            self._rejected = {who for who in self._rejected if who[0] != client_id}
+            if self._drag is not None and self._drag[0] == client_id:
+                self._drag = None
+                if self._recording_drag and self._manual_owner is None:
+                    self._finish_recording()
+                self._recording_drag = False
+                self._snap_gizmos()
+            if self._manual_owner != client_id:
+                return
+            self._manual_owner = None
+            demo = self._finish_recording()
+        self.notify("The tab that was recording a demonstration closed; "
+                    + ("its demonstration was stored." if demo is not None else "it had recorded nothing."))
+
     @property
     def recording(self) -> bool:
         """True while a Start/Stop demonstration is being recorded."""

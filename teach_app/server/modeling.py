@@ -28,6 +28,7 @@ from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
+from teach_app.server.guards import markdown_text
 from teach_app.server.reproduction import frame_matrix
 from teach_app.server.scene import set_pose
 from teach_app.learning.training_data import session_frames
@@ -246,16 +247,18 @@ class Modeling:
         self._show(results, final=not provisional, message=self._describe(results))
 
     def _describe(self, results: dict[str, FitResult]) -> str:
+        """Markdown for the panel; names, errors and notes (they quote demonstration names and
+        files) are shown as text, never as markup."""
         lines = []
         for frame, r in results.items():
             if r.ok:
                 how = "by BIC" if r.settings.get("chosen_by") == "bic" else "fixed"
-                lines.append(f"**{frame}**: K = {r.n_states} ({how}"
+                lines.append(f"**{markdown_text(frame)}**: K = {r.n_states} ({how}"
                              f"{', preview' if r.provisional else ''}), "
                              f"{len(r.settings.get('demonstrations', []))} demonstrations")
             else:
-                lines.append(f"**{frame}**: no model. {r.error}")
-            lines += [f"- {note}" for note in r.settings.get("notes", [])]
+                lines.append(f"**{markdown_text(frame)}**: no model. {markdown_text(r.error)}")
+            lines += [f"- {markdown_text(note)}" for note in r.settings.get("notes", [])]
         return "\n\n".join(lines) or "No model."
 
     def _show(self, results: dict[str, FitResult], *, final: bool, message: str) -> None:

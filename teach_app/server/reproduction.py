@@ -18,6 +18,7 @@ from teach_app.robot import Rig
 from teach_app.model import DMP, Reproducer, TaskFrame
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.session import Reproduction
+from teach_app.session.checks import MAX_REPRODUCTION_STEPS
 from teach_app.session.exchange import reproduction_csv_text
 from teach_app.learning.training_data import WORLD, frame_data, orientations, rotation_vectors
 
@@ -82,8 +83,9 @@ def roll_out(models: dict[str, Any], poses: dict[str, np.ndarray], start: np.nda
     if n_steps is None:
         mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1) for r in models.values()])
         n_steps = int(round(DURATION_FACTOR * mean_len))
-    if n_steps < 1:
-        raise ValueError(f"the number of steps must be at least 1, got {n_steps}")
+    if not 1 <= n_steps <= MAX_REPRODUCTION_STEPS:
+        raise ValueError(f"the number of steps must be from 1 to {MAX_REPRODUCTION_STEPS}, got {n_steps}"
+                         " (give a number of steps within that range)")
     dt = float(first["dt"])
     reproducer = Reproducer({f: r.model() for f, r in models.items()}, pos_dims=first["pos_dims"],
                             vel_dims=first["vel_dims"], dt=dt, controller=controller, frames=frames)

@@ -83,6 +83,17 @@ class SessionStore:
         template = path.name in shipped or path.name.startswith("example_") or is_shipped(path)
         return self._adopt(session, path.resolve(), template=template)
 
+    def load_listed(self, name: str) -> Session:
+        """Load the session ``name`` only if :meth:`list` lists it now (what a browser tab may
+        open: never a path, never a file outside the sessions folder or the shipped examples).
+        Raises SessionError."""
+        if not isinstance(name, str) or name not in self.list():
+            shown = repr(name)[:80]
+            raise SessionError(f"{shown} is not a session in the sessions folder; choose one listed "
+                               "under Saved sessions.")
+        own = self.sessions_dir / f"{name}.h5"
+        return self.load(own if own.is_file() else SHIPPED_SESSIONS_DIR / f"{name}.h5")
+
     def save(self, session: Session, name: str | None = None) -> Path:
         """Save atomically to ``sessions_dir/<name>.h5`` (default: the session's own file)."""
         if name:
@@ -120,9 +131,11 @@ class SessionStore:
         return path.name if path is not None else f"{session.robot}-session.h5"
 
     def list(self) -> list[str]:
-        """Names (without .h5) of the session files in the sessions folder, newest first, then
-        the shipped examples that no file of the folder hides."""
-        files = [p for p in self.sessions_dir.glob("*.h5") if p.is_file() and not p.name.startswith(".")]
+        """Names (without .h5) of the session files in the sessions folder, newest first
+        (regular files, or symlinks to files inside the folder), then the shipped examples that
+        no file of the folder hides."""
+        files = [p for p in self.sessions_dir.glob("*.h5") if p.is_file() and not p.name.startswith(".")
+                 and p.resolve().is_relative_to(self.sessions_dir)]  # no symlinks out of the folder
         files.sort(key=lambda p: p.stat().st_mtime, reverse=True)
         own = [p.stem for p in files]
         return own + [Path(name).stem for name in self._examples() if Path(name).stem not in own]

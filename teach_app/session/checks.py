@@ -28,6 +28,8 @@ MAX_DEMONSTRATIONS = 10_000
 MAX_CHANNELS = 512
 MAX_STATES = 1_000
 MAX_TEXT = 1_000_000
+#: Control steps of one reproduction (1000 s at 10 ms); its samples must fit MAX_SAMPLES.
+MAX_REPRODUCTION_STEPS = 100_000
 #: Tolerances: unit quaternions, uniform time step (relative to the step).
 UNIT_TOL = 1e-6
 STEP_TOL = 1e-6

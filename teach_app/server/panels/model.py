@@ -14,6 +14,7 @@ import viser
 
 from teach_app.model import PAPER, Reproducer, pole_table
 from teach_app.server.graph import state_graph_svg
+from teach_app.server.guards import markdown_text
 from teach_app.server.modeling import CANDIDATES, state_color
 from teach_app.server.plots import line_chart_svg, pole_table_html
 
@@ -88,7 +89,7 @@ class ModelPanel:
         self.bar.value = float(100.0 * info.get("fraction", 0.0))
         if "K" in info:
             what = "choosing K by BIC" if info.get("phase") == "bic" else "fitting"
-            self.status.content = (f"Learning in frame **{info.get('frame')}**: {what}, K = {info['K']}, "
+            self.status.content = (f"Learning in frame **{markdown_text(str(info.get('frame')))}**: {what}, K = {info['K']}, "
                                    f"EM iteration {info.get('iteration', 0)}")
 
     def _result(self) -> FitResult | None:

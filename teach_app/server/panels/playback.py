@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
+from teach_app.server.guards import markdown_text
 from teach_app.server.reproducing import SPEED_RANGE
 
 if TYPE_CHECKING:
@@ -58,7 +59,7 @@ class PlaybackPanel:
         try:
             fn()
         except ValueError as exc:
-            self.status.content = str(exc)
+            self.status.content = markdown_text(str(exc))
 
     def _on_select(self, event: viser.GuiEvent) -> None:
         if event.client is None:
@@ -89,8 +90,8 @@ class PlaybackPanel:
                 self.time.value = float(item.t[min(rep.k, item.n - 1)])
             err = float(np.max(item.ik_error[item.q_valid])) if item.q_valid.any() else 0.0
             pushes = f", {len(item.perturb)} pushes" if item.perturb else ""
-            self.status.content = (f"**{item.name}**: {item.t[-1]:.2f} s, "
+            self.status.content = (f"**{markdown_text(item.name)}**: {item.t[-1]:.2f} s, "
                                    f"{'playing' if rep.playing else 'paused'}{pushes}; "
                                    f"largest IK error {err * 1000:.1f} mm")
         if rep.error:
-            self.status.content = rep.error
+            self.status.content = markdown_text(rep.error)

@@ -65,7 +65,7 @@ class SessionPanel:
 
     def _on_open(self, event: viser.GuiEvent) -> None:
         if event.client is not None and self.saved.value:
-            self.app.open_session(self.saved.value, client_id=event.client_id)
+            self.app.open_saved_session(self.saved.value, client_id=event.client_id)
 
     def _on_new(self, event: viser.GuiEvent) -> None:
         if event.client is not None and not self.app.new_session():
