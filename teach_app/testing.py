@@ -291,14 +291,27 @@ class HeadlessClient:
                        "wxyz": tuple(map(float, q)), "position": tuple(map(float, p)), "owner": owner})
         self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
 
-    def click(self, label: str, *, within: str | None = None) -> None:
-        """Click the button labelled ``label``."""
+    def _enabled(self, label: str, within: str | None, timeout: float) -> dict[str, Any]:
+        """The element labelled ``label`` once it is enabled, as a person waits for a greyed-out
+        input (the server refuses values for disabled inputs). Raises TimeoutError."""
         element = self.find_gui(label, within=within)
+        if element.get("disabled"):
+            try:
+                self.wait_for(lambda c: not c.find_gui(label, within=within).get("disabled"), timeout)
+            except TimeoutError:
+                raise TimeoutError(f"{label!r} stayed disabled for {timeout} s") from None
+            element = self.find_gui(label, within=within)
+        return element
+
+    def click(self, label: str, *, within: str | None = None, timeout: float = 10.0) -> None:
+        """Click the button labelled ``label`` (waiting up to ``timeout`` s while it is disabled)."""
+        element = self._enabled(label, within, timeout)
         self.send({"type": "GuiUpdateMessage", "uuid": element["uuid"], "updates": {"value": True}})
 
-    def set(self, label: str, value: Any, *, within: str | None = None) -> None:
-        """Set the value of the input labelled ``label`` (checkbox, slider, dropdown, text)."""
-        element = self.find_gui(label, within=within)
+    def set(self, label: str, value: Any, *, within: str | None = None, timeout: float = 10.0) -> None:
+        """Set the value of the input labelled ``label`` (checkbox, slider, dropdown, text),
+        waiting up to ``timeout`` s while it is disabled."""
+        element = self._enabled(label, within, timeout)
         if isinstance(value, np.generic):
             value = value.item()
         with self._cond:

@@ -27,6 +27,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
 from teach_app import BLAS_THREAD_VARIABLES, limit_blas_threads
+from teach_app._parent_watch import start_learner_worker
 from teach_app.learning.fitting import HMM_OPTIONS, FitCancelled, FitResult, check_n_states, fit_frames, frame_items
 from teach_app.model import CANDIDATES
 from teach_app.session import Session
@@ -44,23 +45,11 @@ PROGRESS_INTERVAL = 0.02
 _worker: dict[str, Any] = {}
 
 
-#: How often the worker checks that the process that started it is still there (seconds).
-PARENT_CHECK_INTERVAL = 0.25
-
-
-def _init_worker(messages: Any, latest: Any, parent: int | None = None) -> None:
-    """Pool initializer: the queue and the latest-job counter arrive by inheritance. The
-    worker ends itself when ``parent`` (the server) is gone, also after a crash or a SIGKILL
-    of the server, when nobody is left to shut the pool down."""
+def _init_worker(messages: Any, latest: Any) -> None:
+    """Pool initializer (after :func:`teach_app._parent_watch.start_learner_worker` started
+    the watch that ends an orphaned worker): the queue and the latest-job counter arrive by
+    inheritance."""
     _worker["messages"], _worker["latest"] = messages, latest
-    if parent is not None:
-        threading.Thread(target=_watch_parent, args=(parent,), name="learner-parent-watch", daemon=True).start()
-
-
-def _watch_parent(parent: int) -> None:
-    while os.getppid() == parent:
-        time.sleep(PARENT_CHECK_INTERVAL)
-    os._exit(0)  # orphaned: the job (if any) has nobody to deliver to
 
 
 def _worker_pid() -> int:
@@ -140,8 +129,9 @@ class Learner:
         self._drainer.start()
 
     def _new_executor(self) -> ProcessPoolExecutor:
-        executor = ProcessPoolExecutor(max_workers=1, mp_context=self._context, initializer=_init_worker,
-                                       initargs=(self._messages, self._latest, os.getpid()))
+        # The worker ends itself when this process is gone, also after a crash or SIGKILL.
+        executor = ProcessPoolExecutor(max_workers=1, mp_context=self._context, initializer=start_learner_worker,
+                                       initargs=(os.getpid(), self._messages, self._latest))
         # The worker inherits the environment when it is spawned, which submit does at once:
         # single-threaded BLAS there (teach_app.limit_blas_threads), the server's own unchanged.
         saved = {name: os.environ.get(name) for name in BLAS_THREAD_VARIABLES}
