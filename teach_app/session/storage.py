@@ -31,7 +31,7 @@ from teach_app.session.h5_read import (
     schema_of, text,
 )
 from teach_app.session.data import Demonstration, Session, StoreState
-from teach_app.session.regular import read_regular_file
+from teach_app.session.regular import check_regular, read_regular_file
 
 #: Default limit of :func:`session_from_bytes` (browser uploads).
 MAX_UPLOAD_BYTES = 200 * 2**20
@@ -344,11 +344,12 @@ def load_session(path: str | os.PathLike) -> Session:
     """
     path = Path(path)
     with _lock(path):
-        messages = clean_temporary_files(path)
         if not os.path.exists(path):
-            hint = f"; its backup {backup_path(path).name} exists" if backup_path(path).is_file() else ""
+            hint = f"; its backup {backup_path(path).name} exists" if path.name and backup_path(path).is_file() else ""
             raise SessionError(f"there is no session file {path}{hint}.")
-        data = read_regular_file(path, what="session file")  # FIFOs, devices, folders: refused
+        check_regular(path, "session file")  # FIFOs, devices, folders: refused before opening
+        messages = clean_temporary_files(path)
+        data = read_regular_file(path, what="session file")
         session, save_id = parse_session(data, path.name)
         seq, journal_messages = _fold_journal(session, path, save_id)
         session.path = path
