@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import os
 import stat
+import statistics
+import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -286,3 +288,51 @@ def craft(folder: Path, names: list[str] | None = None) -> list[Case]:
     if names is None:
         cases += special_files(folder)
     return cases
+
+
+def _status_kb(field: str) -> int:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def _reset_peak() -> bool:
+    """Reset this process's peak resident size (Linux ``clear_refs``); False where it cannot."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def measure_refusals(cases: list[Case], repeat: int = 3) -> list[dict]:
+    """Load every case ``repeat`` times in this process: the best and median seconds of the
+    refusal, the peak memory it added (MB; NaN where the peak cannot be reset), and whether
+    it was a SessionError naming ``case.expect``."""
+    from teach_app.session import SessionError
+
+    rows = []
+    for case in cases:
+        times, grown, message = [], 0.0, ""
+        for _ in range(repeat):
+            exact = _reset_peak()
+            before = _status_kb("VmRSS")
+            start = time.perf_counter()
+            try:
+                load_session(case.path)
+                message = "LOADED"
+            except SessionError as exc:
+                message = str(exc)
+            except Exception as exc:  # a refusal that is not a SessionError is a failure to report
+                message = f"{type(exc).__name__}: {exc}"
+            times.append(time.perf_counter() - start)
+            grown = max(grown, (_status_kb("VmHWM") - before) / 1024 if exact else float("nan"))
+        rows.append({"case": case.name, "best_s": min(times), "median_s": statistics.median(times),
+                     "peak_mb": grown, "refused": case.expect.lower() in message.lower() and message != "LOADED"})
+    return rows

@@ -1,9 +1,12 @@
 """Benchmark: save/load of a large session and autosave after one new demonstration.
 
-``teach-app bench session [--demos 100] [--samples 2000] [--robot wam] [--repeat 5]``
+``teach-app bench session [--demos 100] [--samples 2000] [--robot wam] [--repeat 5] [--no-hostile]``
 
 Targets (issue 4): save + load of 100 demonstrations x 2000 samples under 0.5 s; autosave
-after one new demonstration under 50 ms. The data are smooth synthetic trajectories with the
+after one new demonstration under 50 ms. Then (issue 15) the refusal of every hostile file of
+:mod:`teach_app.bench._hostile` (virtual, external and linked data, filters and inflating
+chunks, huge never-written strings, malformed settings, FIFOs and devices): each a
+SessionError naming the field in under 2 s and under 300 MB. The data are smooth synthetic trajectories with the
 robot's real effector, landmark and joint names (from robots/<robot>/).
 """
 
@@ -85,6 +88,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--robot", default="wam")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--json", default=None, help="also write the JSON result to this file")
+    parser.add_argument("--no-hostile", action="store_true", help="skip the refusal times of hostile files")
     args = parser.parse_args(argv)
 
     session = synthetic_session(args.robot, args.demos, args.samples)
@@ -121,7 +125,18 @@ def main(argv: list[str]) -> int:
         {"operation": "autosave 1 new demo", "best_s": min(autos), "median_s": statistics.median(autos),
          "target_s": 0.05},
     ]
+    extra = {"file_mb": size / 2**20, "save_load_ok": statistics.median(both) < 0.5,
+             "autosave_ok": statistics.median(autos) < 0.05}
+    if not args.no_hostile:
+        from teach_app.bench._hostile import craft, measure_refusals
+
+        with tempfile.TemporaryDirectory(prefix="teach_app_hostile_") as tmp:
+            refusals = measure_refusals(craft(Path(tmp)), repeat=args.repeat)
+        rows += [{"operation": f"refuse {r['case']}", "best_s": r["best_s"], "median_s": r["median_s"],
+                  "target_s": 2.0, "peak_mb": r["peak_mb"], "refused": r["refused"]} for r in refusals]
+        extra |= {"refusal_worst_s": max(r["median_s"] for r in refusals),
+                  "refusal_worst_mb": max(r["peak_mb"] for r in refusals),
+                  "refusals_ok": all(r["refused"] and r["median_s"] < 2.0 and not r["peak_mb"] > 300 for r in refusals)}
     report(f"session: {args.demos} demos x {args.samples} samples ({args.robot})", rows,
-           extra={"file_mb": size / 2**20, "save_load_ok": statistics.median(both) < 0.5,
-                  "autosave_ok": statistics.median(autos) < 0.05}, json_path=args.json)
+           extra=extra, json_path=args.json)
     return 0

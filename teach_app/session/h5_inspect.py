@@ -28,7 +28,6 @@ a :class:`SessionError` naming the field (``demonstration 3``, ``model 'ball' 's
 
 from __future__ import annotations
 
-import re
 from typing import Any
 
 import h5py
@@ -93,6 +92,7 @@ class _Inspector:
 
     def __init__(self, f: h5py.File, image: Any) -> None:
         self.f = f
+        self.raw = image
         self.image = memoryview(image).cast("B")
         fcpl = f.id.get_create_plist()
         self.base = int(fcpl.get_userblock())
@@ -337,8 +337,11 @@ class _Inspector:
     def _heap_sizes(self) -> None:
         """Refuse a global heap object larger than any text of a session (they hold the texts
         of attributes, whose descriptors the HDF5 API does not show) before any is decoded."""
-        for m in re.finditer(b"GCOL\x01", self.image):
-            objects = self._collection(m.start())
+        raw = self.raw if isinstance(self.raw, (bytes, bytearray)) else self.image.tobytes()
+        pos = raw.find(b"GCOL\x01")
+        while pos >= 0:
+            objects = self._collection(pos)
+            pos = raw.find(b"GCOL\x01", pos + 1)
             if objects and max(objects.values()) > MAX_TEXT_BYTES:
                 raise SessionError(f"the file holds a text of {max(objects.values())} bytes in its global "
                                    f"heap; texts in a session are at most {MAX_TEXT_BYTES} bytes.")

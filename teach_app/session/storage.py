@@ -379,5 +379,5 @@ def session_from_bytes(data: bytes | bytearray | memoryview, *, max_bytes: int =
     if size > max_bytes:
         raise SessionError(f"{name} is {size / 2**20:.1f} MB; the upload limit is "
                            f"{max_bytes / 2**20:.0f} MB: remove demonstrations or load it from disk.")
-    session, _ = parse_session(memoryview(data).cast("B"), name)
+    session, _ = parse_session(data if isinstance(data, (bytes, bytearray)) else memoryview(data).cast("B"), name)
     return session
