@@ -92,23 +92,25 @@ def test_open_session_opens_only_sessions_listed_in_the_folder(app, tmp_path):
         n = len(client.notifications)
         client.set("Saved sessions", str(outside))  # not one of the dropdown's options
         client.wait_for(lambda c: _notified(c, "refused a value", n), 5.0)
+        # The tab is told the server's value again; Open session opens that one, not the path.
+        client.wait_for(lambda c: c.gui_value("Saved sessions") != str(outside), 5.0)
         client.click("Open session")
         time.sleep(0.5)
-        assert app.session is session
-        # The tab is told the server's value again.
-        client.wait_for(lambda c: c.gui_value("Saved sessions") != str(outside), 5.0)
+        assert app.store.file_of(app.session) != outside.resolve()
+    session = app.session
     assert not app.open_saved_session(str(outside)) and not app.open_saved_session("../outside")
     assert app.session is session
     assert outside.read_bytes() == before and not (tmp_path / "outside.h5.bak").exists()
     # A listed session opens.
+    app.new_session(discard=True)
     app.session.add_demonstration(**_demo(app))
-    app.save_session("listed")
+    listed = app.save_session("listed")
     app.new_session(discard=True)
     with HeadlessClient(app.url) as client:
         client.wait_for(lambda c: "listed" in c.find_gui("Saved sessions")["options"], 5.0)
         client.set("Saved sessions", "listed")
         client.click("Open session")
-        client.wait_for(lambda c: len(app.session.demonstrations) == 1, 10.0)
+        client.wait_for(lambda c: app.store.file_of(app.session) == listed and len(app.session.demonstrations) == 1, 10.0)
     # The command line's (trusted) path still opens a file anywhere.
     assert app.open_session(outside) and len(app.session.demonstrations) == 2
 

@@ -137,8 +137,9 @@ def test_serve_refuses_a_hostile_session_before_serving(cases, tmp_path):
     for name in ("fifo", "virtual_inside"):
         case = next(c for c in cases if c.name == name)
         result = _cli("serve", "--port", "0", "--session", str(case.path), "--sessions-dir", str(tmp_path))
-        err = result.stderr.strip().splitlines()[-1]
-        assert result.returncode == 2 and case.expect.lower() in err.lower() and err.endswith("."), result.stderr
+        err = [line for line in result.stdout.splitlines() if line.startswith("teach-app:")][-1]
+        assert result.returncode == 2 and case.expect.lower() in err.lower() and err.endswith("."), result.stdout
+        assert "Traceback" not in result.stderr and "viser" not in result.stdout  # refused before serving
 
 
 def test_the_page_refuses_hostile_uploads_and_keeps_the_session(cases, tmp_path):

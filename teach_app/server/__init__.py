@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -43,11 +42,11 @@ def serve(args: argparse.Namespace) -> int:
                              new=args.new, sessions_dir=args.sessions_dir,
                              allow_origins=getattr(args, "allow_origin", ()))
     except (SessionError, ValueError) as exc:
-        print(f"teach-app: {exc}", file=sys.stderr)
+        print(f"teach-app: {exc}")
         return 2
     except OSError as exc:
         where = f" {exc.filename}" if exc.filename else ""
-        print(f"teach-app: cannot start: {exc.strerror or exc}{where}.", file=sys.stderr)
+        print(f"teach-app: cannot start: {exc.strerror or exc}{where}.")
         return 2
     if app.port != args.port and args.port != 0:
         print(f"teach-app: port {args.port} is busy; using {app.port}.")

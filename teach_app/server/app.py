@@ -82,6 +82,14 @@ class TeachingServer(Demonstrating):
         self._replay_stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
         self.last_recording: Recording | None = None
+        # The session first: a file that cannot be opened stops us before anything is served.
+        if session is not None:
+            opened = self.store.load(Path(session))
+            if robot is not None and opened.robot != robot:
+                raise SessionError(f"{session} is a {opened.robot} session, not {robot}; drop --robot or "
+                                   "pick a session of that robot.")
+        else:
+            opened = self.store.initial(robot or ROBOTS[0], new=self.new)
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         # Only this server's page may connect; only offered values and bounded uploads pass.
         self.guard = protect(self.server, allow_origins=allow_origins, max_upload_bytes=MAX_UPLOAD_BYTES,
@@ -94,13 +102,6 @@ class TeachingServer(Demonstrating):
         self.server.on_client_disconnect(
             lambda client: self._worker.call(lambda: self._release_client(client.client_id)))
 
-        if session is not None:
-            opened = self.store.load(Path(session))
-            if robot is not None and opened.robot != robot:
-                raise SessionError(f"{session} is a {opened.robot} session, not {robot}; drop --robot or "
-                                   "pick a session of that robot.")
-        else:
-            opened = self.store.initial(robot or ROBOTS[0], new=self.new)
         from teach_app.server.panels import default_panels  # Panels import the app's module.
 
         self.panels = [cls(self) for cls in default_panels()]

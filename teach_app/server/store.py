@@ -71,12 +71,16 @@ class SessionStore:
     def load(self, name_or_path: str | Path) -> Session:
         """Load a session file: a path, or a name in the sessions folder or among the shipped
         examples. Raises SessionError."""
-        path = Path(name_or_path).expanduser()
-        if not path.is_file():
-            path = resolve_session_path(self.sessions_dir, str(name_or_path))
+        text = str(name_or_path)
+        path = Path(text).expanduser()
+        # A path (typed on the command line, given by a script: trusted) is loaded as it is, so a
+        # missing file or a FIFO is reported as such; only a plain name is looked up here.
+        is_path = path.is_absolute() or "/" in text or path.exists()
+        if not is_path:
+            path = resolve_session_path(self.sessions_dir, text)
             if not path.is_file() and path.name in self._examples():
                 path = SHIPPED_SESSIONS_DIR / path.name
-        if not path.is_file():
+        if not is_path and not path.is_file():
             raise SessionError(f"there is no session file {path}; choose one of {self.list()}.")
         session = load_session(path)
         shipped = {name for names in SHIPPED_EXAMPLES.values() for name in names}
