@@ -83,6 +83,9 @@ def test_every_hostile_file_is_refused_fast_small_and_naming_the_field(cases):
     failures, seen = [], set()
     try:
         assert lines.get(timeout=60).strip() == "ready"
+        proc.stdin.write(f"{cases[0].path.parent / 'valid.h5'}\n")  # warm up: the first load imports
+        proc.stdin.flush()                                             # the model's checks (scipy)
+        assert "LOADED" in lines.get(timeout=60)
         for case in cases:
             proc.stdin.write(f"{case.path}\n")
             proc.stdin.flush()

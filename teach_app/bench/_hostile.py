@@ -212,6 +212,14 @@ def compound_dtype(f: h5py.File, folder: Path) -> str:
     return "means"
 
 
+def finals_wrong_length(f: h5py.File, folder: Path) -> str:
+    """A model's finals (one per state) with 50 values."""
+    frame = json.loads(f["models"].attrs["frames"])[0]
+    key = f"models/{frame}/finals"
+    _replace(f, key, lambda g, n: g.create_dataset(n, data=np.full(50, 0.5)))
+    return "finals"
+
+
 def reference_attribute(f: h5py.File, folder: Path) -> str:
     """An object reference in a demonstration's attribute."""
     f["demos/0000"].attrs["enabled"] = f["landmarks"].ref
@@ -234,7 +242,6 @@ MALFORMED_SETTINGS: dict[str, Callable[[h5py.File, Path], str]] = {
     "dt_is_text": _set_settings(dt="fast"),
     "demonstrations_not_names": _set_settings(demonstrations={"a": 1}),
     "reference_wrong_length": _set_settings(reference=[1.0, 0.0]),
-    "finals_wrong_length": _set_settings(finals=[0.5] * 50),
     "effector_not_text": _set_settings(effector=["racket"]),
     "n_states_mismatch": _set_settings(n_states=7),
     "log_likelihoods_not_numbers": _set_settings(log_likelihoods=["a", None]),
@@ -248,6 +255,7 @@ CASES: dict[str, Callable[[h5py.File, Path], str]] = {
     "huge_string_array": huge_string_array, "big_text": big_text, "inflating_chunk": inflating_chunk,
     "stored_chunk_mismatch": stored_chunk_mismatch, "compound_dtype": compound_dtype,
     "reference_attribute": reference_attribute, "named_datatype": named_datatype,
+    "finals_wrong_length": finals_wrong_length,
     **{f"settings_{k}": v for k, v in MALFORMED_SETTINGS.items()},
 }
 
@@ -317,6 +325,9 @@ def measure_refusals(cases: list[Case], repeat: int = 3) -> list[dict]:
     it was a SessionError naming ``case.expect``."""
     from teach_app.session import SessionError
 
+    valid = cases[0].path.parent / "valid.h5"
+    if valid.is_file():
+        load_session(valid)  # the first load imports the model's checks: not part of a refusal
     rows = []
     for case in cases:
         times, grown, message = [], 0.0, ""
