@@ -24,8 +24,9 @@ from teach_app.session.checks import MAX_REPRODUCTION_STEPS, MAX_STATES
 # The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
 # used, so that building the command line (``teach-app --help``) stays quick.
 if TYPE_CHECKING:
-    from teach_app.server.reproduction import Played
+    from teach_app.learning.reproduction import Played
     from teach_app.session import Session
+
 
 def __getattr__(name: str):
     # ``teach_app.commands.fit_session`` is the fit's own function, imported when first asked
@@ -37,48 +38,21 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-#: The fit's settings (:attr:`teach_app.learning.fitting.FitResult.settings`) a stored model needs for a
-#: reproduction; an orientation model (6 position dims) also needs "reference", and the default
-#: number of steps "n_samples" and "demonstrations".
-REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
-
-
 def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_steps: int | None = None,
                       controller: str = "extended") -> Played:
     """Reproduce from ``start (3,)`` (world, m; default the demonstrations' mean start) with the
-    session's models and landmark poses, with joint angles by IK; the result is added to
+    session's models and landmark poses, with joint angles by IK from the robot's ready pose, as
+    the page's Reproduce does (:mod:`teach_app.learning.reproduction`); the result is added to
     ``session.reproductions``. Raises ``ValueError`` saying what to do (no model, bad start)."""
-    from teach_app.learning.fitting import FitResult
+    from teach_app.learning import reproduction
     from teach_app.robot import load_rig
-    from teach_app.server.reproduction import frame_matrix, roll_out
-    from teach_app.learning.training_data import mean_start
 
-    models = {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
-    if not models:
-        raise ValueError("the session has no model: run `teach-app fit SESSION --out SESSION` first")
-    for frame, model in models.items():
-        needed = [*REPRODUCTION_SETTINGS, *(("n_samples", "demonstrations") if n_steps is None else ()),
-                  *(("reference",) if len(model.settings.get("pos_dims", ())) == 6 else ())]
-        missing = [k for k in needed if k not in model.settings]
-        if missing:
-            raise ValueError(f"the model of frame {frame!r} lacks the fit's settings {', '.join(missing)} (not "
-                             "fitted by teach_app?): run `teach-app fit SESSION --out SESSION` to fit it again")
+    models = reproduction.stored_models(session)
+    reproduction.check_models(models, n_steps=n_steps)  # before the rig: a quick answer
     rig = load_rig(session.robot)
-    effector = next(iter(models.values())).settings["effector"]
-    demos = [d for d in session.enabled_demonstrations() if effector in d.poses]
-    if start is None:
-        start = mean_start(session, effector)
-        if start is None:
-            raise ValueError(f"no enabled demonstration of effector {effector!r}: give a start point")
-    # The hand as it was at the first demonstration's start (orientation models need it).
-    hand = demos[0].poses[effector][0, 3:] if demos else None
-    item = roll_out(models, {f: frame_matrix(session, rig, f) for f in models}, start, rig.joint_names,
-                    hand=hand, controller=controller, n_steps=n_steps)
-    item.name = f"Reproduction {len(session.reproductions) + 1} ({controller})"
-    item.settings["source"] = "teach-app reproduce"
-    q0 = {j: float(demos[0].joints[j][0]) for j in item.joint_names if j in demos[0].joints} if demos else {}
-    item.solve(rig, 0, item.n, q0 or dict(rig.ready_q))
-    item.stored = session.add_reproduction(item.record())
+    item = reproduction.roll_out(reproduction.prepare(session, rig, start, models=models, controller=controller,
+                                                      n_steps=n_steps), rig)
+    reproduction.keep(session, item, source="teach-app reproduce")
     return item
 
 

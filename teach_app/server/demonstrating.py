@@ -18,7 +18,7 @@ import numpy as np
 from teach_app.poses import matrix_to_pose, pose_to_matrix, quat_normalise
 from teach_app.recording import DemonstrationRecorder, RecordingError
 from teach_app.server.drags import GizmoEvent
-from teach_app.server.reproduction import frame_matrix
+from teach_app.learning.reproduction import frame_matrix
 from teach_app.server.scene import set_pose, draw_demonstrations
 from teach_app.session import SessionError
 

@@ -28,8 +28,8 @@ from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
 from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
+from teach_app.learning.reproduction import frame_matrix
 from teach_app.server.guards import markdown_text
-from teach_app.server.reproduction import frame_matrix
 from teach_app.server.scene import set_pose
 from teach_app.learning.training_data import session_frames
 

@@ -30,13 +30,13 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
+from teach_app.learning import reproduction
+from teach_app.learning.reproduction import Played
 from teach_app.robot import Rig, load_rig
-from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import GizmoEvent
 from teach_app.server.modeling import call_listeners
-from teach_app.server.reproduction import Played, dmp_positions, roll_out
 from teach_app.session import SessionError
-from teach_app.learning.training_data import frame_effector, mean_start, session_frames
+from teach_app.learning.training_data import frame_effector, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -81,7 +81,6 @@ class Reproducing:
         self._closed = False
         self._last_emit = 0.0  # perf_counter of the player's last "time" update
         self._session_id: int | None = None
-        self._numbered = 0  # the highest "Reproduction <n>" so far: names never repeat
         self._lines: dict[str, Any] = {}  # scene node name -> its handle
         self._listeners: list[Callable[[str], None]] = []
         self._gizmo: Any = None
@@ -129,37 +128,32 @@ class Reproducing:
         return self._submit("Reproduce", lambda: self.reproduce(**options))
 
     def reproduce(self, *, controller: str | None = None, dmp: bool | None = None, play: bool = True) -> int:
-        """Reproduce from the start point; returns the new index. Raises ``ValueError`` saying
-        what to do when there is no model or no start point."""
+        """Reproduce from the start point with the robot as it stands
+        (:mod:`teach_app.learning.reproduction`); returns the new index. Raises ``ValueError``
+        saying what to do when there is no model or no start point."""
         app = self.app
         controller = controller or self.controller
         dmp = self.show_dmp if dmp is None else dmp
+        if self.start is None:
+            raise ValueError("no start point: drag the start gizmo")
         with app._lock:
             models = app.modeling.models()
-            if not models:
-                raise ValueError("no model yet: record demonstrations and wait for the fit")
-            if self.start is None:
-                raise ValueError("no start point: drag the start gizmo")
-            first = next(iter(models.values()))
-            poses = {f: app.modeling.landmark_matrix(f) for f in models}
-            reached = app.reached.get(first.settings["effector"])
-            hand = None if reached is None else matrix_to_quat(reached[:3, :3])
-            session, robot, q_now, start = app.session, app.robot, dict(app.q), self.start.copy()
-        rig = self._rig(robot)
-        item = roll_out(models, poses, start, rig.joint_names, hand=hand, controller=controller)
+            session, robot = app.session, app.robot
+            rig = self._rig(robot)
+            request = reproduction.prepare(session, rig, self.start, models=models, q_now=app.q, controller=controller)
+        with self._ik_lock:
+            item = reproduction.roll_out(request, rig)
         if dmp:
-            frame = next(iter(models))
-            item.dmp_x = dmp_positions(session, frame, poses[frame], start, item.n - 1, first.n_states)
-        self._solve(item, 0, item.n, q_now)
+            frame = next(iter(request.models))
+            item.dmp_x = reproduction.dmp_positions(session, frame, request.poses[frame], request.start, item.n - 1,
+                                                    request.models[frame].n_states)
         with app._lock:
             i = len(self.items)
-            self._numbered = max(self._numbered, _highest_number(session)) + 1
-            item.name = f"Reproduction {self._numbered} ({controller})"
-            self.items.append(item)
             try:
-                item.stored = session.add_reproduction(item.record())
+                reproduction.keep(session, item, taken=[it.name for it in self.items])
             except SessionError as exc:
                 self.error = f"Reproduction not stored in the session: {exc}"
+            self.items.append(item)
             self._draw(i)
         self.current = i
         self._emit("list")
@@ -306,13 +300,7 @@ class Reproducing:
             push, self._push = self._push, None
         if push is None or item.reproducer is None:
             return
-        shift = np.zeros(item.x.shape[1])
-        shift[:3] = push - item.x[k, :3]  # a push moves the hand, not its orientation
-        item.perturb[k] = item.perturb.get(k, 0.0) + shift
-        out = item.reproducer.rollout(item.x0, item.n - 1, perturb=item.perturb)
-        item.x, item.h = out.x, out.h
-        item.q_valid[k:] = False
-        item.settings["pushes"] = len(item.perturb)
+        item.push(k, push)
         self._draw(i, dmp=False)
 
     def _show(self, item: Played, k: int) -> None:
@@ -398,7 +386,6 @@ class Reproducing:
             self._lines.clear()
             self.items.clear()
             self.current = None
-            self._numbered = 0
             self.start_moved = False
             self._list_stored()
             self._emit("list")
@@ -433,13 +420,7 @@ class Reproducing:
 
     def _place_start(self) -> None:
         """The start gizmo at the demonstrations' mean start point (until the user moves it)."""
-        session = self.app.session
-        demos = session.enabled_demonstrations()
-        try:
-            effector = frame_effector(session, session_frames(session)[0]) if demos else None
-        except ValueError:
-            effector = None
-        start = mean_start(session, effector)
+        start = reproduction.default_start(self.app.session)
         if start is not None:
             self.start = start
         elif self.start is None and self.app.reached:
@@ -460,8 +441,3 @@ def export_name(name: str) -> str:
     """The CSV file name of reproduction ``name``: letters, digits, ``_`` and ``-`` only."""
     return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") + ".csv"
 
-
-def _highest_number(session: Any) -> int:
-    """The highest ``n`` of the session's reproductions named "Reproduction <n> ..." (0: none)."""
-    numbers = [int(m.group(1)) for r in session.reproductions if (m := re.match(r"Reproduction (\d+)\b", r.name))]
-    return max(numbers, default=0)

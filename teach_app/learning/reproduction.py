@@ -1,0 +1,357 @@
+"""The reproduction service: a session's models, its landmarks where they are now and a start
+point -> a reproduction with its joint motion, kept in the session (docs/method.md 3).
+
+The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduce``
+(:func:`teach_app.commands.reproduce_session`) both take the same three steps:
+
+1. :func:`prepare` reads the session (the page holds its lock for this only): the models and
+   their settings, checked; the effector; each model frame's landmark pose now
+   (:func:`frame_matrix`); the start (default :func:`default_start`); the hand's orientation
+   and the joint angles the IK starts from, both those of the robot as it stands (the
+   command line's robot stands at its ready pose, as the page's does when a session opens).
+2. :func:`roll_out` (slow; no session access): the :class:`~teach_app.model.Reproducer` of
+   those frames (:func:`reproducer`), its rollout over :func:`default_steps` steps
+   (:meth:`Played.roll_out`, the one call of the rollout) and the IK joint motion
+   (:meth:`Played.solve`).
+3. :func:`keep` names it ("Reproduction <n> (<controller>)", never a name already used) and
+   stores it in the session.
+
+:func:`dmp_positions` is the DMP the page may draw beside a reproduction.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from teach_app.learning.fitting import FitResult
+from teach_app.learning.training_data import (
+    WORLD, frame_data, frame_effector, mean_start, orientations, rotation_vectors, session_frames,
+)
+from teach_app.model import DMP, Reproducer, TaskFrame
+from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
+from teach_app.robot import Rig
+from teach_app.session import Reproduction, Session
+from teach_app.session.checks import MAX_REPRODUCTION_STEPS
+from teach_app.session.exchange import reproduction_csv_text
+
+#: The fit's settings (:attr:`teach_app.learning.fitting.FitResult.settings`) a model needs for a
+#: reproduction; an orientation model (6 position dims) also needs "reference", and the default
+#: number of steps "n_samples" and "demonstrations".
+REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
+#: A reproduction lasts this many times the demonstrations' mean duration.
+DURATION_FACTOR = 2.0
+NO_MODEL = ("no model yet: record demonstrations and wait for the fit "
+            "(on the command line: `teach-app fit SESSION --out SESSION`)")
+
+
+# -- 1. what a reproduction starts from ---------------------------------------------------------
+
+def frame_matrix(session: Session | None, rig: Rig, frame: str) -> np.ndarray:
+    """``(4, 4)`` world pose of a model's frame now: its landmark's pose in the session (as
+    moved), else the rig's default; the identity for "world" (or a frame that is no landmark)."""
+    if frame == WORLD or frame not in rig.landmarks:
+        return np.eye(4)
+    pose = session.landmarks.get(frame) if session is not None else None
+    return pose_to_matrix(pose) if pose is not None else rig.landmarks[frame].pose
+
+
+def stored_models(session: Session) -> dict[str, FitResult]:
+    """The session's models as ``{frame: FitResult}``."""
+    return {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
+
+
+def check_models(models: Mapping[str, FitResult], *, n_steps: int | None = None) -> None:
+    """Raise ``ValueError`` saying what to do when there is no model or one lacks the fit's
+    settings a reproduction needs (with ``n_steps`` None also those of :func:`default_steps`)."""
+    if not models:
+        raise ValueError(NO_MODEL)
+    for frame, model in models.items():
+        needed = [*REPRODUCTION_SETTINGS, *(("n_samples", "demonstrations") if n_steps is None else ()),
+                  *(("reference",) if len(model.settings.get("pos_dims", ())) == 6 else ())]
+        missing = [k for k in needed if k not in model.settings]
+        if missing:
+            raise ValueError(f"the model of frame {frame!r} lacks the fit's settings {', '.join(missing)} (not "
+                             "fitted by teach_app?): fit it again (Fit model on the page, or "
+                             "`teach-app fit SESSION --out SESSION`)")
+
+
+def default_start(session: Session) -> np.ndarray | None:
+    """The start point ``(3,)`` (world, m) a reproduction has until one is given: the mean first
+    position of the first frame's effector over the enabled demonstrations (None: there are none)."""
+    if not session.enabled_demonstrations():
+        return None
+    try:
+        effector = frame_effector(session, session_frames(session)[0])
+    except ValueError:
+        return None
+    return mean_start(session, effector)
+
+
+@dataclass
+class Request:
+    """What :func:`roll_out` needs, read from the session by :func:`prepare`.
+
+    ``models``: frame -> fitted model (checked); ``poses``: frame -> ``(4, 4)`` world pose of its
+    landmark now; ``start (3,)`` world, m; ``hand (4,)``: the effector's orientation (w, x, y, z)
+    at the start, which orientation models start from; ``q0``: joint name -> rad, where the IK
+    starts; ``n_steps`` None: :func:`default_steps`.
+    """
+
+    models: dict[str, FitResult]
+    poses: dict[str, np.ndarray]
+    start: np.ndarray
+    hand: np.ndarray
+    q0: dict[str, float]
+    controller: str = "extended"
+    n_steps: int | None = None
+
+    @property
+    def effector(self) -> str:
+        return reproduced_effector(self.models)
+
+
+def reproduced_effector(models: Mapping[str, FitResult]) -> str:
+    """The effector a reproduction moves: the one the first model was fitted on."""
+    return str(next(iter(models.values())).settings["effector"])
+
+
+def prepare(session: Session, rig: Rig, start: np.ndarray | None = None, *,
+            models: Mapping[str, FitResult] | None = None, q_now: Mapping[str, float] | None = None,
+            controller: str = "extended", n_steps: int | None = None) -> Request:
+    """A reproduction of ``models`` (default the session's) on ``rig`` from ``start (3,)``
+    (default :func:`default_start`) with the robot at ``q_now`` (default its ready pose).
+    Raises ``ValueError`` saying what to do (no model, settings missing, no or a bad start)."""
+    models = dict(stored_models(session) if models is None else models)
+    check_models(models, n_steps=n_steps)
+    if start is None:
+        start = default_start(session)
+        if start is None:
+            raise ValueError("no start point: no enabled demonstration to start from; give one (--start X Y Z)")
+    start = np.asarray(start, dtype=np.float64).reshape(-1)
+    if start.shape != (3,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"the start point must be 3 finite numbers (x, y, z in metres), got {start.tolist()}")
+    if n_steps is not None:
+        check_steps(n_steps)
+    q0 = dict(rig.ready_q if q_now is None else q_now)
+    hand = matrix_to_quat(rig.fk(q0)[reproduced_effector(models)][:3, :3])
+    return Request(models, {f: frame_matrix(session, rig, f) for f in models}, start.copy(), hand, q0,
+                   controller, n_steps)
+
+
+# -- 2. the rollout and its joint motion --------------------------------------------------------
+
+def task_frames(models: Mapping[str, FitResult], poses: Mapping[str, np.ndarray]
+                ) -> tuple[dict[str, TaskFrame], np.ndarray | None]:
+    """Each frame's :class:`TaskFrame` for a reproduction with the landmarks at ``poses``
+    (frame -> ``(4, 4)`` world pose), and the base quaternion of the orientation coordinates
+    (None for position models).
+
+    Orientation models (P = 6) hold rotation vectors relative to ``q_landmark q_ref`` of their
+    frame (:mod:`teach_app.learning.training_data`). All frames are expressed relative to the first
+    frame's base ``C``: frame f's block is rotated by ``D = C^-1 q_landmark q_ref`` and shifted by
+    ``log D`` (exact for one frame, first order in the rotation vector for the others).
+    """
+    p = len(next(iter(models.values())).settings["pos_dims"])
+    if p == 3:
+        return {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in poses.items()}, None
+    if p != 6:
+        raise ValueError(f"playback needs position (P = 3) or position + orientation (P = 6) models, not P = {p}")
+    bases = {f: quat_multiply(matrix_to_quat(poses[f][:3, :3]), np.asarray(r.settings["reference"], dtype=float))
+             for f, r in models.items()}
+    base = next(iter(bases.values()))
+    frames = {}
+    for f, m in poses.items():
+        d = quat_multiply(quat_conjugate(base), bases[f])
+        rotation = np.zeros((6, 6))
+        rotation[:3, :3], rotation[3:, 3:] = m[:3, :3], quat_to_matrix(d)
+        frames[f] = TaskFrame(np.concatenate([m[:3, 3], rotation_vectors(d[None], np.array([1.0, 0, 0, 0]))[0]]),
+                              rotation)
+    return frames, base
+
+
+def check_steps(n_steps: int) -> int:
+    """``n_steps``, or ``ValueError`` when it is not 1 to :data:`MAX_REPRODUCTION_STEPS`."""
+    if not 1 <= n_steps <= MAX_REPRODUCTION_STEPS:
+        raise ValueError(f"the number of steps must be from 1 to {MAX_REPRODUCTION_STEPS}, got {n_steps}"
+                         " (give a number of steps within that range)")
+    return int(n_steps)
+
+
+def default_steps(models: Mapping[str, FitResult]) -> int:
+    """Control steps of a reproduction: :data:`DURATION_FACTOR` times the demonstrations' mean
+    length (from the fit's settings "n_samples" and "demonstrations")."""
+    mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1) for r in models.values()])
+    return int(round(DURATION_FACTOR * mean_len))
+
+
+def reproducer(models: Mapping[str, FitResult], frames: Mapping[str, TaskFrame], controller: str) -> Reproducer:
+    """The :class:`~teach_app.model.Reproducer` of ``models`` with their landmarks at ``frames``."""
+    first = next(iter(models.values())).settings
+    return Reproducer({f: r.model() for f, r in models.items()}, pos_dims=first["pos_dims"],
+                      vel_dims=first["vel_dims"], dt=float(first["dt"]), controller=controller, frames=dict(frames))
+
+
+def roll_out(request: Request, rig: Rig) -> Played:
+    """The reproduction of ``request`` with its joint motion by IK on ``rig`` (from
+    ``request.q0``; the rig's warm start moves). Raises ``ValueError`` saying what is wrong."""
+    models = request.models
+    frames, base = task_frames(models, request.poses)
+    x0 = request.start
+    if base is not None:  # the hand's orientation, in the model's coordinates
+        x0 = np.concatenate([x0, rotation_vectors(np.asarray(request.hand, dtype=np.float64)[None], base)[0]])
+    n_steps = check_steps(default_steps(models) if request.n_steps is None else request.n_steps)
+    dt = float(next(iter(models.values())).settings["dt"])
+    n = n_steps + 1
+    joint_names = list(rig.joint_names)
+    item = Played("", np.arange(n) * dt, np.zeros((n, len(x0))), None, np.zeros((n, len(joint_names))),
+                  np.zeros(n, bool), np.zeros(n), np.zeros(n), joint_names, x0,
+                  reproducer(models, frames, request.controller),
+                  settings={"controller": request.controller, "frames": list(models), "dt": dt,
+                            "orientation": base is not None, "effector": request.effector,
+                            "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()}},
+                  base=base)
+    item.roll_out()
+    item.solve(rig, 0, item.n, request.q0)
+    return item
+
+
+@dataclass(eq=False)  # identity: the arrays have no truth value to compare
+class Played:
+    """One reproduction with its joint motion (the page's ``/reproductions/<i>``).
+
+    ``t (T,)`` s; ``x (T, P)`` the rollout in world coordinates: positions (m), and with an
+    orientation model (P = 6) rotation vectors relative to ``base`` (rad); ``h (T, K)`` forward
+    variable of the first frame; ``q (T, J)`` joint angles in ``joint_names`` order, valid
+    where ``q_valid``; ``ik_error (T,)`` m and ``ik_angle_error (T,)`` rad (the rig's mode:
+    the racket's face normal). ``perturb`` holds the pushes so far (step ->
+    displacement) of the rollout from ``x0``. ``settings`` is what the session keeps with it
+    (``"effector"``, ``"controller"``, ...).
+    """
+
+    name: str
+    t: np.ndarray
+    x: np.ndarray
+    h: np.ndarray | None
+    q: np.ndarray
+    q_valid: np.ndarray
+    ik_error: np.ndarray
+    ik_angle_error: np.ndarray
+    joint_names: list[str]
+    x0: np.ndarray
+    reproducer: Reproducer | None = None
+    perturb: dict[int, np.ndarray] = field(default_factory=dict)
+    dmp_x: np.ndarray | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    base: np.ndarray | None = None
+    stored: Reproduction | None = None  # its record in the session
+
+    @property
+    def effector(self) -> str:
+        """The effector the IK moves (``settings["effector"]``)."""
+        return str(self.settings.get("effector", ""))
+
+    @property
+    def controller(self) -> str:
+        """``"extended"`` or ``"basic"`` (``settings["controller"]``; empty when unknown)."""
+        return str(self.settings.get("controller", ""))
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """``(T, 3)`` world positions of the effector, m."""
+        return self.x[:, :3]
+
+    def roll_out(self) -> None:
+        """``x`` and ``h`` from ``x0`` with the pushes so far (the past before a push does not
+        change; the forward variable keeps its history). Needs the ``reproducer``."""
+        if self.reproducer is None:
+            raise ValueError(f"{self.name or 'this reproduction'} was stored without its model: it cannot be "
+                             "rolled out again")
+        out = self.reproducer.rollout(self.x0, self.n - 1, perturb=self.perturb or None)
+        self.x, self.h = out.x, out.h
+
+    def push(self, k: int, position: np.ndarray) -> None:
+        """Move the hand to ``position (3,)`` (world, m) at step ``k`` and roll out again from
+        there (a push moves the hand, not its orientation); joint angles from ``k`` on are stale."""
+        shift = np.zeros(self.x.shape[1])
+        shift[:3] = np.asarray(position, dtype=float) - self.x[k, :3]
+        self.perturb[k] = self.perturb.get(k, 0.0) + shift
+        self.roll_out()
+        self.q_valid[k:] = False
+        self.settings["pushes"] = len(self.perturb)
+
+    def targets(self, k0: int = 0, k1: int | None = None) -> np.ndarray:
+        """IK targets of steps ``k0..k1-1``: ``(k1 - k0, 3)`` positions, or ``(k1 - k0, 4, 4)``
+        world poses with orientation."""
+        x = self.x[k0:k1]
+        if self.base is None:
+            return x[:, :3]
+        out = np.zeros((len(x), 4, 4))
+        out[:, :3, :3] = quat_to_matrix(orientations(x[:, 3:6], self.base))
+        out[:, :3, 3] = x[:, :3]
+        out[:, 3, 3] = 1.0
+        return out
+
+    def solve(self, rig: Rig, k0: int, k1: int, q0: Mapping[str, float] | None = None) -> None:
+        """Joint angles for steps ``k0..k1-1`` by IK on ``rig``, warm-started from ``q0`` (else
+        from step ``k0 - 1`` when it is solved, else from the rig's last solution)."""
+        if q0 is not None:
+            rig.reset(q0)
+        elif k0 > 0 and self.q_valid[k0 - 1]:
+            rig.reset(dict(zip(self.joint_names, self.q[k0 - 1])))
+        targets = self.targets(k0, k1)  # only these: playback after a push solves one step a call
+        for k, target in zip(range(k0, k1), targets):
+            result = rig.solve({self.effector: target})
+            self.q[k] = [result.q[j] for j in self.joint_names]
+            self.ik_error[k] = result.errors[self.effector]
+            self.ik_angle_error[k] = result.angle_errors[self.effector]
+            self.q_valid[k] = True
+
+    def csv_bytes(self) -> bytes:
+        """The joint trajectory as CSV (``time,<joint>...``; s, rad)."""
+        return reproduction_csv_text(self.record(), self.joint_names).encode()
+
+    def record(self) -> Reproduction:
+        """For the session: ``x`` as world positions, plus unit quaternions (w, x, y, z) when
+        the model has an orientation."""
+        x = self.positions if self.base is None else np.hstack([self.positions, orientations(self.x[:, 3:6], self.base)])
+        return Reproduction(self.name, self.t, x, {j: self.q[:, i] for i, j in enumerate(self.joint_names)},
+                            x[0].copy(), self.settings)
+
+
+# -- 3. kept in the session ---------------------------------------------------------------------
+
+def reproduction_name(controller: str, taken: Iterable[str]) -> str:
+    """"Reproduction <n> (<controller>)" with ``n`` one above the highest "Reproduction <n>" of
+    the names ``taken`` (so a name never repeats, also after a removal)."""
+    numbers = [int(m.group(1)) for name in taken if (m := re.match(r"Reproduction (\d+)\b", name))]
+    return f"Reproduction {max(numbers, default=0) + 1} ({controller})"
+
+
+def keep(session: Session, item: Played, *, taken: Iterable[str] = (), source: str | None = None) -> Reproduction:
+    """Name ``item`` (beyond the session's reproductions and the names ``taken``), label its
+    ``source`` (if given) and add it to the session; returns the stored record. Raises
+    :class:`~teach_app.session.SessionError` when the session refuses it (the name is set)."""
+    item.name = reproduction_name(item.controller, [*(r.name for r in session.reproductions), *taken])
+    if source is not None:
+        item.settings["source"] = source
+    item.stored = session.add_reproduction(item.record())
+    return item.stored
+
+
+def dmp_positions(session: Session, frame: str, pose: np.ndarray, x0: np.ndarray, n_steps: int,
+                  n_kernels: int) -> np.ndarray:
+    """``(n_steps + 1, 3)`` world positions of a DMP learned in ``frame`` (at ``pose (4, 4)``
+    now) from the session's enabled demonstrations' positions, from the start ``x0 (3,)``."""
+    data = frame_data(session, frame)
+    tf = TaskFrame(pose[:3, 3], pose[:3, :3])
+    dmp = DMP(max(n_kernels, 2)).fit([d[:, :3] for d in data.demos], data.dt)
+    return tf.to_world(dmp.rollout(tf.to_local(x0), n_steps).x)
