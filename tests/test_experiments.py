@@ -12,7 +12,7 @@ import pytest
 
 from teach_app.resources import SHIPPED_SESSIONS_DIR
 from teach_app.experiments import SHIPPED, run, write_shipped_session
-from teach_app.experiments.svg import Panel, figure, state_graph
+from teach_app.charts import Panel, figure, state_graph
 from teach_app.experiments.teacher import ScriptedTeacher
 from teach_app.kinematics import load_rig
 from teach_app.session import load_session, session_differences

@@ -7,7 +7,7 @@ import numpy as np
 
 from teach_app.experiments.feeding_scene import LANDMARKS
 from teach_app.experiments.strokes_scene import STROKES
-from teach_app.experiments.svg import PALETTE, Panel, figure, state_graph
+from teach_app.charts import PALETTE, Panel, figure, state_graph
 
 
 def _kind_color(kind: str) -> str:

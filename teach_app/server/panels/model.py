@@ -13,10 +13,9 @@ import numpy as np
 import viser
 
 from teach_app.model import PAPER, Reproducer, pole_table
-from teach_app.server.graph import state_graph_svg
+from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
 from teach_app.server.guards import markdown_text
 from teach_app.server.modeling import CANDIDATES, state_color
-from teach_app.server.plots import line_chart_svg, pole_table_html
 
 if TYPE_CHECKING:
     from teach_app.learning import FitResult
@@ -105,7 +104,7 @@ class ModelPanel:
             return
         ks = sorted(r.bic)
         self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks], title="BIC over the number of states",
-                                          xlabel="K", mark=r.n_states, integer_x=True)
+                                          xlabel="K", mark=r.n_states)
         ll = r.log_likelihoods
         self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
                                              xlabel="iteration")
@@ -132,3 +131,20 @@ class ModelPanel:
             return f"<div>No pole table: {exc}</div>"
         return pole_table_html(basic, extended, [state_color(i) for i in range(r.n_states)]) + \
             f'<div style="font-size:0.7em;color:#666">extended: kp = {kp:.3g} 1/s², kv = {1 / dt:.3g} 1/s</div>'
+
+
+def pole_table_html(basic: list[dict], extended: list[dict], colors: list[tuple[int, int, int]]) -> str:
+    """An HTML table, one row per state: the largest real part of its poles (1/s) and whether
+    it is stable, for the basic and the extended controller (rows of
+    :func:`teach_app.model.pole_table`)."""
+    def cell(row: dict) -> str:
+        worst = max(complex(p).real for p in row["poles"])
+        mark = "stable" if row["stable"] else "unstable"
+        color = "#2b8a3e" if row["stable"] else "#c92a2a"
+        return f'<td style="color:{color}" class="{mark}">{mark} ({worst:.3g})</td>'
+
+    rows = [f'<tr><td><span style="color:{to_hex(colors[b["state"]])}">&#9679;</span> {b["state"] + 1}</td>'
+            f'{cell(b)}{cell(e)}</tr>' for b, e in zip(basic, extended)]
+    return ('<table class="poles" style="font-size:0.8em;width:100%"><tr><th>state</th><th>basic</th>'
+            '<th>extended</th></tr>' + "".join(rows) + "</table>"
+            '<div style="font-size:0.7em;color:#666">largest real part of the poles, 1/s</div>')

@@ -1,9 +1,11 @@
-"""Our own small SVG plotting (no plotting dependency): panels of lines, points and Gaussian
-ellipses, and the state graph of the paper's Fig. 5.
+"""Our own small SVG charts (no plotting dependency), for the experiments' figures and the
+teaching page's model panel: panels of lines, points and Gaussian ellipses, and the state
+graph of the paper's Fig. 5.
 
     panel = Panel("BIC", xlabel="K", ylabel="BIC")
     panel.line(ks, bics, label="BIC")
-    write(path, figure([panel]))
+    write(path, figure([panel]))          # a figure file
+    html = panel.svg("chart")             # an inline chart for the page
 
 Every function returns SVG text; :func:`figure` makes a standalone document (valid XML).
 """
@@ -38,7 +40,8 @@ def _ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
 @dataclass
 class Panel:
     """One plot: data coordinates mapped to a ``width x height`` pixel box with axes and ticks.
-    ``equal``: the same scale on both axes (for trajectories and poles)."""
+    ``equal``: the same scale on both axes (for trajectories and poles); ``margins``: left,
+    right, top and bottom of the box, px."""
 
     title: str = ""
     xlabel: str = ""
@@ -46,6 +49,7 @@ class Panel:
     width: int = 420
     height: int = 320
     equal: bool = False
+    margins: tuple[int, int, int, int] = (58, 12, 28, 42)
     items: list = field(default_factory=list)
     legend: list = field(default_factory=list)
 
@@ -94,7 +98,7 @@ class Panel:
 
     def render(self, ox: float = 0.0, oy: float = 0.0) -> str:
         """The panel as an SVG group at pixel offset (ox, oy)."""
-        left, right, top, bottom = 58, 12, 28, 42
+        left, right, top, bottom = self.margins
         w, h = self.width - left - right, self.height - top - bottom
         x0, x1, y0, y1 = self._limits()
         if self.equal:  # grow the tighter axis so one data unit is as long on both
@@ -126,6 +130,9 @@ class Panel:
             out.append(self._item(kind, px(x) if len(x) else x, py(y) if len(y) else y, color, width, style,
                                   opacity, (left, top, w, h)))
         out.append("</svg>")
+        if not self.items:
+            out.append(f'<text x="{left + w / 2:.1f}" y="{top + h / 2:.1f}" text-anchor="middle" font-size="11" '
+                       f'fill="#999" {FONT}>no data</text>')
         for i, (label, color, kind) in enumerate(self.legend):
             ly = top + 12 + 14 * i
             mark = (f'<line x1="{left + 8}" y1="{ly - 4}" x2="{left + 24}" y2="{ly - 4}" stroke="{color}" stroke-width="2"/>'
@@ -133,6 +140,11 @@ class Panel:
             out.append(mark + f'<text x="{left + 28}" y="{ly}" font-size="10" {FONT}>{escape(label)}</text>')
         out.append("</g>")
         return "\n".join(out)
+
+    def svg(self, css_class: str, **data: object) -> str:
+        """The panel as an inline ``<svg class=css_class data-<key>=value...>`` that fills its
+        container's width (e.g. for ``gui.add_html``)."""
+        return _inline(self.width, self.height, self.render(), css_class, data)
 
     @staticmethod
     def _item(kind, x, y, color, width, style, opacity, box) -> str:
@@ -178,56 +190,120 @@ def figure(panels: list, columns: int = 2, title: str = "") -> str:
             f'viewBox="0 0 {width} {height}">\n' + "\n".join(body) + "\n</svg>\n")
 
 
-def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None = None, *, threshold: float = 0.1,
+def line_chart_svg(x, y, *, title: str, xlabel: str, mark: float | None = None, width: int = 260,
+                   height: int = 140) -> str:
+    """A small inline chart of ``y`` over ``x`` (the page's BIC and EM curves): non-finite
+    points left out, ``mark`` a dot at that x (e.g. the chosen K); ``data-points`` is ``len(x)``."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    panel = Panel(title, xlabel, width=width, height=height, margins=(46, 8, 22, 34))
+    ok = np.isfinite(x) & np.isfinite(y)
+    if ok.any():
+        panel.line(x[ok], y[ok], PALETTE[0])
+        if mark is not None and np.any(x[ok] == mark):
+            panel.points([mark], [y[ok][x[ok] == mark][0]], "#e8590c", 3.5)
+    return panel.svg("chart", points=len(x))
+
+
+def to_hex(color: str | tuple[int, ...]) -> str:
+    """``"#rrggbb"`` of an RGB (0-255) tuple (a string is returned as it is)."""
+    return color if isinstance(color, str) else "#" + "".join(f"{int(c):02x}" for c in color[:3])
+
+
+def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None = None, *,
+                colors: list | None = None, active: int | None = None, threshold: float = 0.1,
                 faint: float | None = 0.01, size: int = 420, title: str = "") -> tuple[int, int, str]:
-    """The paper's Fig. 5: states on a circle, an arrow ``i -> j`` for every ``a_ij > threshold``
-    (``i != j``) with its width by probability, and a thin dashed one for ``faint < a_ij <=
-    threshold`` (at 100 Hz a state lasts tens of steps, so even the transitions along a chain
-    are about 0.03: the paper's 0.1 alone may draw no arrow), self-transitions as labels inside the node,
-    initial probabilities ``pi_i > 0.01`` as arrows from outside. ``groups`` colours the states
-    (e.g. by the stroke whose demonstrations visit them). Returns ``(width, height, svg group)``
-    for :func:`figure`."""
+    """The paper's Fig. 5: states on a circle, numbered from 1, with ``a_ii`` inside; an arrow
+    ``i -> j`` (``class="transition"``) for every ``a_ij > threshold``, its width by
+    probability (self-transitions as loops outside the circle), and a thin dashed one for
+    ``faint < a_ij <= threshold`` (at 100 Hz a state lasts tens of steps, so even the
+    transitions along a chain are about 0.03: the paper's 0.1 alone may draw no arrow);
+    initial probabilities ``pi_i > 0.01`` as arrows from outside.
+
+    ``groups`` colours the states (e.g. by the stroke whose demonstrations visit them) with a
+    legend; else ``colors`` (one hex or RGB per state). ``active``: the state to fill (during
+    playback, the largest forward variable). Each state is one ``<circle class="state">``.
+    Returns ``(width, height, svg group)`` for :func:`figure` (:func:`state_graph_svg`: inline).
+    """
+    priors, trans = np.asarray(priors, dtype=float), np.asarray(trans, dtype=float)
     k = len(priors)
-    cx = cy = size / 2
-    radius, node = 0.32 * size, max(10.0, min(22.0, 2.2 * size / max(k, 1) / 2))
-    angle = -np.pi / 2 + 2 * np.pi * np.arange(k) / k
-    pos = np.stack([cx + radius * np.cos(angle), cy + 14 + radius * np.sin(angle)], 1)
+    if trans.shape != (k, k):
+        raise ValueError(f"trans must be ({k}, {k}) for {k} priors, got {trans.shape}")
+    centre = np.array([size / 2, size / 2 + 14])
+    radius = 0.28 * size
+    chord = 2 * radius * np.sin(np.pi / k) if k > 1 else size
+    node = float(np.clip(0.38 * chord, 8.0, 22.0))
+    angle = -np.pi / 2 + 2 * np.pi * np.arange(k) / k  # state 1 at the top, clockwise
+    out_dir = np.stack([np.cos(angle), np.sin(angle)], 1)
+    pos = centre + radius * out_dir
     names = list(dict.fromkeys(groups)) if groups else []
-    color = [PALETTE[names.index(g) % len(PALETTE)] if groups else PALETTE[0] for g in (groups or [None] * k)]
-    out = ['<defs><marker id="arrow" viewBox="0 0 10 10" refX="9" refY="5" markerWidth="5" markerHeight="5" '
-           'orient="auto-start-reverse"><path d="M0,0L10,5L0,10z" fill="#444"/></marker></defs>',
-           f'<text x="{cx:.0f}" y="16" text-anchor="middle" font-size="13" {FONT}>{escape(title)}</text>']
+    if groups:
+        color = [PALETTE[names.index(g) % len(PALETTE)] for g in groups]
+    else:
+        color = [to_hex(c) for c in colors] if colors is not None else [PALETTE[0]] * k
+    # Fixed-size heads (userSpaceOnUse): a thick, probable arrow keeps a small head.
+    out = ['<defs><marker id="arrow" viewBox="0 0 10 10" refX="9" refY="5" markerWidth="7" markerHeight="7" '
+           'markerUnits="userSpaceOnUse" orient="auto-start-reverse"><path d="M0,0L10,5L0,10z" fill="#444"/>'
+           '</marker></defs>',
+           f'<text x="{centre[0]:.0f}" y="16" text-anchor="middle" font-size="13" {FONT}>{escape(title)}</text>']
     for i in range(k):
         for j in range(k):
-            weak = trans[i, j] <= threshold
-            if i == j or (weak and (faint is None or trans[i, j] <= faint)):
+            a = trans[i, j]
+            weak = a <= threshold
+            if weak and (i == j or faint is None or a <= faint):
                 continue
-            d = pos[j] - pos[i]
-            u = d / np.linalg.norm(d)
+            width = _num(0.5 + 4 * a)
+            tag = f'class="{"faint" if weak else "transition"}" data-from="{i}" data-to="{j}"'
+            if i == j:  # a loop outside the circle
+                u, t = out_dir[i], np.array([-out_dir[i][1], out_dir[i][0]])
+                o, r = pos[i] + node * u, 0.5 * node
+                p0, p1, c0, c1 = o - r * t, o + r * t, o - r * t + 1.8 * r * u, o + r * t + 1.8 * r * u
+                out.append(f'<path {tag} d="M{_num(p0[0])},{_num(p0[1])} C{_num(c0[0])},{_num(c0[1])} '
+                           f'{_num(c1[0])},{_num(c1[1])} {_num(p1[0])},{_num(p1[1])}" fill="none" stroke="#444" '
+                           f'stroke-width="{width}" marker-end="url(#arrow)"/>')
+                continue
+            u = (pos[j] - pos[i]) / np.linalg.norm(pos[j] - pos[i])
             normal = np.array([-u[1], u[0]]) * 4  # two arrows between a pair do not overlap
-            a, b = pos[i] + u * node + normal, pos[j] - u * (node + 2) + normal
-            style = ' stroke-dasharray="3 2"' if weak else ""
-            out.append(f'<line x1="{_num(a[0])}" y1="{_num(a[1])}" x2="{_num(b[0])}" y2="{_num(b[1])}" stroke="#444" '
-                       f'stroke-width="{_num(0.5 + 5 * trans[i, j])}"{style} marker-end="url(#arrow)"/>')
+            p0, p1 = pos[i] + u * node + normal, pos[j] - u * (node + 2) + normal
+            dash = ' stroke-dasharray="3 2"' if weak else ""
+            out.append(f'<line {tag} x1="{_num(p0[0])}" y1="{_num(p0[1])}" x2="{_num(p1[0])}" y2="{_num(p1[1])}" '
+                       f'stroke="#444" stroke-width="{width}"{dash} marker-end="url(#arrow)"/>')
     for i in range(k):
-        if priors[i] > 0.01:
-            u = (pos[i] - [cx, cy + 14]) / radius
-            a, b = pos[i] + u * (node + 34), pos[i] + u * (node + 3)
-            out.append(f'<line x1="{_num(a[0])}" y1="{_num(a[1])}" x2="{_num(b[0])}" y2="{_num(b[1])}" stroke="#444" '
+        if priors[i] > 0.01:  # beside the self-loop (turned a little), so the two do not overlap
+            u = np.array([np.cos(angle[i] + 0.9), np.sin(angle[i] + 0.9)])
+            p0, p1 = pos[i] + u * (node + 22), pos[i] + u * (node + 3)
+            out.append(f'<line class="prior" data-state="{i}" x1="{_num(p0[0])}" y1="{_num(p0[1])}" '
+                       f'x2="{_num(p1[0])}" y2="{_num(p1[1])}" stroke="#1c7ed6" '
                        f'stroke-width="{_num(0.5 + 3 * priors[i])}" marker-end="url(#arrow)"/>'
-                       f'<text x="{_num(a[0] + 8 * u[0])}" y="{_num(a[1] + 8 * u[1] + 4)}" text-anchor="middle" '
-                       f'font-size="10" {FONT}>π={priors[i]:.2f}</text>')
-        out.append(f'<circle cx="{_num(pos[i][0])}" cy="{_num(pos[i][1])}" r="{_num(node)}" fill="{color[i]}" '
-                   f'fill-opacity="0.25" stroke="{color[i]}" stroke-width="2"/>'
-                   f'<text x="{_num(pos[i][0])}" y="{_num(pos[i][1] - 1)}" text-anchor="middle" font-size="11" {FONT}>{i + 1}</text>'
-                   f'<text x="{_num(pos[i][0])}" y="{_num(pos[i][1] + 10)}" text-anchor="middle" font-size="8" {FONT}>'
-                   f'{trans[i, i]:.2f}</text>')
+                       f'<text x="{_num(p0[0] + 8 * u[0])}" y="{_num(p0[1] + 8 * u[1] + 4)}" text-anchor="middle" '
+                       f'font-size="10" fill="#1c7ed6" {FONT}>π={priors[i]:.2f}</text>')
+    for i in range(k):
+        on = i == active
+        out.append(f'<circle class="state{" active" if on else ""}" data-state="{i}" cx="{_num(pos[i][0])}" '
+                   f'cy="{_num(pos[i][1])}" r="{_num(node)}" fill="{color[i]}" fill-opacity="{1 if on else 0.25}" '
+                   f'stroke="{color[i]}" stroke-width="{4 if on else 2}"/>'
+                   f'<text x="{_num(pos[i][0])}" y="{_num(pos[i][1] - 1)}" text-anchor="middle" font-size="11" '
+                   f'{FONT}>{i + 1}</text>'
+                   f'<text x="{_num(pos[i][0])}" y="{_num(pos[i][1] + 10)}" text-anchor="middle" font-size="8" '
+                   f'{FONT}>{trans[i, i]:.2f}</text>')
     for n, name in enumerate(names):
         out.append(f'<rect x="8" y="{size + 2 + 14 * n}" width="9" height="9" fill="{PALETTE[n % len(PALETTE)]}"/>'
                    f'<text x="22" y="{size + 10 + 14 * n}" font-size="10" {FONT}>{escape(name)}</text>')
     key = f"solid: a_ij > {threshold:g}" + (f"; dashed: {faint:g} < a_ij <= {threshold:g}" if faint is not None else "")
     out.append(f'<text x="8" y="{size + 10 + 14 * len(names)}" font-size="10" {FONT}>{escape(key)}</text>')
     return size, size + 30 + 14 * len(names), "\n".join(out)
+
+
+def state_graph_svg(priors: np.ndarray, trans: np.ndarray, *, size: int = 260, **options) -> str:
+    """:func:`state_graph` (no faint arrows unless given) as an inline
+    ``<svg class="state-graph" data-states="K">`` that fills its container's width."""
+    width, height, group = state_graph(priors, trans, size=size, **{"faint": None, **options})
+    return _inline(width, height, group, "state-graph", {"states": len(priors)})
+
+
+def _inline(width: int, height: int, body: str, css_class: str, data: dict) -> str:
+    attrs = "".join(f' data-{key}="{escape(str(value))}"' for key, value in data.items())
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width} {height}" width="100%" '
+            f'class="{css_class}"{attrs}>{body}</svg>')
 
 
 def write(path: str | Path, svg: str) -> Path:
