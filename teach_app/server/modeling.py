@@ -14,31 +14,25 @@ learner's callbacks only queue work, so they never wait for the app lock.
 
 from __future__ import annotations
 
-import colorsys
 import threading
 import traceback
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import trimesh
 
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
-from teach_app.poses import matrix_to_quat
 from teach_app.server.drags import EventWorker
 from teach_app.learning.reproduction import frame_matrix
 from teach_app.server.guards import markdown_text
-from teach_app.server.scene import set_pose
+from teach_app.server.scene import ModelView
 from teach_app.learning.training_data import session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
-#: Ellipsoids are drawn at this many standard deviations.
-N_STD = 1.5
-_SPHERE = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
 
 
 def call_listeners(listeners: list[Callable[[str], None]], what: str) -> None:
@@ -48,21 +42,6 @@ def call_listeners(listeners: list[Callable[[str], None]], what: str) -> None:
             cb(what)
         except Exception:
             traceback.print_exc()
-
-
-def state_color(i: int) -> tuple[int, int, int]:
-    """A distinct RGB colour for state ``i`` (golden-ratio hues, offset from the demos')."""
-    r, g, b = colorsys.hsv_to_rgb((0.55 + 0.618034 * i) % 1.0, 0.65, 0.9)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def ellipsoids(means: np.ndarray, covs: np.ndarray, n_std: float = N_STD) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Instance ``positions (K, 3)``, ``wxyzs (K, 4)`` and per-axis ``scales (K, 3)`` that turn a
-    unit sphere into the ``n_std`` ellipsoids of ``means (K, 3)``, ``covs (K, 3, 3)``."""
-    eigval, eigvec = np.linalg.eigh(0.5 * (covs + np.swapaxes(covs, 1, 2)))
-    flip = np.linalg.det(eigvec) < 0
-    eigvec[flip, :, 0] *= -1.0  # a proper rotation (det +1)
-    return means.copy(), matrix_to_quat(eigvec), n_std * np.sqrt(np.maximum(eigval, 1e-12))
 
 
 class Modeling:
@@ -94,7 +73,7 @@ class Modeling:
         self._key: tuple | None = None
         self._job = 0
         self._listeners: list[Callable[[str], None]] = []
-        self._nodes: dict[str, tuple[Any, Any]] = {}  # frame -> (frame node, gaussians node)
+        self.view = ModelView(app.server)
         self._done = threading.Condition()
         self._worker = EventWorker(lambda ev: None, name="teach-model")
         app.on_change(self._on_app_change)
@@ -169,9 +148,7 @@ class Modeling:
         """Move ``frame``'s ellipsoids to ``pose (4, 4)`` while its landmark is dragged (the
         drag worker calls this; only the parent frame node moves -- an orientation and a
         position message -- the ellipsoids are its children)."""
-        entry = self._nodes.get(frame)
-        if entry is not None:
-            set_pose(entry[0], pose)
+        self.view.place(frame, pose)
 
     def highlight(self, state: int | None, *, wait: bool = False) -> None:
         """Light up ``state`` of the first frame's ellipsoids and graph (None: all plain), on
@@ -192,12 +169,8 @@ class Modeling:
             return
         self.active_state = state
         frames = list(self.models())
-        if frames and frames[0] in self._nodes:
-            k = self.results[frames[0]].n_states
-            opacity = np.full(k, 0.35 if state is not None else 0.6)
-            if state is not None and state < k:
-                opacity[state] = 0.95
-            self._nodes[frames[0]][1].batched_opacities = opacity
+        if frames:
+            self.view.highlight(frames[0], self.results[frames[0]].n_states, state)
         self._emit("highlight")
 
     def _data_key(self) -> tuple:
@@ -274,37 +247,13 @@ class Modeling:
         self._emit("model")
 
     def _draw(self) -> None:
-        """One frame node per model (at the landmark's pose) with all K ellipsoids in one node."""
-        scene = self.app.server.scene
         models = self.models()
-        for frame in [f for f in self._nodes if f not in models]:
-            self._remove(frame)
-        for frame, r in models.items():
-            pos = r.settings.get("pos_dims", [0, 1, 2])[:3]
-            means = r.means[:, pos]
-            covs = r.covs[:, pos][:, :, pos]
-            positions, wxyzs, scales = ellipsoids(means, covs)
-            colors = np.array([state_color(i) for i in range(r.n_states)], dtype=np.uint8)
-            self._remove(frame)
-            node = scene.add_frame(f"/model/{frame}", show_axes=False)
-            set_pose(node, self.landmark_matrix(frame))
-            mesh = scene.add_batched_meshes_simple(
-                f"/model/{frame}/gaussians", vertices=np.asarray(_SPHERE.vertices, dtype=np.float32),
-                faces=np.asarray(_SPHERE.faces, dtype=np.uint32), batched_wxyzs=wxyzs.astype(np.float32),
-                batched_positions=positions.astype(np.float32), batched_scales=scales.astype(np.float32),
-                batched_colors=colors, batched_opacities=np.full(r.n_states, 0.6, dtype=np.float32),
-                opacity=1.0, cast_shadow=False, receive_shadow=False, lod="off")
-            self._nodes[frame] = (node, mesh)
-
-    def _remove(self, frame: str) -> None:
-        nodes = self._nodes.pop(frame, None)
-        for node in reversed(nodes or ()):  # the child first: a client may not drop it with its parent
-            node.remove()
+        self.view.show(models, {f: self.landmark_matrix(f) for f in models})
 
     def _place_frames(self) -> None:
         """Keep each model's frame node on its landmark (after a landmark was moved)."""
-        for frame, (node, _) in list(self._nodes.items()):
-            set_pose(node, self.landmark_matrix(frame))
+        for frame in self.view.frames:
+            self.view.place(frame, self.landmark_matrix(frame))
 
     def _emit(self, what: str) -> None:
         call_listeners(self._listeners, what)  # a panel's failure must not stop learning

@@ -35,16 +35,15 @@ from teach_app.learning.reproduction import Played
 from teach_app.robot import Rig, load_rig
 from teach_app.server.drags import GizmoEvent
 from teach_app.server.modeling import call_listeners
+from teach_app.server.scene import ReproductionLines, add_start_gizmo
 from teach_app.session import SessionError
 from teach_app.learning.training_data import frame_effector, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
-START = "/gizmos/start"
 #: Playback speed factors allowed (the "Speed" slider's range).
 SPEED_RANGE = (0.1, 3.0)
-_COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 242), (253, 126, 20), (34, 139, 230))
 
 
 class Reproducing:
@@ -81,7 +80,7 @@ class Reproducing:
         self._closed = False
         self._last_emit = 0.0  # perf_counter of the player's last "time" update
         self._session_id: int | None = None
-        self._lines: dict[str, Any] = {}  # scene node name -> its handle
+        self._lines = ReproductionLines(app.server)
         self._listeners: list[Callable[[str], None]] = []
         self._gizmo: Any = None
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teach-reproduce")
@@ -260,16 +259,8 @@ class Reproducing:
             item.solve(self._rig(self.app.robot), k0, k1, q0)
 
     def _draw(self, i: int, *, dmp: bool = True) -> None:
-        """``/reproductions/<i>`` (and ``/dmp/<i>``); a node drawn again replaces the old one."""
         item = self.items[i]
-        self._add_line(f"/reproductions/{i}", item.positions, _COLORS[i % len(_COLORS)], 0.006)
-        if dmp and item.dmp_x is not None:
-            self._add_line(f"/dmp/{i}", item.dmp_x, (120, 120, 120), 0.004)
-
-    def _add_line(self, name: str, points: np.ndarray, color: tuple[int, int, int], thickness: float) -> None:
-        segments = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
-        self._lines[name] = self.app.server.scene.add_line_segments(name, points=segments, colors=color,
-                                                                    thickness=thickness)
+        self._lines.draw(i, item.positions, item.dmp_x if dmp else None)
 
     def _effector_gizmo(self, item: Played) -> str | None:
         handle = self.app.scene.effector_gizmos.get(item.effector) if self.app.scene else None
@@ -381,8 +372,6 @@ class Reproducing:
         if id(app.session) != self._session_id:
             self._session_id = id(app.session)
             self.pause()
-            for line in self._lines.values():
-                line.remove()
             self._lines.clear()
             self.items.clear()
             self.current = None
@@ -390,9 +379,7 @@ class Reproducing:
             self._list_stored()
             self._emit("list")
         if self._gizmo is None:
-            self._gizmo = app.server.scene.add_transform_controls(
-                START, scale=0.12, disable_rotations=True, depth_test=False, opacity=0.9)
-            app.server.scene.add_label(f"{START}/label", "start", position=(0.0, 0.0, 0.04))
+            self._gizmo = add_start_gizmo(app.server)
             app.add_gizmo(self._gizmo, self._on_start_gizmo)
         if not self.start_moved:
             self._place_start()

@@ -15,7 +15,8 @@ import viser
 from teach_app.model import PAPER, Reproducer, pole_table
 from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
 from teach_app.server.guards import markdown_text
-from teach_app.server.modeling import CANDIDATES, state_color
+from teach_app.server.modeling import CANDIDATES
+from teach_app.server.scene import state_color
 
 if TYPE_CHECKING:
     from teach_app.learning import FitResult

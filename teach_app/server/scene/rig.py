@@ -1,96 +1,30 @@
-"""The 3D scene of one rig: robot, props, companions, landmark and effector gizmos, demo lines.
+"""The 3D scene of one rig: robot, props, companions, landmark and effector gizmos.
 
 Node names (the public contract): ``/gizmos/<robot>/<effector>`` (effector gizmos),
-``/landmarks/<name>`` (landmark gizmos), ``/demos/<i>`` (one line per demonstration). The robot
-hangs under ``/robot`` (base frame of the rig), its links as ViserUrdf's joint frames.
+``/landmarks/<name>`` (landmark gizmos, with the props and companions that move with them);
+the robot hangs under ``/robot`` (base frame of the rig), its links under their joint frames.
 """
 
 from __future__ import annotations
 
-import colorsys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import viser
-from viser.extras import ViserUrdf
 
-from teach_app.poses import matrix_to_pose, matrix_to_quat
+from teach_app.poses import matrix_to_pose
+from teach_app.server.scene.nodes import set_pose
+from teach_app.server.scene.robot import RobotView
 
 ROBOT_ROOT = "/robot"
-
-
-def demo_color(i: int) -> tuple[int, int, int]:
-    """A distinct RGB colour for demonstration ``i`` (golden-ratio hues)."""
-    r, g, b = colorsys.hsv_to_rgb((0.08 + 0.618034 * i) % 1.0, 0.75, 0.95)
-    return int(r * 255), int(g * 255), int(b * 255)
+#: The start point of a reproduction.
+START = "/gizmos/start"
 
 
 def _rgb(color: Sequence[float]) -> tuple[int, int, int]:
     return tuple(int(round(255 * float(c))) for c in color[:3])  # type: ignore[return-value]
-
-
-def _axis_angle_matrices(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """``(J, 3, 3)`` rotations about unit ``axes (J, 3)`` by ``angles (J,)`` (Rodrigues)."""
-    x, y, z = axes.T
-    c, s = np.cos(angles), np.sin(angles)
-    C = 1.0 - c
-    return np.stack([
-        np.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], -1),
-        np.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], -1),
-        np.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], -1),
-    ], -2)
-
-
-class RobotView:
-    """A URDF drawn with ViserUrdf, with a fast joint update.
-
-    ViserUrdf.update_cfg recomputes every link transform through yourdfpy (1.5-6 ms). Here
-    each revolute joint frame's rotation is ``R_origin @ Rot(axis, q)`` (its position never
-    changes), computed for all moved joints at once, and only frames whose angle changed are
-    sent.
-    """
-
-    def __init__(self, server: viser.ViserServer, urdf_path: Any, root: str) -> None:
-        self.root = root
-        self._urdf = ViserUrdf(server, urdf_path, root_node_name=root)
-        frames = self._urdf._joint_frames  # One frame per URDF joint, in joint_map order.
-        self.frame_names: dict[str, str] = {}
-        handles, origins, axes, names = [], [], [], []
-        for joint, frame in zip(self._urdf._urdf.joint_map.values(), frames):
-            self.frame_names[joint.name] = frame.name
-            origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
-            set_pose(frame, origin)  # A revolute joint only turns its frame from here on.
-            if joint.type not in ("revolute", "continuous"):
-                continue
-            handles.append(frame)
-            origins.append(origin[:3, :3])
-            axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), dtype=float)
-            axes.append(axis / np.linalg.norm(axis))
-            names.append(joint.name)
-        self.joint_names = names
-        self._handles = handles
-        self._origins = np.array(origins).reshape(-1, 3, 3)
-        self._axes = np.array(axes).reshape(-1, 3)
-        self._q = np.full(len(names), np.nan)
-
-    def update(self, q: dict[str, float]) -> int:
-        """Show joint angles ``q`` (name -> rad; missing joints keep their angle). Returns frames sent."""
-        new = np.array([q.get(n, 0.0 if np.isnan(old) else old) for n, old in zip(self.joint_names, self._q)],
-                       dtype=float)
-        changed = np.flatnonzero(~(np.abs(new - self._q) < 1e-9))
-        if changed.size == 0:
-            return 0
-        R = self._origins[changed] @ _axis_angle_matrices(self._axes[changed], new[changed])
-        quats = matrix_to_quat(R)
-        for k, wxyz in zip(changed, quats):
-            self._handles[k].wxyz = wxyz
-        self._q = new
-        return int(changed.size)
-
-    def remove(self) -> None:
-        self._urdf.remove()
 
 
 @dataclass
@@ -112,12 +46,6 @@ class RigScene:
         for handle in [*self.effector_gizmos.values(), *self.landmark_gizmos.values(), *self.nodes]:
             if not handle.name.startswith("/landmarks/"):  # Children of the landmark gizmos go with them.
                 handle.remove()
-
-
-def set_pose(handle: Any, T: np.ndarray) -> None:
-    """Place a scene node at the ``(4, 4)`` pose ``T`` (in its parent frame)."""
-    handle.wxyz = matrix_to_quat(T[:3, :3])
-    handle.position = T[:3, 3]
 
 
 def _add_prop(server: viser.ViserServer, name: str, prop: Any, T: np.ndarray) -> Any:
@@ -217,16 +145,9 @@ def build_scene(server: viser.ViserServer, rig: Any, q: dict[str, float],
                     nodes=nodes, companions=companions)
 
 
-def draw_demonstrations(server: viser.ViserServer, scene: RigScene, demonstrations: Sequence[Any]) -> None:
-    """One ``/demos/<i>`` line per demonstration (all its effectors), in its own colour; disabled dimmed."""
-    for line in scene.demo_lines:
-        line.remove()
-    scene.demo_lines.clear()
-    for i, demo in enumerate(demonstrations):
-        segments = [np.stack([p[:-1, :3], p[1:, :3]], axis=1) for p in demo.poses.values() if len(p) > 1]
-        if not segments:
-            continue
-        points = np.concatenate(segments).astype(np.float32)
-        color = demo_color(i) if demo.enabled else (150, 150, 150)
-        scene.demo_lines.append(server.scene.add_line_segments(
-            f"/demos/{i}", points=points, colors=color, thickness=0.004))
+def add_start_gizmo(server: viser.ViserServer) -> viser.TransformControlsHandle:
+    """The :data:`START` gizmo (position only), labelled "start"."""
+    gizmo = server.scene.add_transform_controls(START, scale=0.12, disable_rotations=True, depth_test=False,
+                                                opacity=0.9)
+    server.scene.add_label(f"{START}/label", "start", position=(0.0, 0.0, 0.04))
+    return gizmo
