@@ -17,7 +17,7 @@ import numpy as np
 
 from teach_app.poses import matrix_to_pose, pose_to_matrix, quat_normalise
 from teach_app.recording import DemonstrationRecorder, RecordingError
-from teach_app.server.drags import GizmoEvent
+from teach_app.server.drags import GizmoEvent, Phase
 from teach_app.learning.reproduction import frame_matrix
 from teach_app.server.scene import set_pose, draw_demonstrations
 from teach_app.session import SessionError
@@ -55,7 +55,7 @@ class Demonstrating:
                 return  # A late event for the previous robot's gizmo.
             kind, key = target
             who = (ev.client_id, ev.name)
-            if ev.phase == "start":
+            if ev.phase is Phase.START:
                 busy = self._drag is not None and self._drag != who
                 foreign_demo = kind == "effector" and self._manual_owner not in (None, ev.client_id)
                 if busy or foreign_demo:
@@ -67,7 +67,7 @@ class Demonstrating:
                 self._stop_replay()
                 if kind == "effector":
                     self._begin_segment(ev.t)
-            elif ev.phase == "update":
+            elif ev.phase is Phase.UPDATE:
                 if who in self._rejected or self._drag not in (None, who):
                     return
                 if kind == "effector":
@@ -176,9 +176,9 @@ class Demonstrating:
             raise ValueError(f"no gizmo {name!r}")
         q = np.broadcast_to(np.asarray(handle.wxyz if wxyz is None else wxyz, dtype=float), (len(positions), 4))
         t0 = time.perf_counter()
-        events = [GizmoEvent("start", name, -1, t0, positions[0], q[0])]
-        events += [GizmoEvent("update", name, -1, t0 + (i + 1) * interval, p, w) for i, (p, w) in enumerate(zip(positions, q))]
-        events.append(GizmoEvent("end", name, -1, events[-1].t, positions[-1], q[-1]))
+        events = [GizmoEvent(Phase.START, name, -1, t0, positions[0], q[0])]
+        events += [GizmoEvent(Phase.UPDATE, name, -1, t0 + (i + 1) * interval, p, w) for i, (p, w) in enumerate(zip(positions, q))]
+        events.append(GizmoEvent(Phase.END, name, -1, events[-1].t, positions[-1], q[-1]))
         for ev in events:
             if realtime:
                 time.sleep(max(0.0, ev.t - time.perf_counter()))

@@ -12,16 +12,21 @@ beyond a few entries per gizmo and a flood of updates cannot starve the buttons.
 from __future__ import annotations
 
 import collections
+import enum
 import threading
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
-
 import numpy as np
 
-Phase = Literal["start", "update", "end"]
+
+class Phase(enum.StrEnum):
+    """Where a gizmo event is in its drag (viser's ``TransformControlsEvent.phase``)."""
+
+    START = "start"
+    UPDATE = "update"
+    END = "end"
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,9 @@ class GizmoEvent:
     t: float
     position: np.ndarray
     wxyz: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "phase", Phase(self.phase))  # viser's plain string, checked
 
 
 class EventWorker:
@@ -72,7 +80,7 @@ class EventWorker:
         """Queue ``event``; returns at once (safe from viser's event loop)."""
         key = (event.name, event.client_id)
         with self._cond:
-            if event.phase == "update":
+            if event.phase is Phase.UPDATE:
                 slot = self._waiting.get(key)
                 if slot is not None:  # the newest pose, at the queued update's place
                     slot[1] = event

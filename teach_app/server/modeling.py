@@ -15,7 +15,6 @@ learner's callbacks only queue work, so they never wait for the app lock.
 from __future__ import annotations
 
 import threading
-import traceback
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -25,6 +24,7 @@ from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
 from teach_app.server.drags import EventWorker
+from teach_app.server.events import Listeners, ModelEvent
 from teach_app.learning.reproduction import frame_matrix
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import ModelView
@@ -33,15 +33,6 @@ from teach_app.learning.training_data import session_frames
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
-
-
-def call_listeners(listeners: list[Callable[[str], None]], what: str) -> None:
-    """``cb(what)`` for every listener; a listener's failure is printed and stops nothing."""
-    for cb in listeners:
-        try:
-            cb(what)
-        except Exception:
-            traceback.print_exc()
 
 
 class Modeling:
@@ -72,16 +63,16 @@ class Modeling:
         self._learner: Learner | None = None
         self._key: tuple | None = None
         self._job = 0
-        self._listeners: list[Callable[[str], None]] = []
+        self._listeners: Listeners[ModelEvent] = Listeners()
         self.view = ModelView(app.server)
         self._done = threading.Condition()
         self._worker = EventWorker(lambda ev: None, name="teach-model")
         app.on_change(self._on_app_change)
 
     # -- public API ------------------------------------------------------------------------
-    def on_update(self, callback: Callable[[str], None]) -> None:
-        """``callback(what)`` after a change: "progress", "model" (results drawn) or "highlight"."""
-        self._listeners.append(callback)
+    def on_update(self, callback: Callable[[ModelEvent], None]) -> None:
+        """``callback(event)`` after a change (:class:`~teach_app.server.events.ModelEvent`)."""
+        self._listeners.add(callback)
 
     def fit(self, *, force: bool = True) -> int | None:
         """Submit the enabled demonstrations to the learner (``force`` even if unchanged).
@@ -112,7 +103,7 @@ class Modeling:
             self.final = False
             self.progress = {"fraction": 0.0, "phase": "bic" if self.by_bic else "em"}
             self._job = self._learner.submit(session, settings)
-        self._emit("progress")
+        self._listeners.emit(ModelEvent.PROGRESS)
         return self._job
 
     def set_k(self, *, by_bic: bool | None = None, n_states: int | None = None,
@@ -171,7 +162,7 @@ class Modeling:
         frames = list(self.models())
         if frames:
             self.view.highlight(frames[0], self.results[frames[0]].n_states, state)
-        self._emit("highlight")
+        self._listeners.emit(ModelEvent.HIGHLIGHT)
 
     def _data_key(self) -> tuple:
         session = self.app.session
@@ -205,7 +196,7 @@ class Modeling:
 
     def _on_progress(self, job: int, info: dict) -> None:  # learner thread: tiny
         self.progress = info
-        self._emit("progress")
+        self._listeners.emit(ModelEvent.PROGRESS)
 
     def _on_result(self, job: int, results: dict[str, FitResult]) -> None:  # learner thread: queue only
         self._worker.call(lambda: self._deliver(job, results))
@@ -244,7 +235,7 @@ class Modeling:
         with self._done:
             self.final = final
             self._done.notify_all()
-        self._emit("model")
+        self._listeners.emit(ModelEvent.MODEL)
 
     def _draw(self) -> None:
         models = self.models()
@@ -254,6 +245,3 @@ class Modeling:
         """Keep each model's frame node on its landmark (after a landmark was moved)."""
         for frame in self.view.frames:
             self.view.place(frame, self.landmark_matrix(frame))
-
-    def _emit(self, what: str) -> None:
-        call_listeners(self._listeners, what)  # a panel's failure must not stop learning

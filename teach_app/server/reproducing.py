@@ -33,8 +33,8 @@ import numpy as np
 from teach_app.learning import reproduction
 from teach_app.learning.reproduction import Played
 from teach_app.robot import Rig, load_rig
-from teach_app.server.drags import GizmoEvent
-from teach_app.server.modeling import call_listeners
+from teach_app.server.drags import GizmoEvent, Phase
+from teach_app.server.events import Listeners, PlaybackEvent
 from teach_app.server.scene import ReproductionLines, add_start_gizmo
 from teach_app.session import SessionError
 from teach_app.learning.training_data import frame_effector, session_frames
@@ -81,7 +81,7 @@ class Reproducing:
         self._last_emit = 0.0  # perf_counter of the player's last "time" update
         self._session_id: int | None = None
         self._lines = ReproductionLines(app.server)
-        self._listeners: list[Callable[[str], None]] = []
+        self._listeners: Listeners[PlaybackEvent] = Listeners()
         self._gizmo: Any = None
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teach-reproduce")
         self._player = threading.Thread(target=self._play_loop, name="teach-player", daemon=True)
@@ -89,9 +89,9 @@ class Reproducing:
         app.on_change(self._on_app_change)
 
     # -- public API ------------------------------------------------------------------------
-    def on_update(self, callback: Callable[[str], None]) -> None:
-        """``callback(what)``: "list" (reproductions changed), "time" (step shown), "state"."""
-        self._listeners.append(callback)
+    def on_update(self, callback: Callable[[PlaybackEvent], None]) -> None:
+        """``callback(event)`` after a change (:class:`~teach_app.server.events.PlaybackEvent`)."""
+        self._listeners.add(callback)
 
     def set_start(self, position: np.ndarray) -> None:
         """Move the start point (and its gizmo) to world ``position (3,)``."""
@@ -155,7 +155,7 @@ class Reproducing:
             self.items.append(item)
             self._draw(i)
         self.current = i
-        self._emit("list")
+        self._listeners.emit(PlaybackEvent.LIST)
         if play:
             self.play(i, from_start=True)
         return i
@@ -180,14 +180,14 @@ class Reproducing:
         gizmo = self._effector_gizmo(item)
         if gizmo is not None:
             self.app.intercept_gizmo(gizmo, self._on_push)
-        self._emit("state")
+        self._listeners.emit(PlaybackEvent.STATE)
 
     def pause(self) -> None:
         with self._cond:
             self._playing = False
             self._cond.notify_all()
         self._release()
-        self._emit("state")
+        self._listeners.emit(PlaybackEvent.STATE)
 
     @property
     def playing(self) -> bool:
@@ -235,7 +235,7 @@ class Reproducing:
     # -- internals -------------------------------------------------------------------------
     def _submit(self, what: str, job: Callable[[], Any]) -> Future:
         """Queue ``job`` on the reproduction thread; its error, if any, goes to :attr:`error`
-        and a "state" update (the future's result is then None)."""
+        and a STATE update (the future's result is then None)."""
         def guarded() -> Any:
             self.error = None
             try:
@@ -244,7 +244,7 @@ class Reproducing:
                 if not isinstance(exc, ValueError):  # ValueErrors say what to do; others are bugs
                     traceback.print_exc()
                 self.error = f"{what} failed: {exc}"
-                self._emit("state")
+                self._listeners.emit(PlaybackEvent.STATE)
                 return None
 
         return self._executor.submit(guarded)
@@ -274,9 +274,9 @@ class Reproducing:
 
     def _on_push(self, ev: GizmoEvent) -> None:
         """The hand's gizmo while a reproduction plays (drag worker, app lock held)."""
-        if ev.phase == "start":
+        if ev.phase is Phase.START:
             self._dragging = True
-        elif ev.phase == "update":
+        elif ev.phase is Phase.UPDATE:
             with self._cond:
                 self._push = np.array(ev.position, dtype=float)
         else:
@@ -328,7 +328,7 @@ class Reproducing:
         now = time.perf_counter()
         if now - self._last_emit > 0.1:
             self._last_emit = now
-            self._emit("time")
+            self._listeners.emit(PlaybackEvent.TIME)
         with self._cond:
             if self.k == k:  # not moved by a seek meanwhile
                 self.k = k + 1
@@ -344,7 +344,7 @@ class Reproducing:
                 self._update_record(item)
             except SessionError as exc:  # played, but the session keeps it as first made
                 self.error = f"the pushed reproduction is not stored in the session: {exc}"
-            self._emit("time")
+            self._listeners.emit(PlaybackEvent.TIME)
             self._stop()
 
     def _stop(self) -> None:
@@ -353,7 +353,7 @@ class Reproducing:
         with self._cond:
             self._playing = False
             self._cond.notify_all()
-        self._emit("state")
+        self._listeners.emit(PlaybackEvent.STATE)
 
     def _update_record(self, item: Played) -> None:
         """After a pushed playback, the session keeps the reproduction as it was played."""
@@ -377,7 +377,7 @@ class Reproducing:
             self.current = None
             self.start_moved = False
             self._list_stored()
-            self._emit("list")
+            self._listeners.emit(PlaybackEvent.LIST)
         if self._gizmo is None:
             self._gizmo = add_start_gizmo(app.server)
             app.add_gizmo(self._gizmo, self._on_start_gizmo)
@@ -416,13 +416,9 @@ class Reproducing:
             self._gizmo.position = self.start
 
     def _on_start_gizmo(self, ev: GizmoEvent) -> None:  # drag worker: store only
-        if ev.phase != "start":
+        if ev.phase is not Phase.START:
             self.start = np.array(ev.position, dtype=float)
             self.start_moved = True
-
-    def _emit(self, what: str) -> None:
-        call_listeners(self._listeners, what)
-
 
 def export_name(name: str) -> str:
     """The CSV file name of reproduction ``name``: letters, digits, ``_`` and ``-`` only."""

@@ -14,6 +14,7 @@ import viser
 
 from teach_app.model import PAPER, Reproducer, pole_table
 from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
+from teach_app.server.events import ModelEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.modeling import CANDIDATES
 from teach_app.server.scene import state_color
@@ -64,10 +65,10 @@ class ModelPanel:
             self.modeling.set_k(n_states=int(self.states.value))
 
     # -- drawing (modeling worker / learner threads) ---------------------------------------
-    def _on_modeling(self, what: str) -> None:
-        if what == "progress":
+    def _on_modeling(self, event: ModelEvent) -> None:
+        if event is ModelEvent.PROGRESS:
             self._draw_progress()
-        elif what == "model":
+        elif event is ModelEvent.MODEL:
             self._draw_progress()
             self.status.content = self.modeling.message
             self.orientation.value = self.modeling.orientation
@@ -77,7 +78,7 @@ class ModelPanel:
             if self.frame.value not in frames:
                 self.frame.value = frames[0]
             self._draw_frame()
-        elif what == "highlight":
+        elif event is ModelEvent.HIGHLIGHT:
             self._draw_graph(self._result())
 
     def _draw_progress(self) -> None:

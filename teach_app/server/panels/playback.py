@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
+from teach_app.server.events import PlaybackEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.reproducing import SPEED_RANGE
 
@@ -75,18 +76,18 @@ class PlaybackPanel:
             return
         self.rep.export(self.rep.current, client.send_file_download)
 
-    def _on_rep(self, what: str) -> None:
+    def _on_rep(self, event: PlaybackEvent) -> None:
         rep = self.rep
-        if what == "list":
+        if event is PlaybackEvent.LIST:
             names = tuple(item.name for item in rep.items) or ("-",)
             self.items.options = names
             if rep.current is not None:
                 self.items.value = names[rep.current]
         if rep.current is not None and rep.current < len(rep.items):
             item = rep.items[rep.current]
-            if what == "list":
+            if event is PlaybackEvent.LIST:
                 self.time.max = float(item.t[-1])
-            if what in ("list", "time"):  # only then: never overwrite a scrub the user just made
+            if event in (PlaybackEvent.LIST, PlaybackEvent.TIME):  # only then: never overwrite a scrub the user just made
                 self.time.value = float(item.t[min(rep.k, item.n - 1)])
             err = float(np.max(item.ik_error[item.q_valid])) if item.q_valid.any() else 0.0
             pushes = f", {len(item.perturb)} pushes" if item.perturb else ""
