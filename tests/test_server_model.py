@@ -132,7 +132,7 @@ def test_the_ellipsoids_follow_their_landmark_while_it_is_dragged(taught):
         finally:
             client.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
         # The tab's drag has ended on the server before the scripted one starts (else it is refused).
-        client.wait_for(lambda c: app._drag is None and app.wait_idle(1.0), 5.0)
+        client.wait_for(lambda c: app.demonstrating.drag is None and app.wait_idle(1.0), 5.0)
     app.move_landmark("ball", start)
     assert np.allclose(app.landmark_poses()["ball"][:3], start)
 

@@ -14,8 +14,9 @@ The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduc
    (:meth:`Played.roll_out`, the one call of the rollout) and the IK joint motion
    (:meth:`Played.solve`).
 3. :func:`keep` names it ("Reproduction <n> (<controller>)", never a name already used) and
-   stores it in the session.
+   stores it in the session (:func:`update_stored` once it was pushed while played).
 
+:func:`stored_items` makes the session's stored reproductions playable again;
 :func:`dmp_positions` is the DMP the page may draw beside a reproduction.
 """
 
@@ -345,6 +346,37 @@ def keep(session: Session, item: Played, *, taken: Iterable[str] = (), source: s
         item.settings["source"] = source
     item.stored = session.add_reproduction(item.record())
     return item.stored
+
+
+def update_stored(session: Session, item: Played) -> None:
+    """After a pushed playback whose joint motion is all solved, the session keeps ``item`` as
+    it was played (in the place of its record; nothing if the session no longer holds it)."""
+    if not item.perturb or not item.q_valid.all():
+        return
+    reps = session.reproductions
+    at = [j for j, r in enumerate(reps) if r is item.stored]
+    if at:
+        item.stored = reps[at[0]] = item.record().checked(session.robot)
+
+
+def stored_items(session: Session, joint_names: list[str]) -> list[Played]:
+    """The session's reproductions that hold a joint motion of ``joint_names``, playable as
+    they were recorded (a push needs the model that made them: they have none)."""
+    items = []
+    for rec in session.reproductions:
+        if len(rec.t) < 2 or set(rec.joints) != set(joint_names):
+            continue  # no joint motion for this robot: nothing to play
+        effector = rec.settings.get("effector")
+        if effector is None:  # older records: the effector of their first frame
+            try:
+                effector = frame_effector(session, (rec.settings.get("frames") or session_frames(session))[0])
+            except (ValueError, IndexError, KeyError):
+                effector = ""
+        n = len(rec.t)
+        items.append(Played(rec.name, rec.t, rec.x[:, :3], None, np.stack([rec.joints[j] for j in joint_names], axis=1),
+                            np.ones(n, bool), np.zeros(n), np.zeros(n), list(joint_names), rec.x[0, :3].copy(),
+                            settings={**rec.settings, "effector": effector}, stored=rec))
+    return items
 
 
 def dmp_positions(session: Session, frame: str, pose: np.ndarray, x0: np.ndarray, n_steps: int,

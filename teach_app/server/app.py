@@ -1,4 +1,6 @@
-"""The teaching server: one viser server, one robot, one session, every user action a method.
+"""The teaching server: one viser server, one robot, one session, every user action a method
+of the app or of one of its components (:mod:`~teach_app.server.demonstrating`,
+:mod:`~teach_app.server.modeling`, :mod:`~teach_app.server.reproducing`).
 
 The panels (``teach_app.server.panels``) only call these methods, so a script or a test can do
 everything a person does in the page::
@@ -10,7 +12,8 @@ everything a person does in the page::
 
 Threads: gizmo events are stamped in viser's event loop and handled in order by one
 :class:`~teach_app.server.drags.EventWorker`; GUI callbacks run in viser's thread pool. One
-re-entrant lock guards the app state (session, rig, recorder), so both can call in.
+re-entrant lock, given to each component, guards the app state (session, rig, scene, the
+robot's joints and reached poses, the recording), so both can call in.
 """
 
 from __future__ import annotations
@@ -25,19 +28,22 @@ import numpy as np
 import viser
 
 from teach_app import ROBOTS
+from teach_app.learning.reproduction import frame_matrix
+from teach_app.poses import matrix_to_pose, pose_to_matrix
 from teach_app.robot import Rig, load_rig
-from teach_app.poses import pose_to_matrix
-from teach_app.recording import DemonstrationRecorder, Recording
 from teach_app.server.demonstrating import Demonstrating
 from teach_app.server.drags import EventWorker, GizmoEvent
 from teach_app.server.guards import protect
-from teach_app.server.scene import RigScene, set_pose, build_scene, draw_demonstrations, frame_camera
+from teach_app.server.modeling import Modeling
+from teach_app.server.panels import default_panels
+from teach_app.server.reproducing import Reproducing
+from teach_app.server.scene import RigScene, build_scene, draw_demonstrations, frame_camera, set_pose
 from teach_app.server.store import SessionStore
 from teach_app.session import MAX_UPLOAD_BYTES, Session, SessionError
 
 
 
-class TeachingServer(Demonstrating):
+class TeachingServer:
     """The teaching app.
 
     Args:
@@ -52,6 +58,12 @@ class TeachingServer(Demonstrating):
         verbose: let viser print its banner and connection log.
         allow_origins: web page origins (``http://host:port``, or ``"*"``) allowed to connect
             besides this server's own page (see :mod:`teach_app.server.guards`).
+
+    Components (each gets the app and the app-state lock that guards ``session``, ``rig``,
+    ``scene``, ``q`` and ``reached``): :attr:`demonstrating` (drags, IK, recording),
+    :attr:`modeling` (the background fit and the model in the scene), :attr:`reproducing`
+    (reproductions and their playback); :attr:`panels` only call the app's and the
+    components' methods.
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 8080, robot: str | None = None,
@@ -62,26 +74,16 @@ class TeachingServer(Demonstrating):
             raise ValueError(f"robot must be one of {ROBOTS}, not {robot!r}")
         self.store = SessionStore(sessions_dir)
         self.new = bool(new)
-        self.dt = float(dt)
         self._lock = threading.RLock()
         self._listeners: list[Callable[[], None]] = []
         self._extra_gizmos: dict[str, Callable[[GizmoEvent], None]] = {}
         self._rigs: dict[str, Rig] = {}
-        self.record_drags = True
         self.status = "Drag the gizmo at the robot's hand to demonstrate."
         self.rig: Rig | None = None
         self.scene: RigScene | None = None
         self.session: Session | None = None
         self.q: dict[str, float] = {}
         self.reached: dict[str, np.ndarray] = {}
-        self._recorder: DemonstrationRecorder | None = None
-        self._recording_drag = False
-        self._manual_owner: int | None = None
-        self._drag: tuple[int, str] | None = None
-        self._rejected: set[tuple[int, str]] = set()
-        self._replay_stop = threading.Event()
-        self._replay_thread: threading.Thread | None = None
-        self.last_recording: Recording | None = None
         # The session first: a file that cannot be opened stops us before anything is served.
         if session is not None:
             opened = self.store.load(Path(session))
@@ -98,27 +100,14 @@ class TeachingServer(Demonstrating):
                                         titlebar_content=None)
         self.server.scene.set_up_direction("+z")
         self._worker = EventWorker(self._handle_event)
+        self.demonstrating = Demonstrating(self, self._lock, self._worker, dt)
         # A closed tab releases its drag and its demonstration (after its last queued events).
         self.server.on_client_disconnect(
-            lambda client: self._worker.call(lambda: self._release_client(client.client_id)))
-
-        from teach_app.server.panels import default_panels  # Panels import the app's module.
-
+            lambda client: self._worker.call(lambda: self.demonstrating.release_client(client.client_id)))
+        self.modeling = Modeling(self, self._lock)
+        self.reproducing = Reproducing(self, self._lock)
         self.panels = [cls(self) for cls in default_panels()]
-        self._add_learning_panels()
         self._open(opened)
-
-    def _add_learning_panels(self) -> None:
-        """The background learner with the model view, and the playback of reproductions."""
-        from teach_app.server.modeling import Modeling
-        from teach_app.server.panels.model import ModelPanel
-        from teach_app.server.panels.playback import PlaybackPanel
-        from teach_app.server.reproducing import Reproducing
-
-        self.modeling = Modeling(self)
-        self.reproducing = Reproducing(self)
-        self.add_panel(ModelPanel)
-        self.add_panel(PlaybackPanel)
 
     # -- plumbing --------------------------------------------------------------------------
     @property
@@ -145,7 +134,8 @@ class TeachingServer(Demonstrating):
         """Call ``callback()`` after every change of the app state (session, robot, status)."""
         self._listeners.append(callback)
 
-    def _changed(self) -> None:
+    def changed(self) -> None:
+        """Tell the panels and listeners that the app state changed."""
         for panel in self.panels:
             refresh = getattr(panel, "refresh", None)
             if refresh is not None:
@@ -162,7 +152,7 @@ class TeachingServer(Demonstrating):
         for client in targets:
             client.add_notification("Error" if error else "teach_app", text, auto_close_seconds=None if error else 4.0,
                                     color="red" if error else None)
-        self._changed()
+        self.changed()
 
     def wait_idle(self, timeout: float = 5.0) -> bool:
         """Wait until every gizmo event received so far has been handled (tests, scripts)."""
@@ -170,7 +160,7 @@ class TeachingServer(Demonstrating):
 
     def close(self) -> None:
         """Stop replay and the worker, autosave unsaved work, stop the server."""
-        self._stop_replay()
+        self.demonstrating.stop_replay()
         self.reproducing.close()
         self._worker.stop()
         self.modeling.close()
@@ -183,6 +173,17 @@ class TeachingServer(Demonstrating):
         self.guard.close()
         self.server.stop()
 
+    def landmark_matrix(self, name: str) -> np.ndarray:
+        """``(4, 4)`` current world pose of landmark or model frame ``name`` (moved, or the rig's
+        default; the identity for "world")."""
+        with self._lock:
+            return frame_matrix(self.session, self.rig, name)
+
+    def landmark_poses(self) -> dict[str, np.ndarray]:
+        """Landmark name -> ``(7,)`` current world pose (moved, or the rig's default)."""
+        with self._lock:
+            return {name: matrix_to_pose(self.landmark_matrix(name)) for name in self.rig.landmarks}
+
     def rig_for(self, robot: str) -> Rig:
         if robot not in self._rigs:
             self._rigs[robot] = load_rig(robot)
@@ -191,11 +192,10 @@ class TeachingServer(Demonstrating):
     # -- opening sessions and robots -------------------------------------------------------
     def _open(self, session: Session) -> None:
         """Show ``session`` (switching robot and scene if needed)."""
-        self._stop_replay()
+        self.demonstrating.stop_replay()
         with self._lock:
             rig = self.rig_for(session.robot)
-            self._recorder, self._manual_owner, self._drag = None, None, None
-            self._rejected.clear()
+            self.demonstrating.reset()
             self.session = session
             rig.reset(rig.ready_q)
             self.q = rig.q
@@ -212,11 +212,11 @@ class TeachingServer(Demonstrating):
                     frame_camera(client, rig)
             else:
                 self.scene.robot.update(self.q)
-                self._snap_gizmos()
+                self.snap_gizmos()
                 for name, handle in self.scene.landmark_gizmos.items():
                     set_pose(handle, landmarks.get(name, rig.landmarks[name].pose))
             draw_demonstrations(self.server, self.scene, session.demonstrations)
-        self._changed()
+        self.changed()
 
     def _bind_gizmos(self) -> None:
         assert self.scene is not None
@@ -249,6 +249,23 @@ class TeachingServer(Demonstrating):
             else:
                 self._extra_gizmos[name] = handler
 
+    def _handle_event(self, ev: GizmoEvent) -> None:
+        """The drag worker's handler: a routed gizmo's handler, else :attr:`demonstrating`."""
+        with self._lock:
+            extra = self._extra_gizmos.get(ev.name)
+            if extra is not None:
+                extra(ev)
+            else:
+                self.demonstrating.handle(ev)
+
+    def snap_gizmos(self) -> None:
+        """Put every effector gizmo at the pose the robot reached, every landmark gizmo at its pose."""
+        with self._lock, self.server.atomic():
+            for effector, handle in self.scene.effector_gizmos.items():
+                set_pose(handle, self.reached[effector])
+            for name, handle in self.scene.landmark_gizmos.items():
+                set_pose(handle, self.landmark_matrix(name))
+
     def show_joints(self, q: dict[str, float], *, snap: bool = True) -> None:
         """Put the robot at joint angles ``q`` (the IK continues from there); ``snap`` moves
         the effector gizmos to the reached poses."""
@@ -258,7 +275,7 @@ class TeachingServer(Demonstrating):
             if snap:
                 self.rig.reset(self.q)
                 self.reached = self.rig.fk(self.q)
-                self._snap_gizmos()
+                self.snap_gizmos()
 
     def select_robot(self, robot: str, *, discard: bool = False) -> bool:
         """Switch to ``robot`` with its own (example or empty) session.
@@ -287,70 +304,57 @@ class TeachingServer(Demonstrating):
         self.notify("New empty session.")
         return True
 
+    # -- demonstrating (the page's and a script's actions; see Demonstrating) ---------------
+    def drag_effector(self, effector: str, positions: np.ndarray, wxyz: np.ndarray | None = None, *,
+                      interval: float = 0.05, realtime: bool = False) -> None:
+        """Drag ``effector`` through ``positions (N, 3)`` as a browser would (one update per
+        ``interval`` s); ``realtime`` False stamps the events without waiting."""
+        self.demonstrating.drag_effector(effector, positions, wxyz, interval=interval, realtime=realtime)
+
+    def move_landmark(self, name: str, position: Sequence[float], wxyz: Sequence[float] | None = None) -> None:
+        """Move landmark ``name`` to ``position (3,)`` (and orientation ``wxyz``)."""
+        self.demonstrating.move_landmark(name, position, wxyz)
+
+    @property
+    def record_drags(self) -> bool:
+        """Each drag of an effector gizmo, start to end, is one demonstration."""
+        return self.demonstrating.record_drags
+
+    @property
+    def recording(self) -> bool:
+        """True while a Start/Stop demonstration is being recorded."""
+        return self.demonstrating.recording
+
+    def set_record_drags(self, on: bool) -> None:
+        with self._lock:
+            self.demonstrating.record_drags = bool(on)
+        self.changed()
+
     # -- the demonstrations list -----------------------------------------------------------
     def rename_demonstration(self, i: int, name: str) -> None:
         with self._lock:
             self.session.rename_demonstration(i, name)
-        self._changed()
+        self.changed()
 
     def set_demonstration_enabled(self, i: int, enabled: bool) -> None:
         with self._lock:
             self.session.set_enabled(i, enabled)
             draw_demonstrations(self.server, self.scene, self.session.demonstrations)
-        self._changed()
+        self.changed()
 
     def delete_demonstration(self, i: int) -> None:
         with self._lock:
             demo = self.session.remove_demonstration(i)
             draw_demonstrations(self.server, self.scene, self.session.demonstrations)
-            self._autosave()
+            self.autosave()
         self.notify(f"Deleted {demo.name}.")
 
     def replay_demonstration(self, i: int, *, wait: bool = False, speed: float = 1.0) -> None:
         """Play demonstration ``i``'s joint angles on the robot in real time (``speed`` x)."""
-        self._stop_replay()
-        with self._lock:
-            demo = self.session.demonstrations[self.session._index(i)]
-            rig = self.rig
-        q = np.stack([demo.joints[j] for j in rig.joint_names], axis=1)  # (T, J)
-        step = demo.dt / speed
-        stop = self._replay_stop = threading.Event()
-
-        def play() -> None:
-            start = time.perf_counter()
-            for k in range(len(q)):
-                if stop.wait(max(0.0, start + k * step - time.perf_counter())):
-                    return
-                with self._lock:
-                    if stop.is_set():
-                        return
-                    self.q = rig.q_dict(q[k])
-                    self.scene.robot.update(self.q)
-            with self._lock:
-                if not stop.is_set():
-                    self._stop_replay()
-
-        self._replay_thread = threading.Thread(target=play, name="teach-replay", daemon=True)
-        self._replay_thread.start()
-        if wait:
-            self._replay_thread.join()
-
-    @property
-    def replaying(self) -> bool:
-        thread = self._replay_thread
-        return thread is not None and thread.is_alive() and not self._replay_stop.is_set()
-
-    def _stop_replay(self) -> None:
-        """Stop a replay; the IK continues from the pose the robot shows."""
-        with self._lock:
-            self._replay_stop.set()
-            if self.rig is not None and self.q:
-                self.rig.reset(self.q)
-                self.reached = self.rig.fk(self.q)
-                self._snap_gizmos()
+        self.demonstrating.replay(i, wait=wait, speed=speed)
 
     # -- session files ---------------------------------------------------------------------
-    def _autosave(self) -> None:
+    def autosave(self) -> None:
         try:
             self.store.autosave(self.session)
         except (SessionError, OSError) as exc:

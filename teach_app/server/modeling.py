@@ -25,7 +25,6 @@ from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
 from teach_app.server.drags import EventWorker
 from teach_app.server.events import Listeners, ModelEvent
-from teach_app.learning.reproduction import frame_matrix
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import ModelView
 from teach_app.learning.training_data import session_frames
@@ -49,8 +48,9 @@ class Modeling:
         message: a line for the panel (what is fitted, or why there is no model).
     """
 
-    def __init__(self, app: TeachingServer) -> None:
+    def __init__(self, app: TeachingServer, lock: threading.RLock) -> None:
         self.app = app
+        self._lock = lock  # the app state's: the session is read and its models replaced under it
         self.by_bic = True
         self.n_states = 5
         self.orientation = False
@@ -78,7 +78,7 @@ class Modeling:
         """Submit the enabled demonstrations to the learner (``force`` even if unchanged).
         Returns the job id, or None when there is nothing to fit (or nothing changed)."""
         app = self.app
-        with app._lock:
+        with self._lock:
             session = app.session
             if session is None:
                 return None
@@ -129,11 +129,6 @@ class Modeling:
     def models(self) -> dict[str, FitResult]:
         """The frames that have a model, ``{frame: FitResult}``."""
         return {f: r for f, r in self.results.items() if r.ok}
-
-    def landmark_matrix(self, frame: str) -> np.ndarray:
-        """``(4, 4)`` current world pose of ``frame`` (identity for "world")."""
-        with self.app._lock:
-            return frame_matrix(self.app.session, self.app.rig, frame)
 
     def follow(self, frame: str, pose: np.ndarray) -> None:
         """Move ``frame``'s ellipsoids to ``pose (4, 4)`` while its landmark is dragged (the
@@ -206,7 +201,7 @@ class Modeling:
             return
         provisional = any(r.provisional for r in results.values())
         if not provisional:
-            with self.app._lock:
+            with self._lock:
                 store_results(self.app.session, results)
         self._show(results, final=not provisional, message=self._describe(results))
 
@@ -239,9 +234,9 @@ class Modeling:
 
     def _draw(self) -> None:
         models = self.models()
-        self.view.show(models, {f: self.landmark_matrix(f) for f in models})
+        self.view.show(models, {f: self.app.landmark_matrix(f) for f in models})
 
     def _place_frames(self) -> None:
         """Keep each model's frame node on its landmark (after a landmark was moved)."""
         for frame in self.view.frames:
-            self.view.place(frame, self.landmark_matrix(frame))
+            self.view.place(frame, self.app.landmark_matrix(frame))

@@ -37,7 +37,6 @@ from teach_app.server.drags import GizmoEvent, Phase
 from teach_app.server.events import Listeners, PlaybackEvent
 from teach_app.server.scene import ReproductionLines, add_start_gizmo
 from teach_app.session import SessionError
-from teach_app.learning.training_data import frame_effector, session_frames
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -59,8 +58,9 @@ class Reproducing:
             last play started (tests compare FK with the reproduction).
     """
 
-    def __init__(self, app: TeachingServer) -> None:
+    def __init__(self, app: TeachingServer, lock: threading.RLock) -> None:
         self.app = app
+        self._lock = lock  # the app state's: the session is read and its reproductions changed under it
         self.items: list[Played] = []
         self.current: int | None = None
         self.k = 0
@@ -135,7 +135,7 @@ class Reproducing:
         dmp = self.show_dmp if dmp is None else dmp
         if self.start is None:
             raise ValueError("no start point: drag the start gizmo")
-        with app._lock:
+        with self._lock:
             models = app.modeling.models()
             session, robot = app.session, app.robot
             rig = self._rig(robot)
@@ -146,7 +146,7 @@ class Reproducing:
             frame = next(iter(request.models))
             item.dmp_x = reproduction.dmp_positions(session, frame, request.poses[frame], request.start, item.n - 1,
                                                     request.models[frame].n_states)
-        with app._lock:
+        with self._lock:
             i = len(self.items)
             try:
                 reproduction.keep(session, item, taken=[it.name for it in self.items])
@@ -341,7 +341,8 @@ class Reproducing:
         if finished:  # tidy up first: whoever waits for the end sees the final state
             self.app.modeling.highlight(None, wait=True)
             try:
-                self._update_record(item)
+                with self._lock:
+                    reproduction.update_stored(self.app.session, item)
             except SessionError as exc:  # played, but the session keeps it as first made
                 self.error = f"the pushed reproduction is not stored in the session: {exc}"
             self._listeners.emit(PlaybackEvent.TIME)
@@ -355,16 +356,6 @@ class Reproducing:
             self._cond.notify_all()
         self._listeners.emit(PlaybackEvent.STATE)
 
-    def _update_record(self, item: Played) -> None:
-        """After a pushed playback, the session keeps the reproduction as it was played."""
-        if not item.perturb or not item.q_valid.all():
-            return
-        with self.app._lock:
-            reps = self.app.session.reproductions
-            at = [j for j, r in enumerate(reps) if r is item.stored]
-            if at:
-                item.stored = reps[at[0]] = item.record().checked(self.app.robot)
-
     def _on_app_change(self) -> None:
         app = self.app
         if app.scene is None:
@@ -373,37 +364,17 @@ class Reproducing:
             self._session_id = id(app.session)
             self.pause()
             self._lines.clear()
-            self.items.clear()
             self.current = None
             self.start_moved = False
-            self._list_stored()
+            self.items = reproduction.stored_items(app.session, list(self._rig(app.session.robot).joint_names))
+            for i in range(len(self.items)):
+                self._draw(i)
             self._listeners.emit(PlaybackEvent.LIST)
         if self._gizmo is None:
             self._gizmo = add_start_gizmo(app.server)
             app.add_gizmo(self._gizmo, self._on_start_gizmo)
         if not self.start_moved:
             self._place_start()
-
-    def _list_stored(self) -> None:
-        """The session's stored reproductions, playable as they were recorded (their joint
-        motion; a push needs the model that made them, so they take none)."""
-        session = self.app.session
-        joint_names = list(self._rig(session.robot).joint_names)
-        for rec in session.reproductions:
-            if len(rec.t) < 2 or set(rec.joints) != set(joint_names):
-                continue  # no joint motion for this robot: nothing to play
-            effector = rec.settings.get("effector")
-            if effector is None:
-                try:
-                    effector = frame_effector(session, (rec.settings.get("frames") or session_frames(session))[0])
-                except (ValueError, IndexError, KeyError):
-                    effector = ""
-            n = len(rec.t)
-            item = Played(rec.name, rec.t, rec.x[:, :3], None, np.stack([rec.joints[j] for j in joint_names], axis=1),
-                          np.ones(n, bool), np.zeros(n), np.zeros(n), joint_names, rec.x[0, :3].copy(),
-                          settings={**rec.settings, "effector": effector}, stored=rec)
-            self.items.append(item)
-            self._draw(len(self.items) - 1)
 
     def _place_start(self) -> None:
         """The start gizmo at the demonstrations' mean start point (until the user moves it)."""

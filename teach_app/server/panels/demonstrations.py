@@ -70,5 +70,5 @@ class DemonstrationsPanel:
             if event.client is not None:
                 app.set_demonstration_enabled(i, enabled.value)
 
-        replay.on_click(lambda e: app.replay_demonstration(i))
+        replay.on_click(lambda e: app.demonstrating.replay(i))
         delete.on_click(lambda e: app.delete_demonstration(i))

@@ -29,16 +29,16 @@ class TeachPanel:
             self.status = gui.add_text("Status", initial_value="", disabled=True, multiline=True)
         self.robot.on_update(self._on_robot)
         self.record.on_update(self._on_record)
-        self.start.on_click(lambda e: e.client is not None and app.start_demonstration(e.client_id))
-        self.stop.on_click(lambda e: e.client is not None and app.stop_demonstration(e.client_id))
+        self.start.on_click(lambda e: e.client is not None and app.demonstrating.start(e.client_id))
+        self.stop.on_click(lambda e: e.client is not None and app.demonstrating.stop(e.client_id))
 
     def refresh(self) -> None:
         app = self.app
         if app.rig is not None:
             self.robot.value = app.robot
         self.record.value = app.record_drags
-        self.start.disabled = app.recording
-        self.stop.disabled = not app.recording
+        self.start.disabled = app.demonstrating.recording
+        self.stop.disabled = not app.demonstrating.recording
         self.status.value = app.status
 
     def _on_record(self, event: viser.GuiEvent) -> None:
