@@ -1,36 +1,12 @@
-"""A headless client for the teaching server: speaks viser's websocket protocol like a browser.
-
-Tests and user scripts drive the app through it exactly as a person would through the page::
-
-    import numpy as np
-    from teach_app.testing import HeadlessClient
-
-    with HeadlessClient("http://127.0.0.1:8080") as client:
-        n = sum(name.startswith("/demos/") for name in client.nodes)  # demonstrations drawn
-        start = client.nodes["/gizmos/wam/racket"]["position"]
-        path = start + np.linspace(0.0, 1.0, 21)[:, None] * [0.0, 0.15, 0.05]
-        client.drag("/gizmos/wam/racket", path)          # 1 s, an update every 50 ms
-        client.wait_for(lambda c: f"/demos/{n}" in c.nodes, timeout=5.0)  # the new one's line
-        client.set("Session name", "strokes")
-        client.click("Save session")                     # -> <sessions folder>/strokes.h5
-        client.wait_for(lambda c: "Saved strokes.h5" in c.gui_value("Status"), timeout=5.0)
-
-Protocol (viser 1.1.1, see ``viser/infra/_infra.py`` and the client's
-``WebsocketClientWorker.ts``): the subprotocol is ``viser-v<version>``; client -> server
-frames are one msgpack dict ``{"type": <message class name>, **fields}``; server -> client
-frames are ``[u64 raw size][u64 zstd size][zstd(msgpack {"messages", "timestampSec",
-"binaryBufferLengths"})][pad to 8][binary buffers, each 8-aligned]`` with numpy arrays sent
-as ``{"__binary_index": i, "dtype": ...}`` placeholders. The server registers a client only
-after its first ``ViewerCameraMessage``; ``ReplayDoneMessage`` ends the initial replay.
-"""
+"""The headless client: one browser-like connection to a viser server (see
+:mod:`teach_app.testing`), keeping the scene and the GUI as the server's messages describe them."""
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
 import uuid as uuid_module
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -41,44 +17,12 @@ import websockets.exceptions
 import websockets.sync.client
 import zstandard
 
+from teach_app.testing.wire import decode_frame
+
 #: Bytes per ``FileTransferPart``, as the browser's upload button sends them.
 UPLOAD_CHUNK_BYTES = 512 * 1024
 #: The browser throttles gizmo updates to one per 50 ms.
 DRAG_INTERVAL_S = 0.05
-
-
-def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor | None = None) -> list[dict[str, Any]]:
-    """Decode one server -> client websocket frame into its list of message dicts.
-
-    Binary placeholders become flat numpy arrays (views into ``frame``), as in the browser.
-    """
-    decompressor = decompressor or zstandard.ZstdDecompressor()
-    raw_size = int.from_bytes(frame[0:8], "little")
-    zstd_size = int.from_bytes(frame[8:16], "little")
-    inner = decompressor.decompress(frame[16:16 + zstd_size], max_output_size=raw_size)
-    payload = msgspec.msgpack.decode(inner)
-    offsets = []
-    offset = 16 + zstd_size
-    for length in payload.get("binaryBufferLengths") or ():
-        offset += (8 - offset % 8) % 8
-        offsets.append((offset, length))
-        offset += length
-    messages = payload["messages"]
-    if offsets:
-        view = memoryview(frame)
-        messages = [_replace_placeholders(m, view, offsets) for m in messages]
-    return messages
-
-
-def _replace_placeholders(obj: Any, view: memoryview, offsets: list[tuple[int, int]]) -> Any:
-    if isinstance(obj, dict):
-        if "__binary_index" in obj and "dtype" in obj:
-            start, length = offsets[obj["__binary_index"]]
-            return np.frombuffer(view[start:start + length], dtype=np.dtype(obj["dtype"]))
-        return {k: _replace_placeholders(v, view, offsets) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_replace_placeholders(v, view, offsets) for v in obj]
-    return obj
 
 
 def page_origin(url: str) -> str:
@@ -414,17 +358,3 @@ class HeadlessClient:
             doomed |= extra
         for u in doomed:
             self._gui.pop(u, None)
-
-
-@contextlib.contextmanager
-def running_app(**options: Any) -> Iterator[Any]:
-    """A :class:`~teach_app.server.app.TeachingServer` on an ephemeral port for a script or a
-    test; closed (autosaved, stopped) on exit. ``options`` go to the server, e.g.
-    ``robot="wam", new=True, sessions_dir=tmp``."""
-    from teach_app.server.app import TeachingServer
-
-    app = TeachingServer(port=0, **options)
-    try:
-        yield app
-    finally:
-        app.close()
