@@ -12,11 +12,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from teach_app.model import PAPER, Reproducer, pole_table
 from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
+from teach_app.model import CANDIDATES, PAPER, Reproducer, pole_table
 from teach_app.server.events import ModelEvent
 from teach_app.server.guards import markdown_text
-from teach_app.server.modeling import CANDIDATES
 from teach_app.server.scene import state_color
 
 if TYPE_CHECKING:
