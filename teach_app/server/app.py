@@ -19,7 +19,6 @@ robot's joints and reached poses, the recording), so both can call in.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -221,24 +220,13 @@ class TeachingServer:
     def _bind_gizmos(self) -> None:
         assert self.scene is not None
         for handle in [*self.scene.effector_gizmos.values(), *self.scene.landmark_gizmos.values()]:
-            self._bind(handle)
-
-    def _bind(self, handle: viser.TransformControlsHandle) -> None:
-        """Stamp the gizmo's events in viser's loop and hand them to the drag worker."""
-        worker = self._worker
-
-        async def on_update(event: viser.TransformControlsEvent) -> None:
-            # async: runs in order on viser's event loop; only stamps and queues, never blocks.
-            worker.submit(GizmoEvent(event.phase, handle.name, event.client_id, time.perf_counter(),
-                                     np.array(handle.position, dtype=float), np.array(handle.wxyz, dtype=float)))
-
-        handle.on_update(on_update)
+            self._worker.bind(handle)
 
     def add_gizmo(self, handle: viser.TransformControlsHandle, handler: Callable[[GizmoEvent], None]) -> None:
         """Route a panel's own gizmo (e.g. a reproduction's start point) through the drag worker:
         ``handler(event)`` then runs for each of its events, in order, under the app lock."""
         self._extra_gizmos[handle.name] = handler
-        self._bind(handle)
+        self._worker.bind(handle)
 
     def intercept_gizmo(self, name: str, handler: Callable[[GizmoEvent], None] | None) -> None:
         """Send the events of an existing gizmo (e.g. the hand's, to push a playing

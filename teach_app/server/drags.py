@@ -1,9 +1,9 @@
 """Gizmo events -> one worker thread, in order, latest-wins.
 
 viser runs plain ``def`` callbacks in a 32-thread pool, out of order (an "end" can be handled
-before the last "update"s). The app therefore registers ``async`` callbacks that only stamp the
-event and call :meth:`EventWorker.submit` (non-blocking), and this single thread does the IK
-and the recording. When IK falls behind the browser, the updates of one gizmo from one tab
+before the last "update"s). :meth:`EventWorker.bind` therefore registers ``async`` callbacks
+that only stamp the event and call :meth:`EventWorker.submit` (non-blocking), and this single
+thread does the IK and the recording. When IK falls behind the browser, the updates of one gizmo from one tab
 collapse into one queued update holding the newest pose (per gizmo, not only when
 consecutive: alternating updates of two gizmos coalesce too), so the queue never grows
 beyond a few entries per gizmo and a flood of updates cannot starve the buttons.
@@ -18,7 +18,9 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
+
 import numpy as np
+import viser
 
 
 class Phase(enum.StrEnum):
@@ -91,6 +93,15 @@ class EventWorker:
             else:
                 self._waiting.pop(key, None)
                 self._append(event)
+
+    def bind(self, handle: viser.TransformControlsHandle) -> None:
+        """Stamp the events of gizmo ``handle`` in viser's event loop and submit them here."""
+        async def on_update(event: viser.TransformControlsEvent) -> None:
+            # async: runs in order on viser's event loop; only stamps and queues, never blocks.
+            self.submit(GizmoEvent(event.phase, handle.name, event.client_id, time.perf_counter(),
+                                   np.array(handle.position, dtype=float), np.array(handle.wxyz, dtype=float)))
+
+        handle.on_update(on_update)
 
     def call(self, fn: Callable[[], None]) -> None:
         """Queue ``fn()`` to run on the worker after the events already queued."""
