@@ -129,6 +129,8 @@ class Demonstrating:
                 self.drag = None
             if kind == "effector":
                 app.snap_gizmos()
+                if self._recording_drag and self._recorder is not None:
+                    self._recorder.release(ev.t)  # the hold before the release is part of it
                 if self._recording_drag and self.owner is None:
                     self._finish_recording(ev.client_id)
                 self._recording_drag = False
