@@ -20,8 +20,9 @@ from teach_app.model._numerics import SMALL_PRODUCT
 from teach_app.model.gaussian import LOG_2PI
 
 #: Demonstrations form separate groups (motion alternatives) when the last merge of their
-#: clustering is this many times higher than the one before it.
-GROUP_GAP = 3.0
+#: clustering is this many times higher than the one before it (on person-like drags, single
+#: motions reached up to 4.7 and two variants no less than 7.1: docs/benchmarks.md).
+GROUP_GAP = 6.0
 
 
 def check_demos(demos: Sequence[np.ndarray], n_features: int | None = None) -> list[np.ndarray]:
@@ -66,14 +67,18 @@ def motion_groups(demos: Sequence[np.ndarray], max_groups: int) -> np.ndarray:
     """Group label ``(M,)`` of every demonstration: demonstrations of different motion
     alternatives (different shapes, e.g. from different start regions) fall in different groups.
 
-    Each demonstration is resampled to 16 points and standardised; Ward clustering is cut where
-    the merge height jumps by more than :data:`GROUP_GAP`. One motion gives a single group.
+    Each demonstration's path (the positions: the first half of its ``[x, dx]`` columns) is
+    resampled to 16 points evenly spaced along its length, in one common scale for every
+    axis; Ward clustering is cut where the merge height jumps by more than :data:`GROUP_GAP`.
+    One motion gives a single group. Along the path, not in time: a person's pauses and speed
+    changes do not make two groups of one motion; in one scale, not per axis: an axis along
+    which the motion hardly moves does not magnify the hand's small variations.
     """
     if len(demos) < 2 or max_groups < 2:
         return np.zeros(len(demos), dtype=int)
-    scale = np.sqrt(variances(np.concatenate(demos)))
-    feats = np.stack([d[np.linspace(0, len(d) - 1, 16).round().astype(int)].ravel() for d in demos])
-    feats /= np.tile(scale, 16)
+    p = max(demos[0].shape[1] // 2, 1)
+    scale = np.sqrt(variances(np.concatenate(demos))[:p].sum())
+    feats = np.stack([_along_path(d[:, :p] / scale, 16).ravel() for d in demos])
     tree = linkage(feats, method="ward")
     heights = tree[:, 2]
     # Cutting off the last g - 1 merges leaves g groups; that cut is worth it when the merge
@@ -84,6 +89,17 @@ def motion_groups(demos: Sequence[np.ndarray], max_groups: int) -> np.ndarray:
     if best is None or jumps[best] <= GROUP_GAP:
         return np.zeros(len(demos), dtype=int)
     return fcluster(tree, best, criterion="maxclust") - 1
+
+
+def _along_path(x: np.ndarray, n: int) -> np.ndarray:
+    """``(n, P)`` points of the path ``x (T, P)`` evenly spaced along its length (in time if it
+    does not move)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(x, axis=0), axis=1))])
+    if s[-1] <= 0:
+        s = np.linspace(0.0, 1.0, len(x))
+    keep = np.append(np.diff(s) > 0, True)  # np.interp needs increasing abscissae
+    u = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(u, s[keep], c[keep]) for c in x.T], axis=1)
 
 
 def kbins_labels(demos: Sequence[np.ndarray], k: int) -> np.ndarray:
