@@ -92,7 +92,8 @@ def add_arguments(sub) -> None:
     rep.add_argument("--start", type=finite_float, nargs=3, metavar=("X", "Y", "Z"), default=None,
                      help="start point in the world, m (default: the demonstrations' mean start)")
     rep.add_argument("--steps", type=bounded_int(1, MAX_REPRODUCTION_STEPS, "the number of steps"), default=None,
-                     help=f"control steps, 1 to {MAX_REPRODUCTION_STEPS} (default: twice the demonstrations' mean length)")
+                     help=f"control steps, 1 to {MAX_REPRODUCTION_STEPS} (default: until the motion rests at the "
+                          "learned end, at most 3x the demonstrations' mean length)")
     rep.add_argument("--controller", choices=("extended", "basic"), default="extended")
     rep.add_argument("--csv", default=None, help="write the joint trajectory (time,<joint>...) here")
     rep.add_argument("--out", default=None, help="save the session with the reproduction here")
@@ -129,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
             reached = float(np.mean(item.ik_error < 1e-3))
             print(f"{item.name}: {item.n} steps, {item.t[-1]:.2f} s, from {np.round(item.positions[0], 4).tolist()} "
                   f"to {np.round(item.positions[-1], 4).tolist()} m; IK within 1 mm at {100 * reached:.0f}% of steps")
+            if "arrival" in item.settings:
+                print(f"{item.name} {item.settings['arrival']}")
             if args.csv:
                 print(f"joint trajectory: {write_reproduction_csv(item.stored, args.csv, item.joint_names)}")
         else:

@@ -33,10 +33,13 @@ def test_fit_reproduce_export_round_trip(tmp_path, capsys):
 
     joints_csv = tmp_path / "joints.csv"
     assert main(["reproduce", str(out), "--csv", str(joints_csv), "--out", str(out)]) == 0
-    assert "IK within 1 mm at 100% of steps" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "IK within 1 mm at 100% of steps" in printed
+    assert "came to rest at the learned end" in printed  # its length follows from that
     session = load_session(out)
     assert len(session.reproductions) == 1
     rep = session.reproductions[0]
+    assert rep.settings["at_rest"] and rep.settings["max_steps"] > len(rep.t)
     # From the demonstrations' mean start (IK reaches it within 1 mm).
     assert np.linalg.norm(rep.x[0, :3] - mean_start(session, "spoon")) < 1e-3
     rig = load_rig("hoap3")

@@ -10,8 +10,9 @@ The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduc
    and the joint angles the IK starts from, both those of the robot as it stands (the
    command line's robot stands at its ready pose, as the page's does when a session opens).
 2. :func:`roll_out` (slow; no session access): the :class:`~teach_app.model.Reproducer` of
-   those frames (:func:`reproducer`), its rollout over :func:`default_steps` steps
-   (:meth:`Played.roll_out`, the one call of the rollout) and the IK joint motion
+   those frames (:func:`reproducer`), its rollout until the motion comes to rest at the learned
+   end, at most :func:`default_steps` steps (or over a given number of steps;
+   :meth:`Played.roll_out`, the one call of the rollout) and the IK joint motion
    (:meth:`Played.solve`).
 3. :func:`keep` names it ("Reproduction <n> (<controller>)", never a name already used) and
    stores it in the session (:func:`update_stored` once it was pushed while played).
@@ -34,6 +35,7 @@ from teach_app.learning.training_data import (
     WORLD, frame_data, frame_effector, mean_start, orientations, rotation_vectors, session_frames,
 )
 from teach_app.model import DMP, Reproducer, TaskFrame
+from teach_app.model.arrival import reproduce_until_rest
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.robot import Rig
 from teach_app.session import Reproduction, Session
@@ -44,8 +46,9 @@ from teach_app.session.exchange import reproduction_csv_text
 #: reproduction; an orientation model (6 position dims) also needs "reference", and the default
 #: number of steps "n_samples" and "demonstrations".
 REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
-#: A reproduction lasts this many times the demonstrations' mean duration.
-DURATION_FACTOR = 2.0
+#: A reproduction lasts until the motion rests at the learned end; one that never does stops at
+#: this many times the demonstrations' mean duration (with a message saying so).
+BOUND_FACTOR = 3.0
 NO_MODEL = ("no model yet: record demonstrations and wait for the fit "
             "(on the command line: `teach-app fit SESSION --out SESSION`)")
 
@@ -184,10 +187,11 @@ def check_steps(n_steps: int) -> int:
 
 
 def default_steps(models: Mapping[str, FitResult]) -> int:
-    """Control steps of a reproduction: :data:`DURATION_FACTOR` times the demonstrations' mean
-    length (from the fit's settings "n_samples" and "demonstrations")."""
+    """The most control steps of a reproduction that never comes to rest: :data:`BOUND_FACTOR`
+    times the demonstrations' mean length (from the fit's settings "n_samples" and
+    "demonstrations"), at most :data:`MAX_REPRODUCTION_STEPS`."""
     mean_len = np.mean([r.settings["n_samples"] / max(len(r.settings["demonstrations"]), 1) for r in models.values()])
-    return int(round(DURATION_FACTOR * mean_len))
+    return min(max(int(round(BOUND_FACTOR * mean_len)), 1), MAX_REPRODUCTION_STEPS)
 
 
 def reproducer(models: Mapping[str, FitResult], frames: Mapping[str, TaskFrame], controller: str) -> Reproducer:
@@ -209,13 +213,14 @@ def roll_out(request: Request, rig: Rig) -> Played:
     dt = float(next(iter(models.values())).settings["dt"])
     n = n_steps + 1
     joint_names = list(rig.joint_names)
+    settings = {"controller": request.controller, "frames": list(models), "dt": dt,
+                "orientation": base is not None, "effector": request.effector,
+                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()}}
+    if request.n_steps is None:  # until it rests, at most n_steps
+        settings["max_steps"] = n_steps
     item = Played("", np.arange(n) * dt, np.zeros((n, len(x0))), None, np.zeros((n, len(joint_names))),
                   np.zeros(n, bool), np.zeros(n), np.zeros(n), joint_names, x0,
-                  reproducer(models, frames, request.controller),
-                  settings={"controller": request.controller, "frames": list(models), "dt": dt,
-                            "orientation": base is not None, "effector": request.effector,
-                            "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()}},
-                  base=base)
+                  reproducer(models, frames, request.controller), settings=settings, base=base)
     item.roll_out()
     item.solve(rig, 0, item.n, request.q0)
     return item
@@ -272,12 +277,40 @@ class Played:
 
     def roll_out(self) -> None:
         """``x`` and ``h`` from ``x0`` with the pushes so far (the past before a push does not
-        change; the forward variable keeps its history). Needs the ``reproducer``."""
+        change; the forward variable keeps its history). Needs the ``reproducer``.
+
+        With ``settings["max_steps"]`` it lasts until the motion rests at the learned end after
+        the last push (:func:`~teach_app.model.arrival.reproduce_until_rest`; ``settings``
+        ``"at_rest"`` and ``"arrival"`` say how it ended), so its length may change: what was
+        solved before the new end is kept, the rest is to solve. Else ``n - 1`` steps."""
         if self.reproducer is None:
             raise ValueError(f"{self.name or 'this reproduction'} was stored without its model: it cannot be "
                              "rolled out again")
-        out = self.reproducer.rollout(self.x0, self.n - 1, perturb=self.perturb or None)
+        bound = self.settings.get("max_steps")
+        if bound is None:
+            out = self.reproducer.rollout(self.x0, self.n - 1, perturb=self.perturb or None)
+        else:
+            last = max(self.perturb, default=0)
+            arrival = reproduce_until_rest(self.reproducer, self.x0, int(max(bound, last + 1)),
+                                           perturb=self.perturb or None, min_steps=last)
+            out = arrival.rollout
+            self.settings.update(at_rest=bool(arrival.at_rest), arrival=arrival.message)
+            self._resize(len(out.x))
         self.x, self.h = out.x, out.h
+
+    def _resize(self, n: int) -> None:
+        """``n`` steps: the joint motion solved so far kept where it still applies."""
+        if n == self.n:
+            return
+        keep = min(n, self.n)
+        dt = float(self.settings.get("dt", self.t[1] - self.t[0] if self.n > 1 else 0.01))
+
+        def grow(a: np.ndarray) -> np.ndarray:
+            return np.concatenate([a[:keep], np.zeros((n - keep,) + a.shape[1:], a.dtype)])
+
+        self.q, self.q_valid = grow(self.q), grow(self.q_valid)
+        self.ik_error, self.ik_angle_error = grow(self.ik_error), grow(self.ik_angle_error)
+        self.t = np.arange(n) * dt
 
     def push(self, k: int, position: np.ndarray) -> None:
         """Move the hand to ``position (3,)`` (world, m) at step ``k`` and roll out again from

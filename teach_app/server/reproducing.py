@@ -291,8 +291,12 @@ class Reproducing:
             push, self._push = self._push, None
         if push is None or item.reproducer is None:
             return
-        item.push(k, push)
+        n = item.n
+        with self._cond:  # seek() reads the length from other threads
+            item.push(k, push)
         self._draw(i, dmp=False)
+        if item.n != n:
+            self._emit("list")  # the time slider's range follows the new length
 
     def _show(self, item: Played, k: int) -> None:
         """Step ``k`` of ``item`` on the robot, solving its IK if needed."""
