@@ -1,7 +1,7 @@
 """Headless commands on session files: ``teach-app fit``, ``teach-app reproduce``, ``teach-app export``.
 
 The same steps as the teaching page, without a browser: ``fit`` learns one HMM per landmark
-frame (K by BIC or fixed) and stores the models in the session
+frame (K chosen by a criterion, or fixed) and stores the models in the session
 (:func:`teach_app.learning.fitting.fit_session`); :func:`reproduce_session` reproduces from a
 start point with the landmarks where the session has them, turns the motion into joint angles
 by IK and adds it to the session; :func:`export_session` writes the demonstrations (CSV or NPZ)
@@ -36,6 +36,11 @@ def __getattr__(name: str):
 
         return fit_session
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+#: ``teach-app fit --criterion`` choices: :data:`teach_app.model.selection.CRITERIA`, spelled out
+#: here so that building the command line imports no model (a test checks they agree).
+FIT_CRITERIA = ("reproduction", "bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction")
 
 
 def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_steps: int | None = None,
@@ -84,7 +89,11 @@ def add_arguments(sub) -> None:
     fit = sub.add_parser("fit", help="learn one HMM per landmark frame of a session file")
     fit.add_argument("session", help="session file (.h5)")
     fit.add_argument("--states", type=bounded_int(1, MAX_STATES, "the number of states"), default=None,
-                     help="number of states K (default: by BIC over 1..12)")
+                     help="number of states K (default: chosen over 1..12 by --criterion)")
+    fit.add_argument("--criterion", default=None, choices=FIT_CRITERIA,
+                     help="how K is chosen: reproduction (default: the smallest K that reproduces every "
+                          "demonstration), bic (the paper's), bic-effective, bic-resampled, heldout, "
+                          "heldout-reproduction")
     fit.add_argument("--orientation", action="store_true", help="also learn the hand's orientation")
     fit.add_argument("--out", default=None, help="save the session with its models here (may be the same file)")
     rep = sub.add_parser("reproduce", help="reproduce a session's motion from a start point, with IK")
@@ -112,10 +121,14 @@ def run(args: argparse.Namespace) -> int:
         if args.command == "fit":
             from teach_app.learning.fitting import fit_session
 
-            results = fit_session(session, n_states=args.states, orientation=args.orientation)
+            results = fit_session(session, n_states=args.states, orientation=args.orientation,
+                                  **({} if args.criterion is None else {"criterion": args.criterion}))
             for frame, r in results.items():
                 if r.ok:
-                    print(f"{frame}: K = {r.n_states} ({r.settings.get('chosen_by')}), BIC {r.bic[r.n_states]:.1f}, "
+                    from teach_app.model.selection import LABELS
+
+                    label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
+                    print(f"{frame}: K = {r.n_states} ({r.settings.get('chosen_by')}), {label} {r.bic[r.n_states]:.4g}, "
                           f"{r.settings.get('n_iter')} EM iterations, {len(r.settings.get('demonstrations', []))} "
                           "demonstrations")
                 else:

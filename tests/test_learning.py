@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from teach_app.kinematics import load_rig
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitCancelled, FitResult, Learner, fit_frames
+from teach_app.model.selection import DEFAULT_CRITERION, PASS
 from teach_app.poses import quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.session import Session
@@ -245,10 +246,10 @@ def test_fit_frames_cancels_at_the_next_iteration():
 
 # -- the Learner (real worker processes) -------------------------------------------------------
 
-def test_learner_fits_with_bic(learner_and_events):
+def test_learner_fits_with_the_papers_bic_by_name(learner_and_events):
     learner, events = learner_and_events
     session = wam_session(4)
-    job = learner.submit(session)
+    job = learner.submit(session, {"criterion": "bic"})
     [(frame, result)] = events.result(job).items()
     assert frame == "ball"
     assert set(result.bic) == set(range(1, 13)) and all(np.isfinite(list(result.bic.values())))
@@ -274,9 +275,27 @@ def test_learner_fits_with_bic(learner_and_events):
     np.testing.assert_array_equal(back.covs, result.covs)
 
 
+def test_the_default_criterion_chooses_the_smallest_k_that_reproduces_the_demonstrations(learner_and_events):
+    learner, events = learner_and_events
+    session = wam_session(4)
+    job = learner.submit(session)
+    result = events.result(job)["ball"]
+    assert result.settings["chosen_by"] == result.settings["criterion"] == DEFAULT_CRITERION == "reproduction"
+    # The search goes up from K = 1 and stops at the first K that reproduces every demonstration
+    # (else it scores them all and takes the smallest near the best).
+    k = result.n_states
+    assert all(np.isfinite(list(result.bic.values()))) and k < 12
+    if max(result.bic) == k:
+        assert sorted(result.bic) == list(range(1, k + 1)) and result.bic[k] <= PASS
+    else:
+        assert sorted(result.bic) == list(range(1, 13))
+        assert result.bic[k] <= 1.1 * min(result.bic.values()) + 0.005
+    _check_model(result, k, 6)
+
+
 def test_a_preview_comes_first_then_the_bic_choice(learner_and_events):
     learner, events = learner_and_events
-    job = learner.submit(wam_session(4, seed=7), {"preview_states": 4, "candidates": range(2, 9)})
+    job = learner.submit(wam_session(4, seed=7), {"preview_states": 4, "candidates": range(2, 9), "criterion": "bic"})
     final = events.result(job)["ball"]
     preview = events.previews[job]["ball"]
     assert preview.provisional and not final.provisional

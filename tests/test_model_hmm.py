@@ -90,10 +90,28 @@ def test_kmeans_init_and_left_to_right_keep_structure():
 
 def test_bic_sweep_returns_every_candidate_and_the_minimum():
     demos = reaching(4, seed=6)
-    best, scores = select_n_states(demos, range(1, 7))
+    best, scores = select_n_states(demos, range(1, 7), criterion="bic")
     assert sorted(scores) == [1, 2, 3, 4, 5, 6]
     assert best.n_states == min(scores, key=scores.get)
     assert scores[best.n_states] == pytest.approx(best.bic(demos))
+
+
+@pytest.mark.parametrize("criterion", ["heldout", "heldout-reproduction", "bic-effective", "bic-resampled"])
+def test_every_criterion_returns_its_curve_and_the_model_of_all_demonstrations(criterion):
+    demos = reaching(4, seed=6)
+    best, scores = select_n_states(demos, range(1, 7), criterion=criterion)
+    assert sorted(scores) == [1, 2, 3, 4, 5, 6] and all(np.isfinite(list(scores.values())))
+    assert best.n_states == min(scores, key=scores.get)
+    # The chosen K fitted to all demonstrations (as HMM(K).fit(demos) would be).
+    np.testing.assert_allclose(best.means, HMM(best.n_states).fit(demos).means, rtol=1e-9, atol=1e-12)
+    if criterion != "heldout-reproduction":  # (that one scores rollouts, not evidence)
+        # Four smooth reaches at 100 Hz: the paper's BIC takes more states than these.
+        assert best.n_states < select_n_states(demos, range(1, 7), criterion="bic")[0].n_states
+
+
+def test_an_unknown_criterion_says_which_there_are():
+    with pytest.raises(ValueError, match="heldout"):
+        select_n_states(reaching(2, seed=1), [1, 2], criterion="aic")
 
 
 @pytest.mark.parametrize("case", ["duplicated", "constant", "too_many_states", "three_samples"])
@@ -305,9 +323,11 @@ def test_feature_products_in_blocks_equal_the_direct_formulas(monkeypatch, block
 
 def test_bic_sweep_takes_a_single_array_and_rejects_empty_input():
     demo = reaching(1, seed=6)[0]
-    best, scores = select_n_states(demo, [1, 2])
+    best, scores = select_n_states(demo, [1, 2], criterion="bic")
     assert sorted(scores) == [1, 2] and best.n_features == demo.shape[1]
     assert best.bic([demo]) == pytest.approx(scores[best.n_states])
+    # One demonstration: nothing to hold out; the default falls back to BIC with effective samples.
+    assert sorted(select_n_states(demo, [1, 2])[1]) == [1, 2]
     with pytest.raises(ValueError, match="no candidate numbers of states given"):
         select_n_states([demo], [])
     with pytest.raises(ValueError, match="no demonstrations given"):
@@ -317,14 +337,14 @@ def test_bic_sweep_takes_a_single_array_and_rejects_empty_input():
 def test_bic_sweep_hooks_report_reuse_fits_and_cancel():
     demos = reaching(2, seed=6)
     iterations, done = [], {}
-    best, scores = select_n_states(demos, [1, 2, 3], on_iteration=lambda k, i, ll: iterations.append((k, i, ll)),
+    best, scores = select_n_states(demos, [1, 2, 3], criterion="bic", on_iteration=lambda k, i, ll: iterations.append((k, i, ll)),
                                    on_fit=lambda k, model, bic: done.__setitem__(k, (model, bic)))
     assert list(done) == [1, 2, 3] and scores == {k: bic for k, (_, bic) in done.items()}
     assert [i for k, i, _ in iterations if k == 3] == list(range(1, done[3][0].n_iter_ + 1))
     assert all(np.isfinite(ll) for *_, ll in iterations)
     # A K fitted before is taken as it is (not fitted nor reported again); a failed one stays out.
     again = {}
-    best2, scores2 = select_n_states(demos, [1, 2, 3], fitted={2: done[2], 3: ("too few samples", float("nan"))},
+    best2, scores2 = select_n_states(demos, [1, 2, 3], criterion="bic", fitted={2: done[2], 3: ("too few samples", float("nan"))},
                                      on_fit=lambda k, model, bic: again.__setitem__(k, model))
     assert list(again) == [1] and scores2 == {1: scores[1], 2: scores[2]}
     assert best2 is (done[2][0] if scores[2] < scores[1] else again[1])

@@ -88,11 +88,11 @@ def bench_fit_and_sweep(demos: list[np.ndarray]) -> list[dict]:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from teach_app.model.selection import fit_candidate
+    from teach_app.model.selection import fit_candidate, prepare
 
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         # Warm both workers (imports, first calls) as the app's long-lived worker already is.
-        list(pool.map(fit_candidate, [(demos[:2], 2, {"max_iter": 2})] * 4))
+        list(pool.map(fit_candidate, [(prepare(demos[:2], "bic"), 2, {"max_iter": 2})] * 4))
         t0 = time.perf_counter()
         best2, _ = select_n_states(demos, range(12, 0, -1), map=pool.map)
         t_parallel = time.perf_counter() - t0

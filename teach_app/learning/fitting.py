@@ -1,9 +1,10 @@
-"""The fit behind the app's learning: one HMM per landmark frame, K by BIC or fixed.
+"""The fit behind the app's learning: one HMM per landmark frame, K chosen or fixed.
 
 :func:`fit_frames` is pure (no processes, no threads): progress through a callback,
-cancellation through a polled callable, a quick preview model before the BIC search, and every
-failure of a frame turned into a :class:`FitResult` that says why. The search over K is
-:func:`teach_app.model.select_n_states`, with its progress and cancel hooks.
+cancellation through a polled callable, a quick preview model before the search for K, and
+every failure of a frame turned into a :class:`FitResult` that says why. The search over K is
+:func:`teach_app.model.select_n_states` by a criterion of :mod:`teach_app.model.selection`
+(the default, or the paper's "bic"), with its progress and cancel hooks.
 :mod:`teach_app.learning` runs it in a background process; :func:`store_results` puts a finished
 fit's models into a session, as the teaching page does; :func:`fit_session` does both at once
 (``teach-app fit``, the experiments).
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from teach_app.model import CANDIDATES, HMM, select_n_states
+from teach_app.model.selection import DEFAULT_CRITERION, check_criterion
 from teach_app.session import ModelRecord, Session
 from teach_app.learning.training_data import FrameData, frame_data, session_frames
 
@@ -42,8 +44,10 @@ class FitResult:
         frame: landmark name or "world".
         learned: the model as the session stores it (:class:`ModelRecord`: the HMM's arrays,
             its finals, and the fit's settings: dims, dt, effector, orientation reference, HMM
-            options, how K was chosen, ``bic``, ``log_likelihoods``, candidates that failed,
-            notes on left-out demonstrations, seconds); None when the fit failed.
+            options, how K was chosen (``chosen_by``: the criterion, or "fixed"; ``criterion``
+            names the curve ``bic``: the chosen criterion's ``{K: score}``, lower is better),
+            ``log_likelihoods``, candidates that failed, notes on left-out demonstrations,
+            seconds); None when the fit failed.
         error: a message for the user when no model could be fitted, else None.
         provisional: a quick preview (K fixed) delivered while the BIC search goes on.
         context: the settings of a fit that failed (a model's are ``learned.settings``).
@@ -109,17 +113,18 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
                candidates: Iterable[int] = CANDIDATES, progress: Callable[[dict], None] | None = None,
                cancel: Callable[[], bool] | None = None, preview_states: int | None = None,
                on_preview: Callable[[dict[str, FitResult]], None] | None = None, orientation: bool = False,
-               **hmm_options: Any) -> dict[str, FitResult]:
+               criterion: str = DEFAULT_CRITERION, **hmm_options: Any) -> dict[str, FitResult]:
     """Fit one HMM per frame; returns ``{frame: FitResult}`` in frame order.
 
     ``source`` is a session (its frames by :func:`teach_app.learning.training_data.session_frames`, with
     ``orientation`` as in :func:`teach_app.learning.training_data.frame_data`) or prepared frame data.
-    ``n_states=None`` picks K by BIC over ``candidates``; an int fixes it. ``hmm_options`` go to
-    :class:`HMM` (see :data:`HMM_OPTIONS`).
+    ``n_states=None`` picks K over ``candidates`` by ``criterion`` (see
+    :mod:`teach_app.model.selection`; "bic" is the paper's); an int fixes it. ``hmm_options`` go
+    to :class:`HMM` (see :data:`HMM_OPTIONS`).
 
-    Preview: with K by BIC, ``preview_states`` and ``on_preview``, every frame is first fitted
+    Preview: with K chosen, ``preview_states`` and ``on_preview``, every frame is first fitted
     with ``preview_states`` states and ``on_preview({frame: FitResult})`` gets those results
-    (``provisional=True``) before the BIC search (which reuses that fit): a quick model to draw
+    (``provisional=True``) before the search (which reuses that fit): a quick model to draw
     while the search runs.
 
     ``progress(info)`` gets small dicts: ``phase`` ("bic" or "em"), ``frame``, ``K``,
@@ -133,6 +138,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         raise TypeError(f"unknown HMM options {sorted(unknown)}; use {', '.join(HMM_OPTIONS)}")
     items = frame_items(source, orientation)
     try:
+        check_criterion(criterion)
         ks = [check_n_states(n_states)] if n_states is not None else sorted({check_n_states(k) for k in candidates})
         preview = None if n_states is not None or on_preview is None or preview_states is None \
             else check_n_states(preview_states)
@@ -142,7 +148,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         return {it.frame: FitResult(it.frame, error="no candidate number of states given") for it in items}
     frames = [it for it in items if isinstance(it, FrameData)]
     first = [preview] if preview is not None else []
-    job = _Job(n_states is None, hmm_options, progress, cancel)
+    job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel)
     for f in frames:
         job.plan(f, first)
     for f in frames:
@@ -207,9 +213,10 @@ class _Job:
 
     For the progress fraction each fit weighs K (its EM cost grows with K)."""
 
-    def __init__(self, by_bic: bool, hmm_options: dict[str, Any], progress: Callable[[dict], None] | None,
+    def __init__(self, criterion: str | None, hmm_options: dict[str, Any], progress: Callable[[dict], None] | None,
                  cancel: Callable[[], bool] | None) -> None:
-        self.phase = "bic" if by_bic else "em"
+        self.criterion = criterion  # None: K fixed (each fit scored by its BIC)
+        self.phase = "bic" if criterion is not None else "em"
         self.hmm_options, self.progress, self.cancel = hmm_options, progress, cancel
         self.max_iter = max(int(hmm_options.get("max_iter", 100)), 1)
         self.start: dict[tuple[str, int], float] = {}  # (frame, K) -> weight of the fits before
@@ -233,19 +240,25 @@ class _Job:
             raise FitCancelled
 
     def select(self, data: FrameData, ks: list[int], provisional: bool = False) -> FitResult:
-        """The best of ``data``'s fits with ``ks`` states (lowest BIC), by
-        :func:`select_n_states`; a K fitted before (the preview's) is not fitted again."""
-        def fitted(k: int, model: HMM | str, bic: float) -> None:
-            self.outcomes[(data.frame, k)] = (model, bic)
+        """The fit of ``data`` with the K of ``ks`` the criterion picks (a preview or a fixed K:
+        the paper's BIC of its one fit), by :func:`select_n_states`; a K fitted to all
+        demonstrations before (the preview's) is not fitted again."""
+        criterion = self.criterion if self.criterion is not None and not provisional else "bic"
+
+        def fitted(k: int, model: HMM | str | None, score: float) -> None:
             if isinstance(model, str):
+                self.outcomes[(data.frame, k)] = (model, score)
                 self._report(data, k, self.max_iter, error=model)
-            else:
-                self._report(data, k, self.max_iter, bic=bic, n_iter=model.n_iter_)
+                return
+            if model is not None:  # a model of all demonstrations, reusable (with its BIC)
+                self.outcomes[(data.frame, k)] = (model, score if criterion == "bic" else model.bic(data.demos))
+            self._report(data, k, self.max_iter, bic=score, **({} if model is None else {"n_iter": model.n_iter_}))
 
         start = time.perf_counter()
         try:
             best, bic = select_n_states(
-                data.demos, ks, on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
+                data.demos, ks, criterion=criterion, dt=data.dt,
+                on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
                 on_fit=fitted, cancel=self._check_cancel, **self.hmm_options,
                 fitted={k: self.outcomes[(data.frame, k)] for k in ks if (data.frame, k) in self.outcomes})
         except ValueError as exc:  # no K could be fitted, or the demonstrations were refused before any
@@ -258,12 +271,13 @@ class _Job:
 
     def result(self, data: FrameData, ks: list[int], best: HMM | None, bic: dict[int, float],
                provisional: bool) -> FitResult:
-        failed = {str(k): m for k in ks if isinstance(m := self.outcomes[(data.frame, k)][0], str)}
+        failed = {str(k): m for k in ks if isinstance(m := self.outcomes.get((data.frame, k), ("",))[0], str) and m}
+        chosen = self.criterion is not None and not provisional
         settings = {
             "frame": data.frame, "effector": data.effector, "pos_dims": list(data.pos_dims),
             "vel_dims": list(data.vel_dims), "dt": float(data.dt), "orientation": data.orientation,
             "reference": None if data.reference is None else np.asarray(data.reference, dtype=float).tolist(),
-            "chosen_by": "bic" if self.phase == "bic" and not provisional else "fixed",
+            "chosen_by": self.criterion if chosen else "fixed", "criterion": self.criterion if chosen else "bic",
             "candidates": list(ks), "failed": failed, "hmm": dict(self.hmm_options),
             "demonstrations": list(data.names), "notes": list(data.notes), "n_samples": data.n_samples,
             "seconds": self.seconds.get(data.frame, 0.0),

@@ -30,6 +30,7 @@ from teach_app import BLAS_THREAD_VARIABLES, limit_blas_threads
 from teach_app._parent_watch import start_learner_worker
 from teach_app.learning.fitting import HMM_OPTIONS, FitCancelled, FitResult, check_n_states, fit_frames, frame_items
 from teach_app.model import CANDIDATES
+from teach_app.model.selection import check_criterion
 from teach_app.session import Session
 from teach_app.learning.training_data import FrameData
 
@@ -152,8 +153,9 @@ class Learner:
                settings: Mapping[str, Any] | None = None) -> int:
         """Start fitting ``source`` (a session or frame data); returns the job id.
 
-        ``settings``: ``n_states`` (None: by BIC), ``candidates``, ``preview_states`` (with
-        BIC: first deliver a provisional fit with this K, e.g. the K of the model shown now),
+        ``settings``: ``n_states`` (None: chosen by ``criterion``, see
+        :mod:`teach_app.model.selection`), ``candidates``, ``preview_states`` (K chosen: first
+        deliver a provisional fit with this K, e.g. the K of the model shown now),
         ``orientation`` (session only) and :data:`HMM_OPTIONS`. A job still running is
         superseded: it stops at its next EM iteration and its result is dropped. A session is
         turned into frame data here, in the caller's thread (3-6 ms for 8 demonstrations of
@@ -161,10 +163,12 @@ class Learner:
         """
         settings = dict(settings or {})
         orientation = bool(settings.pop("orientation", False))
-        unknown = set(settings) - {"n_states", "candidates", "preview_states", *HMM_OPTIONS}
+        unknown = set(settings) - {"n_states", "candidates", "preview_states", "criterion", *HMM_OPTIONS}
         if unknown:
             raise ValueError(f"unknown learning settings {sorted(unknown)}; use n_states, candidates, "
-                             f"preview_states, orientation, {', '.join(HMM_OPTIONS)}")
+                             f"preview_states, criterion, orientation, {', '.join(HMM_OPTIONS)}")
+        if "criterion" in settings:
+            check_criterion(settings["criterion"])
         for name in ("n_states", "preview_states"):
             if settings.get(name) is not None:
                 check_n_states(settings[name])

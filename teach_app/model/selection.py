@@ -1,16 +1,44 @@
-"""Choice of the number of states by the Bayesian Information Criterion."""
+"""Choice of the number of states K: the paper's BIC, and criteria that suit 100 Hz demonstrations.
+
+The paper picks K by the Bayesian Information Criterion over all samples,
+``BIC = -2 log L + n_params log N``. At 100 Hz neighbouring samples of a smooth motion say
+almost the same thing, so ``log L`` and ``N`` count far more evidence than the data hold, and
+BIC keeps adding states until the top of the range. The criteria here (``criterion=``):
+
+- ``"bic"``: the paper's, over the raw samples;
+- ``"bic-effective"``: BIC with the effective number of samples ``N_eff = N / tau``, ``tau``
+  the demonstrations' correlation time in samples (:func:`correlation_time`): the
+  log-likelihood weighs ``N_eff / N`` and the penalty is ``n_params log N_eff``;
+- ``"bic-resampled"``: BIC of models fitted to the demonstrations resampled every ``tau``
+  samples (nearly independent samples; a tenth of the cost);
+- ``"heldout"``: the held-out demonstrations' log-likelihood (``-2 log L`` of each fold's
+  held-out demonstrations under the model fitted to the others, summed; folds stratified
+  by motion alternative; at :data:`HELDOUT_STEP`);
+- ``"heldout-reproduction"``: the held-out demonstrations' reproduction error
+  (:func:`reproduction_errors` of each fold's model from its held-out demonstrations' starts);
+- ``"reproduction"``: the smallest K whose model reproduces the demonstrations: from every
+  demonstration's start a reproduction until rest, scored by :func:`reproduction_errors`
+  (its path's distance to the demonstration, its end's distance to where the demonstration
+  ended, in units of the demonstrations' extent, and whether it came to rest). The search
+  goes up from K = 1 and stops at the first K that reproduces every demonstration within
+  :data:`PASS`; if none does, K is, among those whose reproductions came to rest most
+  often, the smallest within :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best.
+
+Every score is "lower is better"; the chosen model is always fitted to all demonstrations.
+:data:`DEFAULT_CRITERION` was chosen by measurement (README, "Choice of K").
+"""
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from teach_app.model._demos import check_demos
+from teach_app.model._demos import check_demos, motion_groups
 from teach_app.model.hmm import HMM
-
 
 #: The numbers of states K tried by default.
 CANDIDATES: tuple[int, ...] = tuple(range(1, 13))
@@ -18,81 +46,370 @@ CANDIDATES: tuple[int, ...] = tuple(range(1, 13))
 #: What a candidate's fit gives: the model, or why there is none (a message), and its score.
 Outcome = tuple[HMM | str, float]
 
+CRITERIA = ("bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction", "reproduction")
+#: The default criterion (README, "Choice of K").
+DEFAULT_CRITERION = "reproduction"
+#: Held-out criteria fit and score the demonstrations resampled to this step (seconds, if it
+#: is longer than theirs): 25 Hz keeps every shape a person drags (the browser sends 20-60
+#: updates a second) at a quarter of the cost of 100 Hz.
+HELDOUT_STEP = 0.04
+#: Held-out criteria use at most this many folds ...
+MAX_FOLDS = 4
+#: ... over at most this many demonstrations (evenly chosen per motion alternative): beyond
+#: that the choice of K no longer changes, only its cost.
+MAX_SELECTION_DEMOS = 12
+#: "reproduction": K is the smallest whose score is within this share of the best ...
+REL_TOL = 0.1
+#: ... plus this (in units of the demonstrations' extent: 0.5 %, 2.5 mm on a 50 cm motion).
+ABS_TOL = 0.005
+#: "reproduction": a K reproduces the demonstrations when each one's error is at most this
+#: (a share of the extent: 2.5 cm of path and end together on a 50 cm motion).
+PASS = 0.05
+#: Reproduction scores: a reproduction that never comes to rest at the learned end counts as
+#: this many extents off; the paths are compared at this many points.
+NOT_AT_REST = 1.0
+PATH_POINTS = 50
+#: Labels of the criteria's curves (the page shows the criterion used).
+LABELS = {"bic": "BIC", "bic-effective": "BIC (effective samples)", "bic-resampled": "BIC (resampled)",
+          "heldout": "held-out -2 log L", "heldout-reproduction": "held-out reproduction error",
+          "reproduction": "reproduction error (share of the motion's extent)"}
 
-def fit_candidate(args: tuple) -> tuple[int, HMM | str, float]:
-    """Fit one candidate: ``(demos, K, hmm_kwargs[, step]) -> (K, model or error message, bic)``.
 
-    ``step(iteration, log_likelihood)``, when given, is called after every EM iteration (it
-    may raise to stop the fit). A module-level function so that a process pool's ``map`` can
-    run candidates in parallel.
-    """
-    demos, k, kwargs, *step = args
+def check_criterion(criterion: str) -> str:
+    if criterion not in CRITERIA:
+        raise ValueError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
+    return criterion
+
+
+def correlation_time(demos: Sequence[np.ndarray]) -> float:
+    """The demonstrations' correlation time in samples, at least 1: the integrated
+    autocorrelation ``1 + 2 sum_lag rho(lag)`` (up to the first lag where it turns
+    negative) of their sample-to-sample changes, averaged over the dimensions (each
+    standardised) and the demonstrations."""
+    taus = []
+    for d in demos:
+        step = np.diff(d, axis=0)
+        if len(step) < 4:
+            continue
+        step = step - step.mean(0)
+        var = (step * step).sum(0)
+        ok = var > 1e-300
+        if not ok.any():
+            continue
+        step = step[:, ok] / np.sqrt(var[ok])
+        n = len(step)
+        spectrum = np.fft.rfft(step, 2 * n, axis=0)
+        rho = np.fft.irfft(np.abs(spectrum) ** 2, axis=0)[:n].mean(1)
+        rho = rho / rho[0]
+        negative = np.flatnonzero(rho <= 0)
+        stop = negative[0] if len(negative) else n
+        taus.append(1.0 + 2.0 * rho[1:stop].sum())
+    return max(float(np.median(taus)) if taus else 1.0, 1.0)
+
+
+@dataclass
+class Prepared:
+    """What a criterion needs, computed once for every candidate K: the ``fits`` to make, as
+    ``(train, test)`` pairs of demonstration lists (``test`` None: the score is on ``train``),
+    the correlation time ``tau`` and the reproduction settings of "heldout-reproduction"."""
+
+    criterion: str
+    fits: list[tuple[list[np.ndarray], list[np.ndarray] | None]]
+    tau: float = 1.0
+    n_samples: int = 0
+    pos_dims: list[int] = field(default_factory=list)
+    vel_dims: list[int] = field(default_factory=list)
+    dt: float = 0.01
+    note: str = ""
+
+
+def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) -> Prepared:
+    """The fits and constants of ``criterion`` for ``demos`` (checked ``(T_m, 2P)`` arrays ``[x, dx]``)."""
+    check_criterion(criterion)
+    demos = list(demos)
+    p = demos[0].shape[1] // 2
+    base = dict(n_samples=int(sum(len(d) for d in demos)), pos_dims=list(range(p)),
+                vel_dims=list(range(p, 2 * p)), dt=float(dt))
+    if criterion in ("heldout", "heldout-reproduction") and len(demos) < 2:
+        criterion, note = "bic-effective", "one demonstration: nothing to hold out, BIC with effective samples"
+    else:
+        note = ""
+    tau = correlation_time(demos) if criterion in ("bic-effective", "bic-resampled") else 1.0
+    if criterion in ("bic", "bic-effective"):
+        fits = [(demos, None)]
+    elif criterion == "bic-resampled":
+        stride = max(int(round(tau)), 1)
+        fits = [([d[::stride] for d in demos], None)]
+    elif criterion == "reproduction":
+        fits = [(demos, _evenly(demos, MAX_SELECTION_DEMOS))]
+    else:
+        stride = max(int(round(HELDOUT_STEP / dt)), 1)
+        fits = folds([d[::stride] for d in demos])
+        base["dt"] = float(dt) * stride
+    return Prepared(criterion, fits, tau, note=note, **base)
+
+
+def _evenly(items: list, n: int) -> list:
+    """At most ``n`` of ``items``, evenly spaced (all of them if there are no more)."""
+    return items if len(items) <= n else [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
+
+
+def folds(demos: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
+    """``(train, test)`` demonstration lists of the held-out criteria: at most
+    :data:`MAX_SELECTION_DEMOS` demonstrations in at most :data:`MAX_FOLDS` folds, dealt
+    round-robin within each motion alternative (:func:`motion_groups`) so that every
+    training set holds every alternative that has two demonstrations or more."""
+    groups = motion_groups(demos, max_groups=4)
+    members = [list(np.flatnonzero(groups == g)) for g in range(groups.max() + 1)]
+    cap = max(MAX_SELECTION_DEMOS // len(members), 2)
+    members = [m if len(m) <= cap else [m[i] for i in np.linspace(0, len(m) - 1, cap).round().astype(int)]
+               for m in members]
+    n_folds = min(MAX_FOLDS, max(len(m) for m in members))
+    fold_of = {}
+    turn = 0
+    for m in members:
+        for i in m:
+            fold_of[i] = turn % n_folds
+            turn += 1
+    used = sorted(fold_of)
+    out = []
+    for f in range(n_folds):
+        train = [demos[i] for i in used if fold_of[i] != f]
+        test = [demos[i] for i in used if fold_of[i] == f]
+        if train and test:
+            out.append((train, test))
+    return out
+
+
+@dataclass
+class Scored:
+    """A candidate K scored: ``score`` (lower is better), the ``model`` of all demonstrations
+    when the criterion fitted it (else None), and for "reproduction" whether every
+    demonstration was reproduced within :data:`PASS` (``passed``)."""
+
+    score: float
+    model: HMM | None = None
+    passed: bool = False
+    unrested: int = 0
+
+
+def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
+                    callback: Callable[[int, float], None] | None = None) -> Scored:
+    """The criterion's score of K states (see :class:`Scored`). Raises ``ValueError`` when K
+    does not suit the data."""
+    c = prepared.criterion
+    total = 0.0
+    model = None
+    passed = False
+    unrested = 0
+    for train, test in prepared.fits:
+        m = HMM(k, **hmm_kwargs).fit(train, callback=callback)
+        if c == "bic":
+            total += m.bic(train)
+            model = m
+        elif c == "bic-effective":
+            n = prepared.n_samples
+            n_eff = max(n / prepared.tau, 2.0)
+            total += -2.0 * m.score(train) * n_eff / n + m.n_parameters * np.log(n_eff)
+            model = m
+        elif c == "bic-resampled":
+            total += m.bic(train)
+        elif c == "heldout":
+            total += -2.0 * m.score(test)
+        elif c == "reproduction":
+            errors = reproduction_errors(m, train, test, prepared)
+            total += float(np.mean(errors))
+            passed = bool(np.all(errors <= PASS))
+            unrested = int(np.sum(errors >= NOT_AT_REST))
+            model = m
+        else:
+            total += float(np.sum(reproduction_errors(m, train, test, prepared)))
+    if not np.isfinite(total):
+        raise ValueError("non-finite score")
+    return Scored(float(total), model, passed, unrested)
+
+
+def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[np.ndarray],
+                        prepared: Prepared) -> np.ndarray:
+    """``(len(test),)``: how far the reproduction from each ``test`` demonstration's start
+    (default controller, until rest, at most 2x the demonstration's length) is from it, in
+    units of the ``train`` demonstrations' extent (the diagonal of their positions' box): the
+    mean distance of the matched points of the two paths (DTW of :data:`PATH_POINTS` points
+    each), plus the distance of its end to the demonstration's, plus :data:`NOT_AT_REST` if it
+    never came to rest at the learned end."""
+    from teach_app.model.arrival import reproduce_until_rest
+    from teach_app.model.control import Reproducer
+    from teach_app.model.metrics import dtw_distance, resample
+
+    pos = prepared.pos_dims
+    extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in train]), axis=0))) + 1e-12
+    rep = Reproducer(model, pos_dims=pos, vel_dims=prepared.vel_dims, dt=prepared.dt)
+    starts = np.stack([d[0, pos] for d in test])
+    arrivals = reproduce_until_rest(rep, starts, int(2 * max(len(d) for d in test)))
+    out = np.empty(len(test))
+    for i, (a, d) in enumerate(zip(arrivals, test)):
+        x = a.rollout.x
+        path = dtw_distance(resample(x, PATH_POINTS), resample(d[:, pos], PATH_POINTS)) / PATH_POINTS
+        out[i] = (path + np.linalg.norm(x[-1] - d[-1, pos])) / extent + (0.0 if a.at_rest else NOT_AT_REST)
+    return out
+
+
+def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
+           unrested: dict[int, int] | None = None) -> int:
+    """The K a criterion picks from its ``scores {K: score}``: the lowest score, or for
+    "reproduction" the smallest K that ``passed`` (reproduced every demonstration within
+    :data:`PASS`), else, among the K whose reproductions came to rest most often
+    (``unrested {K: count}``), the smallest within :data:`REL_TOL` + :data:`ABS_TOL` of the
+    lowest score."""
+    best = min(scores, key=scores.get)
+    if criterion != "reproduction":
+        return best
+    passed = [k for k in passed if k in scores]
+    if passed:
+        return min(passed)
+    unrested = unrested or {}
+    fewest = min(unrested.get(k, 0) for k in scores)
+    pool = {k: v for k, v in scores.items() if unrested.get(k, 0) == fewest}
+    best = min(pool, key=pool.get)
+    limit = pool[best] * (1.0 + REL_TOL) + ABS_TOL
+    return min(k for k, v in pool.items() if v <= limit)
+
+
+def enough(scores: dict[int, float], criterion: str, passed: Iterable[int] = ()) -> bool:
+    """Whether a search up from small K can stop (``scores {K: score}`` of the K evaluated so
+    far): "reproduction" stops at the first K that ``passed``; the other criteria never stop
+    early. (A stop when more states bring nothing better was tried: the score is not monotone
+    in K, e.g. two variants' chains of one state each rest early and far, so it stopped at 2.)"""
+    return criterion == "reproduction" and any(k in scores for k in passed)
+
+
+def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], step: Callable | None,
+           model: HMM | None = None, bic: float | None = None) -> Scored:
+    """:func:`score_candidate`, reusing ``model`` (K states fitted to all demonstrations before,
+    with its ``bic``) where the criterion scores that model."""
+    c = prepared.criterion
+    if model is not None and c in ("bic", "bic-effective", "reproduction"):
+        demos = prepared.fits[0][0]
+        if c == "bic":
+            return Scored(float(model.bic(demos) if bic is None else bic), model)
+        if c == "bic-effective":
+            return Scored(_bic_effective(model, demos, prepared), model)
+        errors = reproduction_errors(model, demos, prepared.fits[0][1], prepared)
+        return Scored(float(np.mean(errors)), model, bool(np.all(errors <= PASS)), int(np.sum(errors >= NOT_AT_REST)))
+    scored = score_candidate(prepared, k, hmm_kwargs, callback=step)
+    if scored.model is None and model is not None:
+        scored.model = model
+    return scored
+
+
+def _bic_effective(model: HMM, demos: Sequence[np.ndarray], prepared: Prepared) -> float:
+    n = prepared.n_samples
+    n_eff = max(n / prepared.tau, 2.0)
+    return float(-2.0 * model.score(demos) * n_eff / n + model.n_parameters * np.log(n_eff))
+
+
+def fit_candidate(args: tuple) -> tuple[int, Scored | str]:
+    """Score one candidate: ``(prepared, K, hmm_kwargs[, step]) -> (K, Scored or error message)``
+    (``prepared`` from :func:`prepare`). ``step(iteration, log_likelihood)``, when given, is
+    called after every EM iteration (it may raise to stop the fit). A module-level function so
+    that a process pool's ``map`` can run candidates in parallel."""
+    prepared, k, kwargs, *step = args
     try:
-        model = HMM(k, **kwargs).fit(demos, callback=step[0] if step else None)
-        bic = model.bic(demos)
+        return k, score_candidate(prepared, k, kwargs, callback=step[0] if step else None)
     except ValueError as exc:
-        return k, str(exc), float("nan")
-    if not np.isfinite(bic):
-        return k, "non-finite BIC", float("nan")
-    return k, model, float(bic)
+        return k, str(exc)
 
 
 def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CANDIDATES, *,
+                    criterion: str = DEFAULT_CRITERION, dt: float = 0.01,
                     on_iteration: Callable[[int, int, float], None] | None = None,
-                    on_fit: Callable[[int, HMM | str, float], None] | None = None,
+                    on_fit: Callable[[int, HMM | str | None, float], None] | None = None,
                     cancel: Callable[[], None] | None = None, fitted: Mapping[int, Outcome] | None = None,
                     map: Callable[..., Iterator] = map, **hmm_kwargs) -> tuple[HMM, dict[int, float]]:
-    """Fit one HMM per candidate K and keep the one with the lowest BIC.
+    """Fit one HMM per candidate K, score it by ``criterion`` (:data:`CRITERIA`; "bic" is the
+    paper's), keep the one the criterion picks (:func:`choose`).
 
-    ``demos``: ``(T_m, D)`` arrays, or one ``(T, D)`` array (checked once, before any fit).
+    ``demos``: ``(T_m, 2P)`` arrays ``[x, dx]``, or one ``(T, 2P)`` array (checked once, before
+    any fit); ``dt`` their step (seconds; the reproduction criteria roll out with it).
 
-    Returns the best model and ``{K: bic}`` for every candidate that could be fitted, in the
-    order of ``candidates`` (the UI draws this curve). A K that the data cannot support (more
-    states than distinct samples, a degenerate covariance) is left out.
+    Returns the chosen K's model fitted to all demonstrations and ``{K: score}`` for every
+    candidate that could be fitted and was scored, in increasing K ("reproduction" stops at
+    the first K that reproduces every demonstration, :func:`enough`; the UI draws this curve;
+    lower is better). A K that the data cannot support (more states than distinct samples, a
+    degenerate covariance) is left out.
 
     Hooks (the app's progress bar and its cancel button): ``on_iteration(K, iteration,
-    log_likelihood)`` after every EM iteration; ``on_fit(K, model or error message, bic)``
-    when a candidate is done; ``cancel()`` before every fit and every iteration, which stops
-    the search by raising. ``fitted`` holds candidates fitted before, ``{K: (model or error
-    message, bic)}``: they are not fitted again (nor reported). ``map`` runs the candidates
-    (e.g. ``executor.map`` of a process pool to use every core, then without ``on_iteration``
-    and ``cancel``; the builtin runs them in turn).
+    log_likelihood)`` after every EM iteration; ``on_fit(K, model of all demonstrations (None:
+    the criterion fitted none) or error message, score)`` when a candidate is done;
+    ``cancel()`` before every fit and every iteration, which stops the search by raising.
+    ``fitted`` holds models of all demonstrations fitted before, ``{K: (model or error message,
+    bic)}``: they are not fitted again (nor reported); a criterion that scores that model
+    ("bic" by the given BIC, "bic-effective", "reproduction") scores it, the others use it as
+    the final model if K is chosen. ``map`` runs the candidates (e.g. ``executor.map`` of a
+    process pool to use every core, then without ``on_iteration`` and ``cancel``; the builtin
+    runs them in turn; "reproduction" gives it two candidates at a time).
     """
     demos = check_demos(demos)
-    ks = [int(k) for k in candidates]
+    ks = sorted({int(k) for k in candidates})
     if not ks:
         raise ValueError("no candidate numbers of states given: pass e.g. candidates=teach_app.model.CANDIDATES (1 to 12)")
+    prepared = prepare(demos, criterion, dt=dt)
     fitted = dict(fitted or {})
     scores: dict[int, float] = {}
-    best: HMM | None = None
+    models: dict[int, HMM | None] = {}
     errors: list[str] = []
-    fresh = map(fit_candidate, _jobs(demos, [k for k in ks if k not in fitted], hmm_kwargs, on_iteration, cancel))
-    for k in ks:
-        if k in fitted:
-            model, bic = fitted[k]
-        else:
-            _, model, bic = next(fresh)
-            if on_fit is not None:
-                on_fit(k, model, bic)
-        if isinstance(model, str):
-            errors.append(f"K={k}: {model}")
-            continue
-        scores[k] = bic
-        if best is None or bic < scores[best.n_states]:
-            best = model
-    if best is None:
+    passed: list[int] = []
+    unrested: dict[int, int] = {}
+
+    def take(k: int, scored: Scored | str, report: bool) -> None:
+        if isinstance(scored, str):
+            errors.append(f"K={k}: {scored}")
+            if report and on_fit is not None:
+                on_fit(k, scored, float("nan"))
+            return
+        scores[k], models[k], unrested[k] = scored.score, scored.model, scored.unrested
+        if scored.passed:
+            passed.append(k)
+        if report and on_fit is not None:
+            on_fit(k, scored.model, scored.score)
+
+    step = 2 if prepared.criterion == "reproduction" else len(ks)
+    for at in range(0, len(ks), step):
+        chunk = ks[at:at + step]
+        fresh = [k for k in chunk if k not in fitted]
+        for k in chunk:
+            if k in fitted:
+                model, bic = fitted[k]
+                if isinstance(model, str):
+                    take(k, model, report=False)
+                else:
+                    try:
+                        take(k, _score(prepared, k, hmm_kwargs, None, model, bic), report=False)
+                    except ValueError as exc:
+                        take(k, str(exc), report=False)
+        for k, scored in map(fit_candidate, _jobs(prepared, fresh, hmm_kwargs, on_iteration, cancel)):
+            take(k, scored, report=True)
+        if scores and enough(scores, prepared.criterion, passed):
+            break
+    if not scores:
         raise ValueError("no candidate number of states could be fitted: " + "; ".join(errors))
-    return best, scores
+    best = choose(scores, prepared.criterion, passed, unrested)
+    model = models[best]
+    if model is None:
+        known = fitted.get(best, ("", 0.0))[0]
+        model = known if isinstance(known, HMM) else HMM(best, **hmm_kwargs).fit(demos)
+    return model, {k: scores[k] for k in sorted(scores)}
 
 
-def _jobs(demos: list[np.ndarray], ks: list[int], hmm_kwargs: dict[str, Any],
+def _jobs(prepared: Prepared, ks: list[int], hmm_kwargs: dict[str, Any],
           on_iteration: Callable[[int, int, float], None] | None, cancel: Callable[[], None] | None) -> Iterator[tuple]:
     """The arguments of :func:`fit_candidate`, one K at a time (``cancel()`` before each)."""
     for k in ks:
         if cancel is not None:
             cancel()
         hooked = on_iteration is not None or cancel is not None
-        yield (demos, k, hmm_kwargs, functools.partial(_step, k, on_iteration, cancel)) if hooked else (demos, k, hmm_kwargs)
+        yield (prepared, k, hmm_kwargs, functools.partial(_step, k, on_iteration, cancel)) if hooked \
+            else (prepared, k, hmm_kwargs)
 
 
 def _step(k: int, on_iteration: Callable[[int, int, float], None] | None, cancel: Callable[[], None] | None,

@@ -23,6 +23,7 @@ import numpy as np
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
+from teach_app.model.selection import DEFAULT_CRITERION
 from teach_app.server.drags import EventWorker
 from teach_app.server.events import Listeners, ModelEvent
 from teach_app.server.guards import markdown_text
@@ -38,7 +39,9 @@ class Modeling:
     """The app's learning state.
 
     Attributes:
-        by_bic: choose K by BIC (else ``n_states``).
+        by_bic: choose K automatically, by ``criterion`` (else ``n_states``; the name is the
+            paper's way, kept for scripts).
+        criterion: how K is chosen (:mod:`teach_app.model.selection`; "bic" is the paper's).
         n_states: the "States" slider's K.
         orientation: learn the effector's orientation too (rotation vectors, P = 6).
         hmm_options: extra :data:`teach_app.learning.HMM_OPTIONS` for every fit (e.g. ``max_iter``).
@@ -52,6 +55,7 @@ class Modeling:
         self.app = app
         self._lock = lock  # the app state's: the session is read and its models replaced under it
         self.by_bic = True
+        self.criterion = DEFAULT_CRITERION
         self.n_states = 5
         self.orientation = False
         self.hmm_options: dict[str, Any] = {}
@@ -94,7 +98,7 @@ class Modeling:
                 return None
             settings: dict[str, Any] = {"n_states": None if self.by_bic else int(self.n_states),
                                         "candidates": list(CANDIDATES), "orientation": self.orientation,
-                                        **self.hmm_options}
+                                        "criterion": self.criterion, **self.hmm_options}
             shown = next((r for r in self.results.values() if r.ok), None)
             if self.by_bic and shown is not None:
                 settings["preview_states"] = shown.n_states  # a quick model while BIC searches
@@ -162,7 +166,8 @@ class Modeling:
     def _data_key(self) -> tuple:
         session = self.app.session
         demos = tuple((d.uid, d.n_samples) for d in session.enabled_demonstrations())
-        return id(session), demos, self.by_bic, None if self.by_bic else self.n_states, self.orientation
+        return (id(session), demos, self.by_bic, None if self.by_bic else self.n_states, self.orientation,
+                self.criterion)
 
     def _adopt_stored(self) -> bool:
         """Show the session's stored models if they were fitted on exactly these demonstrations."""
@@ -174,8 +179,8 @@ class Modeling:
         results = {f: FitResult.from_record(f, session.models[f]) for f in frames}
         for r in results.values():
             chosen = r.settings.get("chosen_by")
-            if r.settings.get("demonstrations") != names or (chosen == "bic") != self.by_bic \
-                    or (not self.by_bic and r.n_states != self.n_states):
+            if r.settings.get("demonstrations") != names or (chosen not in (None, "fixed")) != self.by_bic \
+                    or (self.by_bic and chosen != self.criterion) or (not self.by_bic and r.n_states != self.n_states):
                 return False
         # A stored model keeps its own choice of orientation (the checkbox follows it).
         self.orientation = any(bool(r.settings.get("orientation")) for r in results.values())
@@ -211,7 +216,8 @@ class Modeling:
         lines = []
         for frame, r in results.items():
             if r.ok:
-                how = "by BIC" if r.settings.get("chosen_by") == "bic" else "fixed"
+                chosen = r.settings.get("chosen_by")
+                how = f"by {markdown_text(str(chosen))}" if chosen not in (None, "fixed") else "fixed"
                 lines.append(f"**{markdown_text(frame)}**: K = {r.n_states} ({how}"
                              f"{', preview' if r.provisional else ''}), "
                              f"{len(r.settings.get('demonstrations', []))} demonstrations")
