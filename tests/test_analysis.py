@@ -170,6 +170,31 @@ def test_pole_table_rows(model):
     assert [r["stable"] for r in disc] == [True, False, True] and len(disc[0]["poles"]) == 4
     with pytest.raises(ValueError, match="needs kv"):
         pole_table(means, covs, POS, VEL, system="extended")
+    assert [r["label"] for r in rows] == ["stable", "unstable", "stable"]
+
+
+def test_a_resting_state_is_neutral_and_the_default_controller_at_full_gain_pulls_every_state_back():
+    rng = np.random.default_rng(1)
+    # A state where the motion rests across x (velocity independent of it) and one that
+    # diverges along x at 0.5 1/s, the way a motion speeding up does.
+    flows = [np.array([[-2.0, 0.0], [0.0, 0.02]]), np.array([[0.5, 0.0], [0.0, -1.0]])]
+    means, covs = linear_model(flows, [np.zeros(2), np.ones(2)], rng)
+    basic = pole_table(means, covs, POS, VEL)
+    assert [r["label"] for r in basic] == ["neutral", "unstable"]
+    dt = 0.01
+    # The default controller: x_hat is the state's centre (M' = 0), kP = 1/dt^2, kV = 1/dt:
+    # s^2 + kV s + (kP - kV m) = 0 is stable for every m below kP / kV = 100 1/s.
+    ext = pole_table(means, covs, POS, VEL, system="extended", kp=1 / dt**2, kv=1 / dt, position_target="mean")
+    assert [r["label"] for r in ext] == ["stable", "stable"]
+    for row, m in zip(ext, flows):
+        for mi in np.linalg.eigvals(m):
+            expected = np.roots([1.0, 1 / dt, 1 / dt**2 - mi / dt])
+            for e in expected:
+                assert min(abs(complex(p) - e) for p in row["poles"]) < 1e-6
+    # At a gain near zero (what the table showed before: the paper's form's tiny default
+    # gain), the extended controller only adds a fast pole to the basic ones.
+    weak = pole_table(means, covs, POS, VEL, system="extended", kp=1e-5, kv=1 / dt)
+    assert [r["label"] for r in weak] == ["neutral", "unstable"]
 
 
 def test_bad_arguments_say_what_to_change(model):

@@ -6,7 +6,9 @@ Every HMM state i, read through Gaussian regression, is a linear system in task 
   equilibrium ``-M_i^-1 v_i``;
 - extended model (the paper's eq. 3-5): ``ddx = (M_i x + v_i - dx) kV + (M'_i dx + v'_i - x) kP``
   with ``M'_i`` the position given the velocity, i.e. ``d[x, dx]/dt = [[0, I], [C'_i, C_i]] [x, dx]
-  + const`` with ``C_i = kP M'_i - kV I`` and ``C'_i = kV M_i - kP I``;
+  + const`` with ``C_i = kP M'_i - kV I`` and ``C'_i = kV M_i - kP I``; with the default
+  position target (``Reproducer(position_target="mean")``: x_hat is the state's centre, whatever
+  the velocity) ``M'_i = 0``;
 - the same extended controller as it is actually integrated, semi-implicit Euler
   ``dx+ = dx + dt ddx; x+ = x + dt dx+``: the discrete map ``[x, dx] -> Phi_i [x, dx] + const``
   whose poles must lie in the unit disc.
@@ -28,6 +30,11 @@ from teach_app.model.gaussian import regression
 #: Slack on ``|pole| <= 1``: a pole exactly on the unit circle (a constant coordinate, kP = 0)
 #: counts as stable.
 STABILITY_TOL = 1e-9
+#: A continuous pole whose real part is within this of zero (1/s: an e-fold in 10 s or more,
+#: longer than any demonstration) is neutral, neither converging nor diverging noticeably.
+#: A state where the demonstrations rest has such poles across the motion (its velocity does
+#: not depend on the position there); counting +0.01 1/s as "unstable" said nothing.
+NEUTRAL = 0.1
 
 
 def _dims(pos_dims: Sequence[int], vel_dims: Sequence[int], n_features: int) -> tuple[list[int], list[int]]:
@@ -73,10 +80,16 @@ def extended_matrices(m: np.ndarray, m2: np.ndarray, *, kp: float, kv: float) ->
 
 
 def extended_poles(means: np.ndarray, covs: np.ndarray, pos_dims: Sequence[int], vel_dims: Sequence[int],
-                   *, kp: float, kv: float) -> np.ndarray:
+                   *, kp: float, kv: float, position_target: str = "conditional") -> np.ndarray:
     """Poles ``(K, 2P)`` complex (1/s) of the continuous extended controller of every state,
-    sorted by decreasing real part (stable when every real part is < 0)."""
+    sorted by decreasing real part (stable when every real part is < 0). ``position_target``
+    "conditional" (the paper's x_hat = E[x | dx]) or "mean" (the default controller's: the
+    state's centre, ``M'_i = 0``)."""
     m, _, m2, _ = state_systems(means, covs, pos_dims, vel_dims)
+    if position_target == "mean":
+        m2 = np.zeros_like(m2)
+    elif position_target != "conditional":
+        raise ValueError(f"position_target must be 'conditional' or 'mean', got {position_target!r}")
     return _sorted(np.linalg.eigvals(extended_matrices(m, m2, kp=float(kp), kv=float(kv))), key=np.real)
 
 
@@ -185,8 +198,9 @@ class StatePoles:
     """One row of the UI's pole table: the poles of state ``state`` and whether it is stable.
 
     ``poles`` are continuous (1/s, stable when real parts < 0) for the "basic" and "extended"
-    systems, discrete (stable when ``|pole| <= 1``) for "discrete". ``equilibrium (P,)`` is the
-    basic system's fixed point ``-M_i^-1 v_i``.
+    systems, discrete (stable when ``|pole| <= 1``) for "discrete". ``label`` says it in a
+    word: "stable", "neutral" (continuous: the largest real part within :data:`NEUTRAL` of
+    zero) or "unstable". ``equilibrium (P,)`` is the basic system's fixed point ``-M_i^-1 v_i``.
     """
 
     state: int
@@ -194,35 +208,41 @@ class StatePoles:
     poles: np.ndarray
     stable: bool
     equilibrium: np.ndarray
+    label: str = ""
 
     def as_dict(self) -> dict:
         return {"state": self.state, "system": self.system, "poles": self.poles.tolist(),
-                "stable": self.stable, "equilibrium": self.equilibrium.tolist()}
+                "stable": self.stable, "label": self.label, "equilibrium": self.equilibrium.tolist()}
 
 
 def pole_table(means: np.ndarray, covs: np.ndarray, pos_dims: Sequence[int], vel_dims: Sequence[int], *,
-               system: str = "basic", kp: float = 0.0, kv: float | None = None, dt: float | None = None
-               ) -> list[dict]:
+               system: str = "basic", kp: float = 0.0, kv: float | None = None, dt: float | None = None,
+               position_target: str = "conditional") -> list[dict]:
     """One dict per state: ``state``, ``system``, ``poles`` (list of complex), ``stable``,
-    ``equilibrium`` (list of P floats). ``system`` is "basic", "extended" (needs ``kv``) or
-    "discrete" (needs ``kv`` and ``dt``)."""
+    ``label``, ``equilibrium`` (list of P floats). ``system`` is "basic", "extended" (needs ``kv``;
+    ``position_target`` as in :func:`extended_poles`) or "discrete" (needs ``kv`` and ``dt``)."""
     if system == "basic":
         poles = basic_poles(means, covs, pos_dims, vel_dims)
-        stable = np.all(poles.real < 0, axis=1)
     elif system == "extended":
         if kv is None:
             raise ValueError("system='extended' needs kv (usually 1/dt)")
-        poles = extended_poles(means, covs, pos_dims, vel_dims, kp=kp, kv=kv)
-        stable = np.all(poles.real < 0, axis=1)
+        poles = extended_poles(means, covs, pos_dims, vel_dims, kp=kp, kv=kv, position_target=position_target)
     elif system == "discrete":
         if kv is None or dt is None:
             raise ValueError("system='discrete' needs kv and dt")
         poles = discrete_extended_poles(means, covs, pos_dims, vel_dims, kp=kp, kv=kv, dt=dt)
-        stable = np.all(np.abs(poles) <= 1 + STABILITY_TOL, axis=1)
     else:
         raise ValueError(f"system must be 'basic', 'extended' or 'discrete', got {system!r}")
+    if system == "discrete":
+        stable = np.all(np.abs(poles) <= 1 + STABILITY_TOL, axis=1)
+        labels = np.where(stable, "stable", "unstable")
+    else:
+        worst = poles.real.max(axis=1)
+        stable = worst < 0
+        labels = np.where(worst < -NEUTRAL, "stable", np.where(worst <= NEUTRAL, "neutral", "unstable"))
     eq = equilibria(means, covs, pos_dims, vel_dims)
-    return [StatePoles(i, system, poles[i], bool(stable[i]), eq[i]).as_dict() for i in range(len(poles))]
+    return [StatePoles(i, system, poles[i], bool(stable[i]), eq[i], str(labels[i])).as_dict()
+            for i in range(len(poles))]
 
 
 def equilibria(means: np.ndarray, covs: np.ndarray, pos_dims: Sequence[int], vel_dims: Sequence[int]
@@ -240,6 +260,25 @@ def equilibria(means: np.ndarray, covs: np.ndarray, pos_dims: Sequence[int], vel
         else:
             out[i] = np.linalg.lstsq(mi, -vi, rcond=None)[0]
     return out
+
+
+#: The state graph draws ``i -> j`` when the probability of going to ``j`` once ``i`` is left is
+#: above this (the paper's 0.1, on a rule that does not depend on the sampling rate).
+MIN_EXIT = 0.1
+
+
+def exit_probabilities(trans: np.ndarray) -> np.ndarray:
+    """``(K, K)``: the probability of going to ``j`` once ``i`` is left, ``a_ij / (1 - a_ii)``
+    (zero on the diagonal; a state never left has a zero row).
+
+    Unlike ``a_ij`` itself it does not depend on the sampling rate: at 100 Hz a state lasts
+    tens of steps, so every ``a_ij`` along a chain is small (0.01-0.05), while its share of
+    the leaving probability is near one.
+    """
+    trans = np.asarray(trans, dtype=np.float64)
+    off = trans * (1.0 - np.eye(len(trans)))
+    leave = off.sum(1, keepdims=True)
+    return np.divide(off, leave, out=np.zeros_like(off), where=leave > 1e-300)
 
 
 def _check_step(kv: float, dt: float) -> None:

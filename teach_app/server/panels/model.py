@@ -1,5 +1,6 @@
-"""The "Model" panel: how K is chosen, fit progress, and for one frame the BIC curve, the EM
-log-likelihood curve, the state graph (paper Fig. 5) and the per-state pole table.
+"""The "Model" panel: how K is chosen, fit progress, and for one frame the curve of the
+criterion that chose K, the EM log-likelihood curve, the state graph (paper Fig. 5) and the
+per-state pole table.
 
 Callbacks only set a value on :class:`~teach_app.server.modeling.Modeling` (which submits to
 the background learner); drawing happens on the modeling worker's thread.
@@ -13,7 +14,8 @@ import numpy as np
 import viser
 
 from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
-from teach_app.model import CANDIDATES, PAPER, Reproducer, pole_table
+from teach_app.model import CANDIDATES, Reproducer, pole_table
+from teach_app.model.selection import LABELS
 from teach_app.server.events import ModelEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import state_color
@@ -103,8 +105,9 @@ class ModelPanel:
             for html in (self.bic, self.loglik, self.poles):
                 html.content = ""
             return
-        ks = sorted(r.bic)
-        self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks], title="BIC over the number of states",
+        ks = sorted(r.bic)  # the curve of the criterion that chose K (or the BIC of a fixed K)
+        label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
+        self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks], title=f"{label} over the number of states",
                                           xlabel="K", mark=r.n_states)
         ll = r.log_likelihoods
         self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
@@ -123,29 +126,36 @@ class ModelPanel:
     def _pole_html(self, r: FitResult) -> str:
         pos, vel, dt = r.settings["pos_dims"], r.settings["vel_dims"], float(r.settings["dt"])
         try:
-            # The extended system of the table is the paper's (x_hat = E[x | dx]): its poles at
-            # the paper's default gain, not at the gain of the default (state-centre) target.
-            kp = Reproducer(r.model(), pos_dims=pos, vel_dims=vel, dt=dt, **PAPER).kp_max
+            # The extended column is the controller the app reproduces with (the defaults), at
+            # its full position gain: the adaptive gain reaches it off the demonstrations and
+            # is near 0 on them, where the controller follows the basic field.
+            rep = Reproducer(r.model(), pos_dims=pos, vel_dims=vel, dt=dt)
             basic = pole_table(r.means, r.covs, pos, vel, system="basic")
-            extended = pole_table(r.means, r.covs, pos, vel, system="extended", kp=kp, kv=1.0 / dt)
+            extended = pole_table(r.means, r.covs, pos, vel, system="extended", kp=rep.kp_max, kv=rep.kv,
+                                  position_target=rep.position_target)
         except (ValueError, np.linalg.LinAlgError) as exc:
             return f"<div>No pole table: {exc}</div>"
         return pole_table_html(basic, extended, [state_color(i) for i in range(r.n_states)]) + \
-            f'<div style="font-size:0.7em;color:#666">extended: kp = {kp:.3g} 1/s², kv = {1 / dt:.3g} 1/s</div>'
+            ('<div style="font-size:0.7em;color:#666"><b>basic</b>: the largest real part (1/s) of the poles of '
+             "the state's own velocity field dx = M x + v, which the controller follows on the demonstrations "
+             "(\"unstable\" is normal while a motion speeds up or fans out, the next states taking over; "
+             "\"neutral\" where it rests). <b>extended</b>: the same for the controller at its full position gain "
+             f"(kP = {rep.kp_max:.3g} 1/s², kV = {rep.kv:.3g} 1/s), as off the demonstrations: \"stable\" means it "
+             "pulls the motion back.</div>")
 
 
 def pole_table_html(basic: list[dict], extended: list[dict], colors: list[tuple[int, int, int]]) -> str:
-    """An HTML table, one row per state: the largest real part of its poles (1/s) and whether
-    it is stable, for the basic and the extended controller (rows of
-    :func:`teach_app.model.pole_table`)."""
+    """An HTML table, one row per state: the largest real part of its poles (1/s) and what it
+    means ("stable", "neutral" or "unstable", :func:`teach_app.model.pole_table`'s ``label``),
+    for the state's own velocity field (basic) and the extended controller."""
+    palette = {"stable": "#2b8a3e", "neutral": "#666666", "unstable": "#c92a2a"}
+
     def cell(row: dict) -> str:
         worst = max(complex(p).real for p in row["poles"])
-        mark = "stable" if row["stable"] else "unstable"
-        color = "#2b8a3e" if row["stable"] else "#c92a2a"
-        return f'<td style="color:{color}" class="{mark}">{mark} ({worst:.3g})</td>'
+        mark = row.get("label") or ("stable" if row["stable"] else "unstable")
+        return f'<td style="color:{palette.get(mark, "#222")}" class="{mark}">{mark} ({worst:.3g})</td>'
 
     rows = [f'<tr><td><span style="color:{to_hex(colors[b["state"]])}">&#9679;</span> {b["state"] + 1}</td>'
             f'{cell(b)}{cell(e)}</tr>' for b, e in zip(basic, extended)]
     return ('<table class="poles" style="font-size:0.8em;width:100%"><tr><th>state</th><th>basic</th>'
-            '<th>extended</th></tr>' + "".join(rows) + "</table>"
-            '<div style="font-size:0.7em;color:#666">largest real part of the poles, 1/s</div>')
+            '<th>extended</th></tr>' + "".join(rows) + "</table>")
