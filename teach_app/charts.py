@@ -18,6 +18,8 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from teach_app.model.analysis import MIN_EXIT, exit_probabilities
+
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 FONT = 'font-family="sans-serif"'
 
@@ -210,14 +212,17 @@ def to_hex(color: str | tuple[int, ...]) -> str:
 
 
 def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None = None, *,
-                colors: list | None = None, active: int | None = None, threshold: float = 0.1,
-                faint: float | None = 0.01, size: int = 420, title: str = "") -> tuple[int, int, str]:
+                colors: list | None = None, active: int | None = None, threshold: float = MIN_EXIT,
+                size: int = 420, title: str = "", dt: float | None = None) -> tuple[int, int, str]:
     """The paper's Fig. 5: states on a circle, numbered from 1, with ``a_ii`` inside; an arrow
-    ``i -> j`` (``class="transition"``) for every ``a_ij > threshold``, its width by
-    probability (self-transitions as loops outside the circle), and a thin dashed one for
-    ``faint < a_ij <= threshold`` (at 100 Hz a state lasts tens of steps, so even the
-    transitions along a chain are about 0.03: the paper's 0.1 alone may draw no arrow);
-    initial probabilities ``pi_i > 0.01`` as arrows from outside.
+    ``i -> j`` (``class="transition"``, ``data-from``, ``data-to``) when the probability of
+    going to ``j`` once ``i`` is left, ``a_ij / (1 - a_ii)``
+    (:func:`~teach_app.model.analysis.exit_probabilities`), is above ``threshold``, its width
+    by that probability. The paper's rule, ``a_ij > 0.1``, depends on the sampling rate: at
+    100 Hz a state lasts tens of steps and every ``a_ij`` along a chain is 0.01-0.05, so it
+    drew self-loops only; self-transitions are left out, as in the paper's figure (with ``dt``,
+    each state's tooltip gives its mean duration). Initial probabilities ``pi_i > 0.01`` come
+    as arrows from outside.
 
     ``groups`` colours the states (e.g. by the stroke whose demonstrations visit them) with a
     legend; else ``colors`` (one hex or RGB per state). ``active``: the state to fill (during
@@ -245,30 +250,19 @@ def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None 
            'markerUnits="userSpaceOnUse" orient="auto-start-reverse"><path d="M0,0L10,5L0,10z" fill="#444"/>'
            '</marker></defs>',
            f'<text x="{centre[0]:.0f}" y="16" text-anchor="middle" font-size="13" {FONT}>{escape(title)}</text>']
+    exits = exit_probabilities(trans)
     for i in range(k):
         for j in range(k):
-            a = trans[i, j]
-            weak = a <= threshold
-            if weak and (i == j or faint is None or a <= faint):
-                continue
-            width = _num(0.5 + 4 * a)
-            tag = f'class="{"faint" if weak else "transition"}" data-from="{i}" data-to="{j}"'
-            if i == j:  # a loop outside the circle
-                u, t = out_dir[i], np.array([-out_dir[i][1], out_dir[i][0]])
-                o, r = pos[i] + node * u, 0.5 * node
-                p0, p1, c0, c1 = o - r * t, o + r * t, o - r * t + 1.8 * r * u, o + r * t + 1.8 * r * u
-                out.append(f'<path {tag} d="M{_num(p0[0])},{_num(p0[1])} C{_num(c0[0])},{_num(c0[1])} '
-                           f'{_num(c1[0])},{_num(c1[1])} {_num(p1[0])},{_num(p1[1])}" fill="none" stroke="#444" '
-                           f'stroke-width="{width}" marker-end="url(#arrow)"/>')
+            if i == j or exits[i, j] <= threshold:
                 continue
             u = (pos[j] - pos[i]) / np.linalg.norm(pos[j] - pos[i])
             normal = np.array([-u[1], u[0]]) * 4  # two arrows between a pair do not overlap
             p0, p1 = pos[i] + u * node + normal, pos[j] - u * (node + 2) + normal
-            dash = ' stroke-dasharray="3 2"' if weak else ""
-            out.append(f'<line {tag} x1="{_num(p0[0])}" y1="{_num(p0[1])}" x2="{_num(p1[0])}" y2="{_num(p1[1])}" '
-                       f'stroke="#444" stroke-width="{width}"{dash} marker-end="url(#arrow)"/>')
+            out.append(f'<line class="transition" data-from="{i}" data-to="{j}" x1="{_num(p0[0])}" '
+                       f'y1="{_num(p0[1])}" x2="{_num(p1[0])}" y2="{_num(p1[1])}" stroke="#444" '
+                       f'stroke-width="{_num(0.5 + 3 * exits[i, j])}" marker-end="url(#arrow)"/>')
     for i in range(k):
-        if priors[i] > 0.01:  # beside the self-loop (turned a little), so the two do not overlap
+        if priors[i] > 0.01:
             u = np.array([np.cos(angle[i] + 0.9), np.sin(angle[i] + 0.9)])
             p0, p1 = pos[i] + u * (node + 22), pos[i] + u * (node + 3)
             out.append(f'<line class="prior" data-state="{i}" x1="{_num(p0[0])}" y1="{_num(p0[1])}" '
@@ -278,25 +272,29 @@ def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None 
                        f'font-size="10" fill="#1c7ed6" {FONT}>π={priors[i]:.2f}</text>')
     for i in range(k):
         on = i == active
+        stay = float(trans[i, i])
+        tip = f"state {i + 1}: stays with probability {stay:.3f} per step"
+        if dt is not None and stay < 1.0:
+            tip += f", {dt / (1.0 - stay):.2f} s on average"
         out.append(f'<circle class="state{" active" if on else ""}" data-state="{i}" cx="{_num(pos[i][0])}" '
                    f'cy="{_num(pos[i][1])}" r="{_num(node)}" fill="{color[i]}" fill-opacity="{1 if on else 0.25}" '
-                   f'stroke="{color[i]}" stroke-width="{4 if on else 2}"/>'
+                   f'stroke="{color[i]}" stroke-width="{4 if on else 2}"><title>{escape(tip)}</title></circle>'
                    f'<text x="{_num(pos[i][0])}" y="{_num(pos[i][1] - 1)}" text-anchor="middle" font-size="11" '
                    f'{FONT}>{i + 1}</text>'
                    f'<text x="{_num(pos[i][0])}" y="{_num(pos[i][1] + 10)}" text-anchor="middle" font-size="8" '
-                   f'{FONT}>{trans[i, i]:.2f}</text>')
+                   f'{FONT}>{stay:.2f}</text>')
     for n, name in enumerate(names):
         out.append(f'<rect x="8" y="{size + 2 + 14 * n}" width="9" height="9" fill="{PALETTE[n % len(PALETTE)]}"/>'
                    f'<text x="22" y="{size + 10 + 14 * n}" font-size="10" {FONT}>{escape(name)}</text>')
-    key = f"solid: a_ij > {threshold:g}" + (f"; dashed: {faint:g} < a_ij <= {threshold:g}" if faint is not None else "")
+    key = f"arrows: a_ij / (1 - a_ii) > {threshold:g}; in each state its a_ii"
     out.append(f'<text x="8" y="{size + 10 + 14 * len(names)}" font-size="10" {FONT}>{escape(key)}</text>')
     return size, size + 30 + 14 * len(names), "\n".join(out)
 
 
 def state_graph_svg(priors: np.ndarray, trans: np.ndarray, *, size: int = 260, **options) -> str:
-    """:func:`state_graph` (no faint arrows unless given) as an inline
-    ``<svg class="state-graph" data-states="K">`` that fills its container's width."""
-    width, height, group = state_graph(priors, trans, size=size, **{"faint": None, **options})
+    """:func:`state_graph` as an inline ``<svg class="state-graph" data-states="K">`` that fills
+    its container's width."""
+    width, height, group = state_graph(priors, trans, size=size, **options)
     return _inline(width, height, group, "state-graph", {"states": len(priors)})
 
 

@@ -47,6 +47,7 @@ def test_strokes_quick_writes_results_table_and_figures(tmp_path, capsys):
     # Measured: 4 of 4 starts follow their region's stroke, the two chains share no edge.
     assert isinstance(r["correct_choices"], int) and r["correct_choices"] >= 3
     assert r["chains"]["separate"] is True and r["chains"]["max_cross_transition"] <= 0.1
+    assert r["chains"]["edges_within_chains"] >= 2  # the chains are drawn (at 100 Hz too)
     assert len(r["chosen"]) == len(r["start_kinds"]) == 4
     assert r["correct_choices"] == sum(a == b for a, b in zip(r["chosen"], r["start_kinds"]))
     assert r["n_states"] in (4, 6, 8) and set(r["bic"]) <= {"4", "6", "8"}
@@ -77,7 +78,8 @@ def test_feeding_quick_writes_distances_per_layout(tmp_path, capsys):
         # Measured inside the demonstrated range: plate 2.5-3.9 mm, mouth 8.3-9.9 mm.
         assert d.shape == (3,) and np.all(np.isfinite(d)) and np.all(d >= 0) and np.all(d < r["target"])
     assert r["target"] == 0.02 and r["plate_within_target"] == r["mouth_within_target"] == 3
-    assert r["n_states"] == 4 and r["demonstrations"] == 4
+    assert set(r["n_states"]) == {"plate", "mouth"} and all(1 <= k <= 12 for k in r["n_states"].values())
+    assert r["demonstrations"] == 4 and r["paper_states"]["n_states"] == 4
     # The teacher's own demonstrations reach both landmarks (what the reproductions are held to).
     assert max(r["demonstration_distances"]["plate_distances"]) < 0.01
     assert max(r["demonstration_distances"]["mouth_distances"]) < 0.01
@@ -153,14 +155,19 @@ def test_teacher_is_seeded_and_drags_at_the_browser_rate():
     assert np.linalg.norm(rig.fk(q)["racket"][:3, 3] - rec.poses["racket"][-1, :3]) < 1e-3
 
 
-def test_state_graph_draws_one_arrow_per_transition_above_the_threshold():
-    trans = np.array([[0.8, 0.2, 0.0, 0.0], [0.0, 0.95, 0.05, 0.0], [0.0, 0.0, 0.5, 0.5], [0.3, 0.0, 0.0, 0.7]])
+def test_state_graph_draws_an_arrow_where_leaving_goes_with_probability_above_the_threshold():
+    # 100 Hz-like: states stay long, so every a_ij is small; 1 -> 2 takes 0.95 of the leaving.
+    trans = np.array([[0.97, 0.03, 0.0, 0.0], [0.0, 0.96, 0.038, 0.002], [0.0, 0.0, 0.98, 0.02],
+                      [0.001, 0.0, 0.0, 0.999]])
     priors = np.array([0.6, 0.0, 0.4, 0.0])
     width, height, group = state_graph(priors, trans, ["a", "a", "b", "b"])
     root = ET.fromstring(figure([(width, height, group)], 1))
-    lines = [e for e in root.iter("{http://www.w3.org/2000/svg}line") if e.get("marker-end")]
-    assert len(lines) == 3 + 1 + 2  # 0->1, 2->3, 3->0, the faint 1->2, two initial-probability arrows
-    assert sum(1 for e in lines if e.get("stroke-dasharray")) == 1
+    edges = sorted((int(e.get("data-from")), int(e.get("data-to"))) for e in root.iter("{http://www.w3.org/2000/svg}line")
+                   if e.get("class") == "transition")
+    assert edges == [(0, 1), (1, 2), (2, 3), (3, 0)]  # not 1 -> 3 (0.05 of its leaving), no self-loops
+    priors_drawn = [e for e in root.iter("{http://www.w3.org/2000/svg}line") if e.get("class") is None
+                    and e.get("marker-end")]
+    assert len(priors_drawn) == 2
     assert len(list(root.iter("{http://www.w3.org/2000/svg}circle"))) == 4
 
 

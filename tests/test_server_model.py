@@ -67,7 +67,7 @@ def test_the_model_appears_without_a_click(taught):
         client.wait_for(lambda c: GAUSSIANS in c.nodes and app.modeling.final, 30.0)
         result = app.modeling.results["ball"]
         k = result.n_states
-        assert result.ok and result.settings["chosen_by"] == "bic" and 2 <= k <= 12
+        assert result.ok and result.settings["chosen_by"] == "reproduction" and 2 <= k <= 12
         assert result.settings["demonstrations"] == [d.name for d in app.session.demonstrations]
         client.wait_for(lambda c: _n_instances(c) == k, 5.0)
         node = client.nodes[GAUSSIANS]
@@ -82,9 +82,14 @@ def test_the_model_appears_without_a_click(taught):
         graph = _html(client, "state-graph")
         assert len(re.findall(r'<circle class="state', graph)) == k
         assert f'data-states="{k}"' in graph
-        drawn = len(re.findall(r'class="transition"', graph))
-        assert drawn == int((result.trans > 0.1).sum())
-        assert 'data-points="12"' in _html(client, "chart")
+        drawn = sorted((int(i), int(j)) for i, j in re.findall(r'class="transition" data-from="(\d+)" data-to="(\d+)"',
+                                                              graph))
+        exits = result.trans / (1.0 - np.diag(result.trans))[:, None]
+        assert drawn == [(i, j) for i in range(k) for j in range(k) if i != j and exits[i, j] > 0.1]
+        assert k == 1 or drawn  # the chain is drawn, not only self-loops
+        # The curve is the criterion's: every K scored, up to the one chosen (the search stops there).
+        assert f'data-points="{len(result.bic)}"' in _html(client, "chart") and max(result.bic) >= k
+        assert "reproduction error" in _html(client, "chart")
         assert _html(client, "poles").count("<tr>") == k + 1
     # Stored in the session, so it is saved with it.
     assert app.session.models["ball"].priors.shape == (k,)
@@ -96,7 +101,7 @@ def test_with_bic_off_the_slider_k_is_used(taught):
     app = taught
     with HeadlessClient(app.url) as client:
         client.wait_for(lambda c: GAUSSIANS in c.nodes and app.modeling.final, 30.0)
-        client.set("Choose states by BIC", False)
+        client.set("Choose states automatically", False)
         client.set("States", 3)
         client.wait_for(lambda c: _n_instances(c) == 3 and app.modeling.final, 30.0)
         result = app.modeling.results["ball"]
@@ -108,9 +113,9 @@ def test_with_bic_off_the_slider_k_is_used(taught):
         client.click("Fit model")
         client.wait_for(lambda c: app.modeling._job > job and app.modeling.final, 30.0)
         assert app.modeling.results["ball"].n_states == 3
-        client.set("Choose states by BIC", True)
-        client.wait_for(lambda c: app.modeling.final and app.modeling.results["ball"].settings["chosen_by"] == "bic",
-                        30.0)
+        client.set("Choose states automatically", True)
+        client.wait_for(lambda c: app.modeling.final
+                        and app.modeling.results["ball"].settings["chosen_by"] == "reproduction", 30.0)
 
 
 def test_the_ellipsoids_follow_their_landmark_while_it_is_dragged(taught):

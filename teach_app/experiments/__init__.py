@@ -105,7 +105,7 @@ def run_experiment(name: str, *, quick: bool = False, out: str | Path | None = N
             figs = {"strokes_trajectories.svg": ("Demonstrations and reproductions", figures.strokes_trajectories(art)),
                     "strokes_state_graph.svg": ("State graph (Fig. 5)", figures.strokes_state_graph(results, art)),
                     "strokes_poles.svg": ("Pole plots, basic vs extended (Figs. 1, 2)", figures.strokes_poles(results, art)),
-                    "strokes_bic.svg": ("BIC curve", figures.strokes_bic(results)),
+                    "strokes_bic.svg": ("The curve that chose K", figures.strokes_bic(results)),
                     "strokes_forward_variable.svg": ("Forward variable", figures.strokes_forward_variable(art))}
         else:
             figs = {"feeding_fig6.svg": ("One HMM per landmark frame (Fig. 6)", figures.feeding_fig6(art)),
@@ -122,8 +122,9 @@ def run_experiment(name: str, *, quick: bool = False, out: str | Path | None = N
 def _summary(name: str, r: dict) -> list[str]:
     """Plain-text findings for the report and the terminal."""
     if name == "strokes":
-        lines = [f"{r['demonstrations']} unlabelled demonstrations; BIC chose K = {r['n_states']}. "
-                 f"The two chains share no transition above 0.1: {r['chains']['separate']} "
+        lines = [f"{r['demonstrations']} unlabelled demonstrations; the {r.get('criterion', 'bic')} criterion chose "
+                 f"K = {r['n_states']}. The two chains share no edge (a transition taking more than 0.1 of its "
+                 f"state's leaving): {r['chains']['separate']} "
                  f"(largest cross transition {r['chains']['max_cross_transition']:.3g}).",
                  f"{r['correct_choices']}/{r['reproductions']} reproductions followed the stroke of their start "
                  "region (default Reproducer); "
@@ -140,12 +141,16 @@ def _summary(name: str, r: dict) -> list[str]:
                      "impact velocity within one std per axis: "
                      + "; ".join(f"{k} {e.get('velocity_within_one_std')}" for k, e in w["impact"].items()) + ".")
         return lines
-    lines = [f"{r['demonstrations']} demonstrations, one HMM of {r['n_states']} states per landmark frame.",
+    ks = ", ".join(f"{frame} {k}" for frame, k in r["n_states"].items())
+    lines = [f"{r['demonstrations']} demonstrations, one HMM per landmark frame, K by the default criterion ({ks}).",
              f"Inside the demonstrated range ({r['layouts']} layouts, default Reproducer): the spoon passed within "
              f"2 cm of the plate in {r['plate_within_target']} and ended within 2 cm of the mouth in "
              f"{r['mouth_within_target']} (worst {100 * r['plate_max']:.1f} cm / {100 * r['mouth_max']:.1f} cm).",
              *(f"With {name}: plate {v['plate_within_target']}, mouth {v['mouth_within_target']} of {r['layouts']}."
-               for name, v in r["variants"].items() if name != "default")]
+               for name, v in r["variants"].items() if name != "default"),
+             f"With the paper's {r['paper_states']['n_states']} states per frame: plate "
+             f"{r['paper_states']['plate_within_target']}, mouth {r['paper_states']['mouth_within_target']} of "
+             f"{r['layouts']} (worst mouth {100 * r['paper_states']['mouth_max']:.1f} cm)."]
     for scale, e in r["outside"].items():
         lines.append(f"Outside the range (box {scale} times as large, {e['layouts']} layouts): plate within 2 cm in "
                      f"{e['plate_within_target']}, mouth in {e['mouth_within_target']} (worst "

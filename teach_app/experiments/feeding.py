@@ -2,8 +2,8 @@
 
 ``teach-app experiment feeding [--out DIR] [--quick]``: the scripted teacher feeds Robota 4
 times with the plate and Robota moved between the demonstrations; the app's
-:func:`teach_app.learning.fitting.fit_session` learns one HMM of 4 states in the plate's frame and one
-in the mouth's. Reproductions for new layouts fuse the two frames' regressions
+:func:`teach_app.learning.fitting.fit_session` learns one HMM in the plate's frame and one in
+the mouth's, K chosen by the default criterion (the paper's 4 states per frame is measured too). Reproductions for new layouts fuse the two frames' regressions
 (:class:`teach_app.model.Reproducer` with ``frames``) and are played through HOAP-3's IK.
 
 Measured per layout: the distance of the spoon to the plate at the scooping phase (closest
@@ -24,6 +24,7 @@ from teach_app.experiments.feeding_scene import (EFFECTOR, LANDMARKS, Layout, bu
 from teach_app.robot import load_rig
 from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
+from teach_app.learning.fitting import fit_frames
 from teach_app.learning.training_data import FrameData, training_data
 
 #: Reproducer options measured: the defaults (whatever they are), the gain following the
@@ -31,9 +32,10 @@ from teach_app.learning.training_data import FrameData, training_data
 VARIANTS = {"default": {}, "frame_gain=min": {"frame_gain": "min"}, "paper": dict(PAPER)}
 #: The issue's target: the spoon passes within this of the plate and ends within it of the mouth.
 TARGET = 0.02
+#: The paper's number of states per frame (measured beside the default choice of K).
 N_STATES = 4
-#: How the app's fit learns the feeding: one HMM of :data:`N_STATES` states per landmark frame.
-FIT = {"n_states": N_STATES}
+#: How the app's fit learns the feeding: one HMM per landmark frame, K by the default criterion.
+FIT: dict = {}
 
 
 @dataclass
@@ -133,9 +135,13 @@ def run(cfg: FeedingConfig) -> tuple[dict, dict]:
         out = {s: reproduce_layouts(models, data, lays, rig, cfg.seed + 300, **opts) for s, lays in outside.items()}
         variants[name] = (rep, out)
     rep, out = variants["default"]
+    paper_models = {frame: fit.model() for frame, fit in fit_frames(session, n_states=N_STATES).items()}
+    paper_k = reproduce_layouts(paper_models, data, inside, rig, cfg.seed + 200)
     lo, hi = demonstrated_range()
     results = {
-        "experiment": "feeding", "demonstrations": len(session.demonstrations), "n_states": N_STATES,
+        "experiment": "feeding", "demonstrations": len(session.demonstrations),
+        "n_states": {frame: m.n_states for frame, m in models.items()},
+        "paper_states": {"n_states": N_STATES, **summary(paper_k)},
         "demonstrated_range": {name: {"lo": lo[k].tolist(), "hi": hi[k].tolist()} for k, name in enumerate(LANDMARKS)},
         "demonstration_distances": demonstration_distances(session),
         **summary(rep), "target": TARGET, "ik_max_error": rep["ik_error"],

@@ -8,6 +8,7 @@ import numpy as np
 from teach_app.experiments.feeding_scene import LANDMARKS
 from teach_app.experiments.strokes_scene import STROKES
 from teach_app.charts import PALETTE, Panel, figure, state_graph
+from teach_app.model.selection import LABELS
 
 
 def _kind_color(kind: str) -> str:
@@ -34,14 +35,16 @@ def strokes_trajectories(art: dict) -> str:
 def strokes_state_graph(results: dict, art: dict) -> str:
     model = art["model"]
     graph = state_graph(model.priors, model.trans, art["per_state"],
-                        title=f"K = {model.n_states} states (BIC)")
+                        title=f"K = {model.n_states} states ({LABELS.get(results.get('criterion', 'bic'), 'BIC')})")
     return figure([graph], 1, "Strokes: the state graph (as the paper's Fig. 5)")
 
 
 def strokes_bic(results: dict) -> str:
-    panel = Panel("BIC over the number of states", "K", "BIC")
+    """The curve of the criterion that chose K (the paper's BIC, or the default criterion)."""
+    label = LABELS.get(results.get("criterion", "bic"), "BIC")
+    panel = Panel(f"{label} over the number of states", "K", label)
     ks = sorted(int(k) for k in results["bic"])
-    panel.line(ks, [results["bic"][str(k)] for k in ks], label="BIC")
+    panel.line(ks, [results["bic"][str(k)] for k in ks], label=label)
     panel.points(ks, [results["bic"][str(k)] for k in ks])
     panel.vline(results["n_states"])
     return figure([panel], 1)

@@ -2,7 +2,8 @@
 
 ``teach-app experiment strokes [--out DIR] [--quick]``: the scripted teacher demonstrates 4
 topspin and 4 drive strokes in random order (no labels); one HMM over racket position and
-orientation relative to the ball (``training_data(orientation=True)``), K by BIC, fitted with
+orientation relative to the ball (``training_data(orientation=True)``), K by the default
+criterion (:mod:`teach_app.model.selection`), fitted with
 the app's own :func:`teach_app.learning.fitting.fit_session`. Then reproductions from new random starts
 near the two start regions, through :class:`teach_app.model.Reproducer` and the WAM's IK.
 
@@ -23,7 +24,7 @@ from teach_app.experiments.strokes_scene import (BALL, EFFECTOR, STROKES, Stroke
                                                  start_pose, stroke_path)
 from teach_app.robot import load_rig
 from teach_app.model import CANDIDATES, HMM, PAPER, Reproducer, basic_poles, extended_poles
-from teach_app.model.analysis import discrete_matrices, state_systems
+from teach_app.model.analysis import MIN_EXIT, discrete_matrices, exit_probabilities, state_systems
 from teach_app.poses import matrix_to_quat, quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.learning.training_data import FrameData, frame_data, orientations, rotation_vectors
@@ -31,10 +32,10 @@ from teach_app.learning.training_data import FrameData, frame_data, orientations
 #: Reproducer options measured: the defaults (whatever they are), the previous defaults (no
 #: start offset, emission weight 0.03), and the paper's exact form.
 VARIANTS = {"default": {}, "no start offset": {"start_offset": False, "emission_weight": 0.03}, "paper": dict(PAPER)}
-#: A transition above this is an edge of the state graph (the paper's Fig. 5).
-EDGE = 0.1
-#: How the app's fit learns the strokes (with the config's candidates): K by BIC in the ball
-#: frame, position and orientation.
+#: A transition above this (once its state is left) is an edge of the state graph (Fig. 5).
+EDGE = MIN_EXIT
+#: How the app's fit learns the strokes (with the config's candidates): K by the default
+#: criterion in the ball frame, position and orientation.
 FIT = {"n_states": None, "orientation": True}
 
 
@@ -62,17 +63,19 @@ def state_kinds(model: HMM, data: FrameData, kinds: list[str]) -> list[str]:
 
 
 def chain_check(model: HMM, per_state: list[str]) -> dict:
-    """The largest transition between states of different strokes (both ways): below
-    :data:`EDGE` means the two chains share no edge of the state graph."""
+    """The largest transition between states of different strokes (both ways), as the state
+    graph weighs it (the probability of going there once a state is left,
+    :func:`~teach_app.model.analysis.exit_probabilities`): at most :data:`EDGE` means the two
+    chains share no edge of the state graph."""
     kind = np.array(per_state)
     cross = kind[:, None] != kind[None, :]
-    top = float(model.trans[cross].max()) if cross.any() else 0.0
+    exits = exit_probabilities(model.trans)
+    top = float(exits[cross].max()) if cross.any() else 0.0
     chain = (~cross) & ~np.eye(len(kind), dtype=bool)
     return {"states": {s.name: [int(i) for i in np.flatnonzero(kind == s.name)] for s in STROKES},
-            "max_cross_transition": top, "separate": top <= EDGE,
-            # at 100 Hz a chain's own transitions are small too (about 1 / samples per state)
-            "max_transition_within_chains": float(model.trans[chain].max()) if chain.any() else 0.0,
-            "edges_above_0.01_within_chains": int((model.trans[chain] > 0.01).sum())}
+            "max_cross_transition": top, "max_cross_a_ij": float(model.trans[cross].max()) if cross.any() else 0.0,
+            "separate": top <= EDGE,
+            "edges_within_chains": int((exits[chain] > EDGE).sum())}
 
 
 def impact(x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -211,6 +214,7 @@ def run(cfg: StrokesConfig) -> tuple[dict, dict]:
     results = {
         "experiment": "strokes", "demonstrations": len(kinds), "demonstration_kinds": kinds,
         "n_states": fit.n_states, "bic": {str(k): v for k, v in fit.bic.items()},
+        "criterion": fit.settings.get("criterion", "bic"),
         "chains": chain_check(model, per_state),
         "reproductions": cfg.n_reproductions, "correct_choices": main["correct_choices"],
         "start_kinds": main["start_kinds"], "chosen": main["chosen"], "impact": tables["default"],

@@ -121,7 +121,8 @@ class ModelPanel:
         frames = list(self.modeling.models())
         active = self.modeling.active_state if frames and frames[0] == r.frame else None
         self.graph.content = state_graph_svg(r.priors, r.trans, colors=[state_color(i) for i in range(r.n_states)],
-                                             active=active, title=f"states in frame {r.frame}")
+                                             active=active, title=f"states in frame {r.frame}",
+                                             dt=r.settings.get("dt"))
 
     def _pole_html(self, r: FitResult) -> str:
         pos, vel, dt = r.settings["pos_dims"], r.settings["vel_dims"], float(r.settings["dt"])
