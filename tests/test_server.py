@@ -51,7 +51,7 @@ def test_drag_moves_the_robot_and_records_a_uniform_demonstration(app):
 
         assert len(app.session.demonstrations) == 1
         demo = app.session.demonstrations[0]
-        assert 90 <= demo.n_samples <= 110
+        assert 120 <= demo.n_samples <= 140  # 1 s of drag, then 0.3 s at rest where it was released
         assert np.allclose(np.diff(demo.t), 0.01, atol=1e-9)
         rig = load_rig("wam")
         fk = np.array([matrix_to_pose(rig.fk({j: demo.joints[j][k] for j in rig.joint_names})["racket"])
@@ -126,7 +126,7 @@ def test_start_stop_demonstration_joins_drags_and_trims_the_pause(app):
         client.wait_for(lambda c: "/demos/0" in c.nodes, 10.0)
     assert len(app.session.demonstrations) == 1
     demo = app.session.demonstrations[0]
-    assert 0.9 < demo.t[-1] < 1.3  # two 0.5 s drags, the 0.8 s pause cut to one update interval
+    assert 1.1 < demo.t[-1] < 1.6  # two 0.5 s drags, the 0.8 s pause cut to 0.2 s, a 0.3 s rest at the end
     assert np.ptp(demo.poses["racket"][:, 2]) > 0.07 and np.ptp(demo.poses["racket"][:, 1]) > 0.07
 
 

@@ -33,7 +33,7 @@ def test_spoon_drag_records_and_a_landmark_drag_changes_the_next_demonstration(a
         spoon = [n for n in nodes if n.startswith("/robot/") and n.endswith("/spoon")][0]
         assert np.allclose(client.world_transform(spoon), app.rig.fk(app.q)["spoon"], atol=1e-6)
         first = app.session.demonstrations[0]
-        assert 90 <= first.n_samples <= 110 and np.allclose(np.diff(first.t), 0.01, atol=1e-9)
+        assert 120 <= first.n_samples <= 140 and np.allclose(np.diff(first.t), 0.01, atol=1e-9)
         fk = np.array([matrix_to_pose(rig.fk({j: first.joints[j][k] for j in rig.joint_names})["spoon"])
                        for k in range(first.n_samples)])
         assert np.max(np.linalg.norm(fk[:, :3] - first.poses["spoon"][:, :3], axis=1)) < 1e-3

@@ -110,8 +110,10 @@ def test_a_push_during_playback_moves_the_robot_and_the_reproduction_still_ends(
         assert item.perturb and len(app.session.demonstrations) == 4  # a push records no demonstration
         pushed = np.array([x for _, _, x in rep.played])
         steps = np.array([k for k, _, _ in rep.played])
-        # While pushed, the robot was well away from where the free reproduction would have been.
-        assert np.max(np.linalg.norm(pushed - free[steps], axis=1)) > 0.03
+        # While pushed, the robot was well away from where the free reproduction would have been
+        # (which rests at its end once it has arrived; the pushed one arrives later).
+        assert len(item.positions) > len(free) - 1 and item.settings["at_rest"]
+        assert np.max(np.linalg.norm(pushed - free[np.minimum(steps, len(free) - 1)], axis=1)) > 0.03
         # The controller continued from the pushed state and came back to the same end.
         assert np.linalg.norm(item.positions[-1] - free[-1]) < 0.01
         assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[-1]) < 2e-3
