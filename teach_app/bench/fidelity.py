@@ -11,18 +11,30 @@ Data from :mod:`teach_app.bench._synthetic` (2-D, dt = 0.01 s, metres):
   range: extrapolation) are reported too;
 - motion alternatives: two unlabeled variants from two start regions, K by BIC; starts near
   each region, counted when they pass their variant's via point within 3 cm;
-- a push: 8.5 cm mid-motion on a reaching model (K = 6), final error without and with it.
+- a push: 8.5 cm mid-motion on a reaching model (K = 6), final error without and with it;
+- person-like drags (:mod:`teach_app.bench._person`, ``--suite person``): every motion family
+  made with every kind of drag, 3 to 10 demonstrations replayed through the real recorder at
+  20-60 Hz; K chosen by each criterion of :mod:`teach_app.model.selection`; from every
+  demonstration's start a reproduction until rest (:func:`teach_app.model.arrival.reproduce_until_rest`,
+  at most 3x the longest demonstration). Per family and criterion: the K chosen, the end
+  errors (to where the hand stopped), how many came to rest within 2 cm of it, the time to
+  select; and whether K sits at the top of the range where held-out demonstrations do not
+  prefer it.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 
 from teach_app.bench import report
 from teach_app.bench._synthetic import DT, alternatives, landmark_layout, reaching, two_landmarks
+from teach_app.bench import _person
 from teach_app.model import HMM, PAPER, Reproducer, TaskFrame, select_n_states
+from teach_app.model.arrival import reproduce_until_rest
+from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
 
 #: Controller variants compared (name -> Reproducer keyword arguments).
 VARIANTS: dict[str, dict] = {
@@ -30,6 +42,7 @@ VARIANTS: dict[str, dict] = {
     "paper": PAPER,
     "defaults without start offset": {"start_offset": False, "emission_weight": 0.03},
     "defaults, frame gain min": {"frame_gain": "min"},
+    "defaults without goal attractor": {"goal_attractor": False},
 }
 N_LAYOUTS = 10
 
@@ -101,10 +114,90 @@ def push_errors(demos: list[np.ndarray], model: HMM, kwargs: dict) -> tuple[floa
     return float(np.linalg.norm(clean - goal)), float(np.linalg.norm(pushed - goal))
 
 
-def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="teach-app bench fidelity", description=__doc__.splitlines()[0])
-    parser.add_argument("--json", default=None, help="also write the JSON result to this file")
-    args = parser.parse_args(argv)
+#: Sizes of the person-like demonstration sets (each cycles through every kind of drag).
+PERSON_SIZES = (3, 5, 10)
+#: A reproduction arrived when it came to rest within this of where the hand stopped, m.
+ARRIVED = 0.02
+CANDIDATES = range(1, 13)
+
+
+def person_sets(seed: int, families=_person.FAMILIES, sizes=PERSON_SIZES) -> list[dict]:
+    """Per family and size, a set of person-like demonstrations (kinds of drag in turn from a
+    seeded offset), recorded by the app's recorder, as the frame's training data."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for family in families:
+        for n in sizes:
+            offset = int(rng.integers(len(_person.DRAG_KINDS)))
+            kinds = [_person.DRAG_KINDS[(offset + i) % len(_person.DRAG_KINDS)] for i in range(n)]
+            drags = _person.demonstration_set(family, kinds, rng)
+            recordings = [_person.record(d) for d in drags]
+            demos, _, ends = _person.frame_arrays(recordings, drags, family.orientation)
+            out.append({"family": family.name, "n": n, "kinds": kinds, "demos": demos, "ends": ends,
+                        "dt": recordings[0].dt})
+    return out
+
+
+def arrivals(model: HMM, demos: list[np.ndarray], ends: list[np.ndarray], dt: float, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """From every demonstration's start, a reproduction until rest: the distance of its end
+    to where that demonstration's hand stopped (m, positions only) and whether it came to rest."""
+    p = demos[0].shape[1] // 2
+    rep = Reproducer(model, pos_dims=list(range(p)), vel_dims=list(range(p, 2 * p)), dt=dt, **kwargs)
+    out = reproduce_until_rest(rep, np.stack([d[0, :p] for d in demos]), int(3 * max(len(d) for d in demos)))
+    err = np.array([np.linalg.norm(a.rollout.x[-1, :3] - e[:3]) for a, e in zip(out, ends)])
+    return err, np.array([a.at_rest for a in out])
+
+
+def person_rows(seeds: list[int], criteria: list[str]) -> tuple[list[dict], dict]:
+    """Per family and criterion: K chosen, end errors, arrivals, time to select (CPU seconds,
+    the machine being shared), and how often K = 12 was chosen where neither held-out
+    criterion ("heldout", "heldout-reproduction", when measured) has its best at 12."""
+    per: dict[tuple[str, str], dict] = {}
+    top = max(CANDIDATES)
+    for seed in seeds:
+        for case in person_sets(seed):
+            chosen, held_top = {}, False
+            for criterion in criteria:
+                start = time.process_time()
+                model, scores = select_n_states(case["demos"], CANDIDATES, criterion=criterion, dt=case["dt"])
+                seconds = time.process_time() - start
+                if criterion.startswith("heldout") and min(scores, key=scores.get) == top:
+                    held_top = True
+                err, rest = arrivals(model, case["demos"], case["ends"], case["dt"])
+                entry = per.setdefault((case["family"], criterion), {"K": [], "err": [], "ok": [], "seconds": [],
+                                                                     "top": 0, "top_preferred": 0})
+                entry["K"].append(model.n_states)
+                entry["err"] += err.tolist()
+                entry["ok"] += ((err < ARRIVED) & rest).tolist()
+                entry["seconds"].append(seconds)
+                chosen[criterion] = model.n_states
+            for criterion, k in chosen.items():
+                if k == top:
+                    per[(case["family"], criterion)]["top"] += 1
+                    per[(case["family"], criterion)]["top_preferred"] += int(held_top)
+    rows, totals = [], {}
+    for (family, criterion), e in per.items():
+        err, ok = np.array(e["err"]), np.array(e["ok"])
+        rows.append({"family": family, "criterion": criterion, "K chosen": " ".join(map(str, e["K"])),
+                     "end error median / max cm": f"{100 * np.median(err):.1f} / {100 * err.max():.1f}",
+                     "at rest within 2 cm": f"{int(ok.sum())}/{len(ok)}", "share": float(ok.mean()),
+                     "K = 12 (held-out prefers it)": f"{e['top']} ({e['top_preferred']})",
+                     "select CPU s median / max": f"{np.median(e['seconds']):.2f} / {max(e['seconds']):.2f}"})
+        t = totals.setdefault(criterion, {"ok": 0, "n": 0, "worst family": 1.0, "top": 0, "top_not_preferred": 0,
+                                          "median K": []})
+        t["ok"] += int(ok.sum())
+        t["n"] += len(ok)
+        t["worst family"] = min(t["worst family"], float(ok.mean()))
+        t["top"] += e["top"]
+        t["top_not_preferred"] += e["top"] - e["top_preferred"]
+        t["median K"] += e["K"]
+    for t in totals.values():
+        t["median K"] = float(np.median(t["median K"]))
+        t["share"] = t["ok"] / max(t["n"], 1)
+    return rows, totals
+
+
+def synthetic_rows() -> list[dict]:
     models, inside, drawn = landmark_cases()
     alts = [alternatives(4, seed=s) for s in (0, 1)]
     alt_cases = [(a, select_n_states(a.demos, range(2, 13))[0]) for a in alts]
@@ -125,5 +218,27 @@ def main(argv: list[str]) -> int:
         clean, pushed = push_errors(reach, reach_model, kwargs)
         row["push: final error clean / pushed cm"] = f"{100 * clean:.2f} / {100 * pushed:.2f}"
         rows.append(row)
-    report("teach-app bench fidelity", rows, extra={"layouts": N_LAYOUTS}, json_path=args.json)
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="teach-app bench fidelity", description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", choices=("all", "synthetic", "person"), default="all")
+    parser.add_argument("--criteria", nargs="*", default=list(CRITERIA), choices=CRITERIA,
+                        help="selection criteria compared on the person-like suite")
+    parser.add_argument("--seeds", type=int, nargs="*", default=[0, 1], help="seeds of the person-like suite")
+    parser.add_argument("--json", default=None, help="also write the JSON result to this file")
+    args = parser.parse_args(argv)
+    extra: dict = {"layouts": N_LAYOUTS}
+    rows: list[dict] = []
+    if args.suite in ("all", "synthetic"):
+        rows = synthetic_rows()
+        if args.suite == "all":
+            report("teach-app bench fidelity: generated data", rows)
+    if args.suite in ("all", "person"):
+        person, totals = person_rows(args.seeds, args.criteria)
+        extra.update(person_totals=totals, default_criterion=DEFAULT_CRITERION, seeds=args.seeds,
+                     sizes=list(PERSON_SIZES))
+        rows = person
+    report("teach-app bench fidelity", rows, extra=extra, json_path=args.json)
     return 0

@@ -1,7 +1,8 @@
 """``teach-app bench learning``: from a submitted session to the delivered models.
 
 8 demonstrations of 2 s at 100 Hz (racket swings to the WAM's ball, a few mm of hand jitter),
-fitted by the background :class:`teach_app.learning.Learner`: K by BIC over 1..12, and K = 8
+fitted by the background :class:`teach_app.learning.Learner`: K by the default criterion
+(and by the paper's BIC) over 1..12, and K = 8
 fixed; position only (P = 3) and with orientation (P = 6). Time from ``submit`` to
 ``on_result`` (median and min of the repeats), with the worker already started.
 """
@@ -18,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from teach_app.bench import report
 from teach_app.learning import Learner
+from teach_app.model.selection import DEFAULT_CRITERION
 from teach_app.session import Session
 
 BALL = np.array([0.6, -0.3, 1.0, 1.0, 0.0, 0.0, 0.0])
@@ -66,11 +68,13 @@ def main(argv: list[str]) -> int:
     with Learner(on_result=on_result) as learner:
         learner.ping()
         startup = time.perf_counter() - start
-        for label, settings in (("BIC 1..12, P=3", {}), ("K=8, P=3", {"n_states": 8}),
-                                ("BIC 1..12, P=6", {"orientation": True}),
+        for label, settings in ((f"{DEFAULT_CRITERION} 1..12, P=3", {}), ("K=8, P=3", {"n_states": 8}),
+                                (f"{DEFAULT_CRITERION} 1..12, P=6", {"orientation": True}),
                                 ("K=8, P=6", {"n_states": 8, "orientation": True}),
-                                ("BIC 1..12 + K=8 preview, P=3", {"preview_states": 8}),
-                                ("BIC 1..12 + K=8 preview, P=6", {"preview_states": 8, "orientation": True})):
+                                (f"{DEFAULT_CRITERION} 1..12 + K=8 preview, P=3", {"preview_states": 8}),
+                                (f"{DEFAULT_CRITERION} 1..12 + K=8 preview, P=6", {"preview_states": 8, "orientation": True}),
+                                ("paper's BIC 1..12, P=3", {"criterion": "bic"}),
+                                ("paper's BIC 1..12, P=6", {"criterion": "bic", "orientation": True})):
             times, first = [], []
             for _ in range(args.repeat):
                 done.clear()
@@ -80,7 +84,8 @@ def main(argv: list[str]) -> int:
                 times.append(delivered[job][0] - t0)
                 first.append(previews.get(job, delivered[job][0]) - t0)
             result = delivered[job][1]["ball"]
-            rows.append({"fit": label, "K": result.n_states, "EM iterations": result.settings.get("n_iter"),
+            rows.append({"fit": label, "K": result.n_states, "K scored": len(result.bic),
+                         "EM iterations": result.settings.get("n_iter"),
                          "first model s (median)": statistics.median(first),
                          "final s (median)": statistics.median(times), "final s (min)": min(times),
                          "target s": 0.5, "first model in time": statistics.median(first) < 0.5})
