@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from teach_app.poses import pose_relative
 from teach_app.recording import DemonstrationRecorder, Recording, estimate_velocity
-from teach_app.training_data import mean_orientation, rotation_vectors
+from teach_app.learning.training_data import mean_orientation, rotation_vectors
 
 #: The kinds of drag a person makes.
 DRAG_KINDS = ("released while moving", "smooth stop", "paused halfway", "jittery 30 Hz",
@@ -227,7 +227,7 @@ def record(drag: Drag, **recorder_options) -> Recording:
 
 def frame_arrays(recordings: list[Recording], drags: list[Drag], orientation: bool
                  ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """The training data of the drags' frame, as :func:`teach_app.training_data.frame_data`
+    """The training data of the drags' frame, as :func:`teach_app.learning.training_data.frame_data`
     makes it: ``(T, 2P)`` rows ``[x, dx]`` per demonstration (positions in the landmark's frame,
     with a rotation vector relative to the mean orientation when ``orientation``), and each
     drag's true start and end ``(P,)`` in the same coordinates."""
