@@ -33,8 +33,8 @@ VIA_WITHIN = 0.03     # ... and passed its via point (the criterion of ``bench f
 
 
 def fit_by_bic(demos: Sequence[np.ndarray]) -> HMM:
-    """K by BIC over 2..12, as the teaching page's fit does by default."""
-    return select_n_states(demos, range(2, 13))[0]
+    """K by the paper's BIC over 2..12 (the teaching page's default choice of K until issue 13)."""
+    return select_n_states(demos, range(2, 13), criterion="bic")[0]
 
 
 # -- LASA ------------------------------------------------------------------------------------

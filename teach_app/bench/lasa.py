@@ -45,8 +45,8 @@ def evaluate_shape(path, name: str, n_states: int | None, variants: dict[str, di
     demos = [_lasa.downsample(d, 100) for d in _lasa.load_shape(path, name)]
     train, test = demos[:4], demos[4:]
     data = [d.data for d in train]
-    model = HMM(n_states).fit(data) if n_states else select_n_states(data, range(2, 13))[0]
     dt = train[0].dt
+    model = HMM(n_states).fit(data) if n_states else select_n_states(data, range(2, 13), dt=dt)[0]
     floor = float(np.median([min(dtw_distance(t.pos, d.pos) for d in train) for t in test]))
     # The velocity field of plain GMR (uniform state weights: the HMM priors are *initial* state
     # probabilities, not mixture weights).
@@ -75,7 +75,7 @@ def evaluate_shape(path, name: str, n_states: int | None, variants: dict[str, di
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="teach-app bench lasa", description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=str(_lasa.DEFAULT_PATH), help="folder of the LASA .mat files (read in place)")
-    parser.add_argument("--states", type=int, default=12, help="number of states K (0: choose by BIC over 2..12)")
+    parser.add_argument("--states", type=int, default=12, help="number of states K (0: chosen over 2..12 by the default criterion)")
     parser.add_argument("--shapes", nargs="*", default=None, help="only these shapes")
     parser.add_argument("--json", default=None, help="also write the JSON result to this file")
     args = parser.parse_args(argv)

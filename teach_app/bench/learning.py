@@ -89,7 +89,19 @@ def main(argv: list[str]) -> int:
                          "first model s (median)": statistics.median(first),
                          "final s (median)": statistics.median(times), "final s (min)": min(times),
                          "target s": 0.5, "first model in time": statistics.median(first) < 0.5})
-    report("learning: submit -> models delivered (8 demos x 2 s at 100 Hz)", rows,
+        # A large session: 100 demonstrations of 3 s, K by the default criterion (and BIC).
+        big = swings(100, duration=3.0, seed=1)
+        for label, settings in ((f"100 x 3 s, {DEFAULT_CRITERION} 1..12, P=3", {}),
+                                ("100 x 3 s, paper's BIC 1..12, P=3", {"criterion": "bic"})):
+            done.clear()
+            t0 = time.perf_counter()
+            job = learner.submit(big, settings)
+            done.wait(300)
+            result = delivered[job][1]["ball"]
+            rows.append({"fit": label, "K": result.n_states, "K scored": len(result.bic),
+                         "EM iterations": result.settings.get("n_iter"), "final s (median)": delivered[job][0] - t0,
+                         "target s": 5.0})
+    report("learning: submit -> models delivered (8 demos x 2 s at 100 Hz; and 100 x 3 s)", rows,
            extra={"worker start-up s": startup}, json_path=args.json)
     return 0
 

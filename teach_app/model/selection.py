@@ -64,7 +64,7 @@ REL_TOL = 0.1
 ABS_TOL = 0.005
 #: "reproduction": a K reproduces the demonstrations when each one's error is at most this
 #: (a share of the extent: 2.5 cm of path and end together on a 50 cm motion).
-PASS = 0.05
+PASS = 0.03
 #: Reproduction scores: a reproduction that never comes to rest at the learned end counts as
 #: this many extents off; the paths are compared at this many points.
 NOT_AT_REST = 1.0
@@ -121,6 +121,7 @@ class Prepared:
     vel_dims: list[int] = field(default_factory=list)
     dt: float = 0.01
     note: str = ""
+    subset: bool = False  # the fits are of a share of the demonstrations, not of all
 
 
 def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) -> Prepared:
@@ -135,23 +136,36 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
     else:
         note = ""
     tau = correlation_time(demos) if criterion in ("bic-effective", "bic-resampled") else 1.0
+    subset = False
     if criterion in ("bic", "bic-effective"):
         fits = [(demos, None)]
     elif criterion == "bic-resampled":
         stride = max(int(round(tau)), 1)
         fits = [([d[::stride] for d in demos], None)]
     elif criterion == "reproduction":
-        fits = [(demos, _evenly(demos, MAX_SELECTION_DEMOS))]
+        # Many demonstrations: the search runs on an even share of each motion alternative
+        # (its models then are not the final one: the chosen K is fitted to all).
+        chosen = demos if len(demos) <= MAX_SELECTION_DEMOS else _per_group(demos, MAX_SELECTION_DEMOS)
+        fits = [(chosen, chosen)]
+        subset = len(chosen) < len(demos)
     else:
         stride = max(int(round(HELDOUT_STEP / dt)), 1)
         fits = folds([d[::stride] for d in demos])
         base["dt"] = float(dt) * stride
-    return Prepared(criterion, fits, tau, note=note, **base)
+    return Prepared(criterion, fits, tau, note=note, subset=subset, **base)
 
 
 def _evenly(items: list, n: int) -> list:
     """At most ``n`` of ``items``, evenly spaced (all of them if there are no more)."""
     return items if len(items) <= n else [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
+
+
+def _per_group(demos: list[np.ndarray], n: int) -> list[np.ndarray]:
+    """At most ``n`` of ``demos``, evenly spaced within each motion alternative, in order."""
+    groups = motion_groups(demos, max_groups=4)
+    share = max(n // (groups.max() + 1), 2)
+    keep = sorted(i for g in range(groups.max() + 1) for i in _evenly(list(np.flatnonzero(groups == g)), share))
+    return [demos[i] for i in keep]
 
 
 def folds(demos: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
@@ -221,7 +235,7 @@ def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
             total += float(np.mean(errors))
             passed = bool(np.all(errors <= PASS))
             unrested = int(np.sum(errors >= NOT_AT_REST))
-            model = m
+            model = None if prepared.subset else m
         else:
             total += float(np.sum(reproduction_errors(m, train, test, prepared)))
     if not np.isfinite(total):
