@@ -361,6 +361,17 @@ def test_bic_sweep_hooks_report_reuse_fits_and_cancel():
     assert iterations == [1, 2, 3]
 
 
+def test_the_reproduction_criterion_scores_a_model_fitted_before_and_stops_at_the_first_k_that_reproduces():
+    demos = reaching(4, seed=6)
+    first, scores = select_n_states(demos, range(1, 13))
+    k = first.n_states
+    assert sorted(scores) == list(range(1, k + 1))  # up from K = 1, stopped at the one that reproduces
+    done = {}
+    again, scores2 = select_n_states(demos, range(1, 13), fitted={k: (first, first.bic(demos))},
+                                     on_fit=lambda kk, model, score: done.__setitem__(kk, model))
+    assert again is first and k not in done and scores2 == pytest.approx(scores)  # scored, not fitted again
+
+
 def test_from_params_rejects_asymmetric_covariances():
     params = _params()
     params["covs"][2, 0, 1] += 0.5

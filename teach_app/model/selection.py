@@ -15,9 +15,11 @@ BIC keeps adding states until the top of the range. The criteria here (``criteri
   held-out demonstrations under the model fitted to the others, summed; folds stratified
   by motion alternative; at :data:`HELDOUT_STEP`);
 - ``"heldout-reproduction"``: the held-out demonstrations' reproduction error
-  (:func:`reproduction_errors` of each fold's model from its held-out demonstrations' starts);
+  (:func:`~teach_app.model._criteria.reproduction_errors` of each fold's model from its
+  held-out demonstrations' starts);
 - ``"reproduction"``: the smallest K whose model reproduces the demonstrations: from every
-  demonstration's start a reproduction until rest, scored by :func:`reproduction_errors`
+  demonstration's start a reproduction until rest, scored by
+  :func:`~teach_app.model._criteria.reproduction_errors`
   (its path's distance to the demonstration, its end's distance to where the demonstration
   ended, in units of the demonstrations' extent, and whether it came to rest). The search
   goes up from K = 1 and stops at the first K that reproduces every demonstration within
@@ -37,7 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from teach_app.model._demos import check_demos, motion_groups
+from teach_app.model._criteria import (MAX_SELECTION_DEMOS, NOT_AT_REST, correlation_time, folds,
+                                       per_group, reproduction_errors)
+from teach_app.model._demos import check_demos
 from teach_app.model.hmm import HMM
 
 #: The numbers of states K tried by default.
@@ -47,28 +51,19 @@ CANDIDATES: tuple[int, ...] = tuple(range(1, 13))
 Outcome = tuple[HMM | str, float]
 
 CRITERIA = ("bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction", "reproduction")
-#: The default criterion (README, "Choice of K").
+#: The default criterion (docs/method.md section 2, "Choice of K"; docs/benchmarks.md).
 DEFAULT_CRITERION = "reproduction"
 #: Held-out criteria fit and score the demonstrations resampled to this step (seconds, if it
 #: is longer than theirs): 25 Hz keeps every shape a person drags (the browser sends 20-60
 #: updates a second) at a quarter of the cost of 100 Hz.
 HELDOUT_STEP = 0.04
-#: Held-out criteria use at most this many folds ...
-MAX_FOLDS = 4
-#: ... over at most this many demonstrations (evenly chosen per motion alternative): beyond
-#: that the choice of K no longer changes, only its cost.
-MAX_SELECTION_DEMOS = 12
 #: "reproduction": K is the smallest whose score is within this share of the best ...
 REL_TOL = 0.1
 #: ... plus this (in units of the demonstrations' extent: 0.5 %, 2.5 mm on a 50 cm motion).
 ABS_TOL = 0.005
 #: "reproduction": a K reproduces the demonstrations when each one's error is at most this
-#: (a share of the extent: 2.5 cm of path and end together on a 50 cm motion).
+#: (a share of the extent: 1.5 cm of path and end together on a 50 cm motion).
 PASS = 0.03
-#: Reproduction scores: a reproduction that never comes to rest at the learned end counts as
-#: this many extents off; the paths are compared at this many points.
-NOT_AT_REST = 1.0
-PATH_POINTS = 50
 #: Labels of the criteria's curves (the page shows the criterion used).
 LABELS = {"bic": "BIC", "bic-effective": "BIC (effective samples)", "bic-resampled": "BIC (resampled)",
           "heldout": "held-out -2 log L", "heldout-reproduction": "held-out reproduction error",
@@ -79,32 +74,6 @@ def check_criterion(criterion: str) -> str:
     if criterion not in CRITERIA:
         raise ValueError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
     return criterion
-
-
-def correlation_time(demos: Sequence[np.ndarray]) -> float:
-    """The demonstrations' correlation time in samples, at least 1: the integrated
-    autocorrelation ``1 + 2 sum_lag rho(lag)`` (up to the first lag where it turns
-    negative) of their sample-to-sample changes, averaged over the dimensions (each
-    standardised) and the demonstrations."""
-    taus = []
-    for d in demos:
-        step = np.diff(d, axis=0)
-        if len(step) < 4:
-            continue
-        step = step - step.mean(0)
-        var = (step * step).sum(0)
-        ok = var > 1e-300
-        if not ok.any():
-            continue
-        step = step[:, ok] / np.sqrt(var[ok])
-        n = len(step)
-        spectrum = np.fft.rfft(step, 2 * n, axis=0)
-        rho = np.fft.irfft(np.abs(spectrum) ** 2, axis=0)[:n].mean(1)
-        rho = rho / rho[0]
-        negative = np.flatnonzero(rho <= 0)
-        stop = negative[0] if len(negative) else n
-        taus.append(1.0 + 2.0 * rho[1:stop].sum())
-    return max(float(np.median(taus)) if taus else 1.0, 1.0)
 
 
 @dataclass
@@ -145,7 +114,7 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
     elif criterion == "reproduction":
         # Many demonstrations: the search runs on an even share of each motion alternative
         # (its models then are not the final one: the chosen K is fitted to all).
-        chosen = demos if len(demos) <= MAX_SELECTION_DEMOS else _per_group(demos, MAX_SELECTION_DEMOS)
+        chosen = demos if len(demos) <= MAX_SELECTION_DEMOS else per_group(demos, MAX_SELECTION_DEMOS)
         fits = [(chosen, chosen)]
         subset = len(chosen) < len(demos)
     else:
@@ -153,46 +122,6 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
         fits = folds([d[::stride] for d in demos])
         base["dt"] = float(dt) * stride
     return Prepared(criterion, fits, tau, note=note, subset=subset, **base)
-
-
-def _evenly(items: list, n: int) -> list:
-    """At most ``n`` of ``items``, evenly spaced (all of them if there are no more)."""
-    return items if len(items) <= n else [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
-
-
-def _per_group(demos: list[np.ndarray], n: int) -> list[np.ndarray]:
-    """At most ``n`` of ``demos``, evenly spaced within each motion alternative, in order."""
-    groups = motion_groups(demos, max_groups=4)
-    share = max(n // (groups.max() + 1), 2)
-    keep = sorted(i for g in range(groups.max() + 1) for i in _evenly(list(np.flatnonzero(groups == g)), share))
-    return [demos[i] for i in keep]
-
-
-def folds(demos: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
-    """``(train, test)`` demonstration lists of the held-out criteria: at most
-    :data:`MAX_SELECTION_DEMOS` demonstrations in at most :data:`MAX_FOLDS` folds, dealt
-    round-robin within each motion alternative (:func:`motion_groups`) so that every
-    training set holds every alternative that has two demonstrations or more."""
-    groups = motion_groups(demos, max_groups=4)
-    members = [list(np.flatnonzero(groups == g)) for g in range(groups.max() + 1)]
-    cap = max(MAX_SELECTION_DEMOS // len(members), 2)
-    members = [m if len(m) <= cap else [m[i] for i in np.linspace(0, len(m) - 1, cap).round().astype(int)]
-               for m in members]
-    n_folds = min(MAX_FOLDS, max(len(m) for m in members))
-    fold_of = {}
-    turn = 0
-    for m in members:
-        for i in m:
-            fold_of[i] = turn % n_folds
-            turn += 1
-    used = sorted(fold_of)
-    out = []
-    for f in range(n_folds):
-        train = [demos[i] for i in used if fold_of[i] != f]
-        test = [demos[i] for i in used if fold_of[i] == f]
-        if train and test:
-            out.append((train, test))
-    return out
 
 
 @dataclass
@@ -209,63 +138,38 @@ class Scored:
 
 def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
                     callback: Callable[[int, float], None] | None = None) -> Scored:
-    """The criterion's score of K states (see :class:`Scored`). Raises ``ValueError`` when K
-    does not suit the data."""
-    c = prepared.criterion
-    total = 0.0
-    model = None
-    passed = False
-    unrested = 0
+    """The criterion's score of K states (see :class:`Scored`), summed over its fits. Raises
+    ``ValueError`` when K does not suit the data."""
+    total, model, passed, unrested = 0.0, None, False, 0
     for train, test in prepared.fits:
         m = HMM(k, **hmm_kwargs).fit(train, callback=callback)
-        if c == "bic":
-            total += m.bic(train)
-            model = m
-        elif c == "bic-effective":
-            n = prepared.n_samples
-            n_eff = max(n / prepared.tau, 2.0)
-            total += -2.0 * m.score(train) * n_eff / n + m.n_parameters * np.log(n_eff)
-            model = m
-        elif c == "bic-resampled":
-            total += m.bic(train)
-        elif c == "heldout":
-            total += -2.0 * m.score(test)
-        elif c == "reproduction":
-            errors = reproduction_errors(m, train, test, prepared)
-            total += float(np.mean(errors))
-            passed = bool(np.all(errors <= PASS))
-            unrested = int(np.sum(errors >= NOT_AT_REST))
-            model = None if prepared.subset else m
-        else:
-            total += float(np.sum(reproduction_errors(m, train, test, prepared)))
+        part = _score_model(prepared, m, train, test)
+        total += part.score
+        passed, unrested = part.passed, part.unrested
+        if part.model is not None and not prepared.subset:
+            model = part.model
     if not np.isfinite(total):
         raise ValueError("non-finite score")
     return Scored(float(total), model, passed, unrested)
 
 
-def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[np.ndarray],
-                        prepared: Prepared) -> np.ndarray:
-    """``(len(test),)``: how far the reproduction from each ``test`` demonstration's start
-    (default controller, until rest, at most 2x the demonstration's length) is from it, in
-    units of the ``train`` demonstrations' extent (the diagonal of their positions' box): the
-    mean distance of the matched points of the two paths (DTW of :data:`PATH_POINTS` points
-    each), plus the distance of its end to the demonstration's, plus :data:`NOT_AT_REST` if it
-    never came to rest at the learned end."""
-    from teach_app.model.arrival import reproduce_until_rest
-    from teach_app.model.control import Reproducer
-    from teach_app.model.metrics import dtw_distance, resample
-
-    pos = prepared.pos_dims
-    extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in train]), axis=0))) + 1e-12
-    rep = Reproducer(model, pos_dims=pos, vel_dims=prepared.vel_dims, dt=prepared.dt)
-    starts = np.stack([d[0, pos] for d in test])
-    arrivals = reproduce_until_rest(rep, starts, int(2 * max(len(d) for d in test)))
-    out = np.empty(len(test))
-    for i, (a, d) in enumerate(zip(arrivals, test)):
-        x = a.rollout.x
-        path = dtw_distance(resample(x, PATH_POINTS), resample(d[:, pos], PATH_POINTS)) / PATH_POINTS
-        out[i] = (path + np.linalg.norm(x[-1] - d[-1, pos])) / extent + (0.0 if a.at_rest else NOT_AT_REST)
-    return out
+def _score_model(prepared: Prepared, m: HMM, train: list[np.ndarray], test: list[np.ndarray] | None,
+                 bic: float | None = None) -> Scored:
+    """One fit's share of the score; ``model`` is ``m`` where it is a model of all demonstrations."""
+    c = prepared.criterion
+    if c == "bic":
+        return Scored(float(m.bic(train) if bic is None else bic), m)
+    if c == "bic-effective":
+        n_eff = max(prepared.n_samples / prepared.tau, 2.0)
+        return Scored(float(-2.0 * m.score(train) * n_eff / prepared.n_samples + m.n_parameters * np.log(n_eff)), m)
+    if c == "bic-resampled":
+        return Scored(float(m.bic(train)))
+    if c == "heldout":
+        return Scored(float(-2.0 * m.score(test)))
+    errors = reproduction_errors(m, train, test, prepared)
+    if c == "heldout-reproduction":
+        return Scored(float(np.sum(errors)))
+    return Scored(float(np.mean(errors)), m, bool(np.all(errors <= PASS)), int(np.sum(errors >= NOT_AT_REST)))
 
 
 def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
@@ -297,29 +201,19 @@ def enough(scores: dict[int, float], criterion: str, passed: Iterable[int] = ())
     return criterion == "reproduction" and any(k in scores for k in passed)
 
 
-def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], step: Callable | None,
-           model: HMM | None = None, bic: float | None = None) -> Scored:
+def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], model: HMM | None = None,
+           bic: float | None = None) -> Scored:
     """:func:`score_candidate`, reusing ``model`` (K states fitted to all demonstrations before,
     with its ``bic``) where the criterion scores that model."""
-    c = prepared.criterion
-    if model is not None and c in ("bic", "bic-effective", "reproduction"):
-        demos = prepared.fits[0][0]
-        if c == "bic":
-            return Scored(float(model.bic(demos) if bic is None else bic), model)
-        if c == "bic-effective":
-            return Scored(_bic_effective(model, demos, prepared), model)
-        errors = reproduction_errors(model, demos, prepared.fits[0][1], prepared)
-        return Scored(float(np.mean(errors)), model, bool(np.all(errors <= PASS)), int(np.sum(errors >= NOT_AT_REST)))
-    scored = score_candidate(prepared, k, hmm_kwargs, callback=step)
+    if model is not None and prepared.criterion in ("bic", "bic-effective", "reproduction"):
+        train, test = prepared.fits[0]
+        scored = _score_model(prepared, model, train, test, bic)
+        scored.model = model
+        return scored
+    scored = score_candidate(prepared, k, hmm_kwargs)
     if scored.model is None and model is not None:
         scored.model = model
     return scored
-
-
-def _bic_effective(model: HMM, demos: Sequence[np.ndarray], prepared: Prepared) -> float:
-    n = prepared.n_samples
-    n_eff = max(n / prepared.tau, 2.0)
-    return float(-2.0 * model.score(demos) * n_eff / n + model.n_parameters * np.log(n_eff))
 
 
 def fit_candidate(args: tuple) -> tuple[int, Scored | str]:
@@ -398,7 +292,7 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
                     take(k, model, report=False)
                 else:
                     try:
-                        take(k, _score(prepared, k, hmm_kwargs, None, model, bic), report=False)
+                        take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
                     except ValueError as exc:
                         take(k, str(exc), report=False)
         for k, scored in map(fit_candidate, _jobs(prepared, fresh, hmm_kwargs, on_iteration, cancel)):
