@@ -118,3 +118,11 @@ def test_the_command_line_is_built_without_the_heavy_libraries():
             "print(sorted(m for m in ('placo', 'pinocchio', 'scipy', 'teach_app.kinematics', 'teach_app.robot') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_fit_criteria_on_the_command_line_are_the_models():
+    from teach_app.commands import FIT_CRITERIA
+    from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
+    from teach_app.session import model_settings
+
+    assert set(FIT_CRITERIA) == set(CRITERIA) == set(model_settings.CRITERIA) and FIT_CRITERIA[0] == DEFAULT_CRITERION

@@ -24,6 +24,9 @@ from teach_app.session.checks import (
 MAX_LIST = 100_000
 #: Longest time step a model may have (seconds).
 MAX_DT = 10.0
+#: How a stored model's K may have been chosen: the criteria of ``teach_app.model.selection``
+#: (spelled out: a session is read without the model's modules; a test checks they agree).
+CRITERIA = ("reproduction", "bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction")
 
 
 def _int(v: Any) -> bool:
@@ -77,7 +80,8 @@ def check_model_settings(settings: dict, n_states: int, n_dims: int, where: str)
     c.need("converged", lambda v: isinstance(v, bool), "true or false")
     c.need("reference", lambda v: v is None or isinstance(v, list) and len(v) == 4 and all(_number(x) for x in v)
            and abs(math.sqrt(sum(x * x for x in v)) - 1.0) < 1e-5, "null or a unit quaternion (4 numbers)")
-    c.need("chosen_by", lambda v: v in ("bic", "fixed"), "'bic' or 'fixed'")
+    c.need("chosen_by", lambda v: v == "fixed" or v in CRITERIA, f"'fixed' or one of {', '.join(CRITERIA)}")
+    c.need("criterion", lambda v: v in CRITERIA, f"one of {', '.join(CRITERIA)}")
     c.need("n_states", lambda v: v == k and _int(v), f"the model's number of states, {k}")
     c.need("candidates", lambda v: isinstance(v, list) and len(v) <= MAX_STATES
            and all(_int(x) and 1 <= x <= MAX_STATES for x in v), f"a list of numbers of states from 1 to {MAX_STATES}")
@@ -93,7 +97,7 @@ def check_model_settings(settings: dict, n_states: int, n_dims: int, where: str)
            f"a whole number of samples from 0 to {per_demo} ({MAX_SAMPLES} per demonstration)")
     c.need("bic", lambda v: isinstance(v, dict) and len(v) <= MAX_STATES
            and all(_is_states(x) for x in v) and all(_number(x) for x in v.values()),
-           "a mapping from numbers of states to BIC values")
+           "a mapping from numbers of states to the choice of K's scores")
     c.need("log_likelihoods", lambda v: isinstance(v, list) and len(v) <= MAX_LIST and all(_number(x) for x in v),
            f"a list of at most {MAX_LIST} numbers")
     c.need("finals", lambda v: isinstance(v, list) and len(v) == k and all(_number(x) and 0 <= x <= 1 for x in v),
@@ -111,6 +115,9 @@ def check_reproduction_settings(settings: dict, n_dims: int, where: str) -> dict
     c.need("dt", lambda v: _number(v) and 0 < v <= MAX_DT, f"a time step in seconds above 0 and at most {MAX_DT:g}")
     c.need("orientation", lambda v: isinstance(v, bool), "true or false")
     c.need("pushes", lambda v: _int(v) and 0 <= v <= MAX_SAMPLES, "a number of pushes")
+    c.need("max_steps", lambda v: _int(v) and 1 <= v <= MAX_SAMPLES, f"a number of steps from 1 to {MAX_SAMPLES}")
+    c.need("at_rest", lambda v: isinstance(v, bool), "true or false")
+    c.need("arrival", lambda v: isinstance(v, str) and len(v) <= 500, "a sentence")
     c.need("landmarks", lambda v: isinstance(v, dict) and len(v) <= 64 and all(
         _is_key(n) and isinstance(p, list) and len(p) == 7 and all(_number(x) for x in p) for n, p in v.items()),
         "a mapping from landmark names to poses (7 numbers)")
