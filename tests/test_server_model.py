@@ -88,7 +88,8 @@ def test_the_model_appears_without_a_click(taught):
         assert drawn == [(i, j) for i in range(k) for j in range(k) if i != j and exits[i, j] > 0.1]
         assert k == 1 or drawn  # the chain is drawn, not only self-loops
         # The curve is the criterion's: every K scored, up to the one chosen (the search stops there).
-        assert f'data-points="{len(result.bic)}"' in _html(client, "chart") and max(result.bic) >= k
+        client.wait_for(lambda c: f'data-points="{len(result.bic)}"' in _html(c, "chart"), 5.0)
+        assert max(result.bic) >= k
         assert "reproduction error" in _html(client, "chart")
         assert _html(client, "poles").count("<tr>") == k + 1
     # Stored in the session, so it is saved with it.
