@@ -292,3 +292,41 @@ def test_arm_dragged_out_of_reach_comes_back(hoap3: Rig) -> None:
     assert abs(far.q["l_elbow"]) < 0.05  # straight
     back = hoap3.solve({"l_hand": home})
     assert back.errors["l_hand"] < 1e-6
+
+
+@pytest.mark.parametrize("robot, effector", [("wam", "racket"), ("hoap3", "spoon")])
+def test_default_solve_reaches_random_targets_from_wherever_the_arm_is(robot: str, effector: str) -> None:
+    """Issue 16: with its default arguments (warm start from the previous target, seeds when
+    that misses) ``solve`` meets at least 196 of 200 random reachable targets within 1 mm."""
+    rig = load_rig(robot)
+    rng = np.random.default_rng(20)
+    misses = []
+    for _ in range(N_SAMPLES):
+        T = rig.fk(_random_q(rig, rng))[effector]
+        target = T if rig.effector_specs[effector].mode != "position" else T[:3, 3]
+        result = rig.solve({effector: target})
+        assert _within_limits(rig, result.q)
+        if result.errors[effector] >= 1e-3:
+            misses.append(result.errors[effector])
+    assert len(misses) <= 4, f"{len(misses)} of {N_SAMPLES} missed by {np.round(np.array(misses) * 1e3, 1)} mm"
+
+
+def test_default_solve_beyond_reach_tries_the_seeds_once(wam: Rig) -> None:
+    """A drag running on beyond the reach: the seeds are tried when the target first leaves
+    the reach, not again while it stays within 5 cm of the last unreached one."""
+    wam.reset()
+    T = wam.fk()["racket"].copy()
+    out = T[:3, 3] - wam.base_pose[:3, 3]
+    out /= np.linalg.norm(out)
+    far = T.copy()
+    far[:3, 3] += 2.0 * out  # 2 m further out: unreachable
+    first = wam.solve({"racket": far})
+    nudged = far.copy()
+    nudged[:3, 3] += 0.01 * out
+    second = wam.solve({"racket": nudged})
+    assert first.errors["racket"] > 0.5 and second.errors["racket"] > 0.5
+    assert second.iterations < first.iterations / 3  # no seeds: one attempt and the retry
+    back = wam.solve({"racket": T})
+    assert back.errors["racket"] < 1e-3
+    seeded = wam.solve({"racket": far}, restarts=8)  # explicit seeds always run
+    assert seeded.iterations > 4 * second.iterations

@@ -4,8 +4,10 @@ A gizmo update is one ``Rig.solve`` from the previous solution towards a target 
 little: here the effector target runs round a 5 cm circle in 40 updates (about 8 mm per
 update, a brisk drag at 20 Hz), the WAM racket's normal swinging by up to 10 degrees; HOAP-3's
 hands run round 3 cm circles (5 mm per update), both at once or the spoon alone.
-Targets: WAM < 0.2 ms, both HOAP-3 arms < 0.5 ms, FK for display < 0.3 ms. Also reports
-cold-start accuracy (random reachable targets from the ready pose) with and without restarts.
+Targets: WAM < 0.2 ms, both HOAP-3 arms < 0.5 ms, FK for display < 0.3 ms; random reachable
+targets (FK of random joint angles within the limits) solved one after the other with the
+default arguments: at least 196 of 200 within 1 mm per robot ("median ms" is then the mean per
+target). Also from the ready pose with no restart seeds and with 8.
 """
 
 from __future__ import annotations
@@ -88,22 +90,44 @@ def _gizmo_rows(wam: Rig, hoap3: Rig, n: int, repeat: int) -> list[dict[str, obj
     return rows
 
 
-def _cold_start_rows(rig: Rig, effector: str, samples: int) -> list[dict[str, object]]:
-    """Random reachable targets (FK of random joint angles) solved from the ready pose."""
-    rng = np.random.default_rng(1)
+#: Of 200 random reachable targets, ``Rig.solve`` with its default arguments must meet this
+#: many within 1 mm (issue 16), for each robot.
+REACHED_TARGET = 196 / 200
+
+
+def random_reachable_targets(rig: Rig, effector: str, samples: int, seed: int = 1) -> list[np.ndarray]:
+    """FK of ``samples`` random joint configurations within the limits: ``(4, 4)`` poses for an
+    effector with an orientation mode, ``(3,)`` positions for a position effector."""
+    rng = np.random.default_rng(seed)
     lo = np.array([rig.joint_limits[j][0] for j in rig.joint_names])
     hi = np.array([rig.joint_limits[j][1] for j in rig.joint_names])
     targets = []
     for _ in range(samples):
         T = rig.fk(rig.q_dict(rng.uniform(lo, hi)))[effector]
         targets.append(T if rig.effector_specs[effector].mode != "position" else T[:3, 3])
+    return targets
+
+
+def _cold_start_rows(rig: Rig, effector: str, samples: int) -> list[dict[str, object]]:
+    """Random reachable targets solved one after the other with the default arguments (each
+    from the previous solution: a jump of the gizmo, a far start), and from the ready pose with
+    no seeds and with 8."""
+    targets = random_reachable_targets(rig, effector, samples)
+    runs = (("defaults", {}), ("from ready, restarts=0", {"q0": rig.ready_q, "restarts": 0}),
+            ("from ready, restarts=8", {"q0": rig.ready_q, "restarts": 8}))
     rows = []
-    for restarts in (0, 8):
+    for label, kwargs in runs:
+        rig.reset()
         t0 = time.perf_counter()
-        errors = np.array([rig.solve({effector: t}, q0=rig.ready_q, restarts=restarts).errors[effector] for t in targets])
+        errors = np.array([rig.solve({effector: t}, **kwargs).errors[effector] for t in targets])
         elapsed = (time.perf_counter() - t0) / samples
-        rows.append({"measure": f"{rig.name} cold start, restarts={restarts}", "median ms": elapsed * 1e3,
-                     "reached < 1 mm": float(np.mean(errors < 1e-3)), "max error mm": float(errors.max() * 1e3)})
+        row: dict[str, object] = {"measure": f"{rig.name} random targets, {label}", "median ms": elapsed * 1e3,
+                                  "reached < 1 mm": float(np.mean(errors < 1e-3)),
+                                  "max error mm": float(errors.max() * 1e3)}
+        if label == "defaults":
+            row["target reached"] = REACHED_TARGET
+            row["met"] = row["reached < 1 mm"] >= REACHED_TARGET
+        rows.append(row)
     return rows
 
 
@@ -120,6 +144,6 @@ def main(argv: list[str]) -> int:
     rows = _gizmo_rows(wam, hoap3, args.updates, args.repeat)
     rows += _cold_start_rows(wam, "racket", args.samples) + _cold_start_rows(hoap3, "spoon", args.samples)
     met = all(r["met"] for r in rows if "met" in r)
-    report("ik: gizmo-update IK, display FK, cold-start accuracy", rows,
+    report("ik: gizmo-update IK, display FK, random-target accuracy", rows,
            extra={"load_rig ms": load_ms, "all targets met": met}, json_path=args.json)
     return 0

@@ -42,6 +42,9 @@ REGULARIZATION = 1e-3
 # Restarts (on request) stop once the summed error is below this (m + weighted rad).
 RESTART_TOLERANCE = 1e-4
 N_SEEDS = 16
+#: Seeds tried by default (``restarts=None``) when the warm start misses: with them 200 of 200
+#: random reachable targets are met within 1 mm from wherever the arm is (``teach-app bench ik``).
+DEFAULT_RESTARTS = 8
 ESCAPE_GAIN = 1e-3
 # A far target is approached in steps of at most this much per QP iteration (m, rad): one
 # linearised step towards a target 1 m away overshoots into the joint limits, and an
@@ -177,6 +180,7 @@ class Rig:
         self._fk_robot, self._fk_idx = self._make_robot()
         self._ik_robot.state.q[self._ik_idx] = self._ready
         self._ik_robot.update_kinematics()
+        self._missed: dict[str, np.ndarray] | None = None  # targets the last solve could not reach
         self._frames = {name: spec.frame for name, spec in self.effector_specs.items()}
 
     def _make_robot(self) -> tuple[placo.RobotWrapper, np.ndarray]:
@@ -215,6 +219,7 @@ class Rig:
         with self._ik_lock:
             self._ik_robot.state.q[self._ik_idx] = values
             self._ik_robot.update_kinematics()
+            self._missed = None
 
     # ---- forward kinematics --------------------------------------------------------------
 
@@ -306,7 +311,7 @@ class Rig:
 
     def solve(self, targets: Mapping[str, np.ndarray], q0: Mapping[str, float] | None = None, *,
               mode: str | Mapping[str, str] | None = None, iterations: int | None = None,
-              restarts: int = 0) -> IKResult:
+              restarts: int | None = None) -> IKResult:
         """Joint angles that bring each effector to its target, from ``q0`` or the last solution.
 
         ``targets``: effector -> ``(3,)`` world position or ``(4, 4)`` world pose; effectors not
@@ -319,9 +324,13 @@ class Rig:
         ``iterations``: QP steps per attempt (default ``max_iterations``; a gizmo step converges
         in a few). A result that misses by more than 0.1 mm is retried once from halfway to the
         ready pose (this frees an arm caught straight at a joint limit). ``restarts``: then try up
-        to this many fixed seed configurations (for far jumps from a cold start; leave 0 while
-        dragging). A retry replaces the result only if it is at least 1 mm better, so a dragged
-        arm does not hop between branches.
+        to this many fixed seed configurations (a far jump lands in another branch of the arm).
+        The default (None) tries :data:`DEFAULT_RESTARTS` seeds, except when the previous solve
+        missed its target after its seeds too and every target is now within 5 cm of that one:
+        a drag (or a reproduction) running on beyond the reach then costs what the warm start
+        costs, not nine attempts per update. A converged warm start (every step of a drag in
+        reach) never restarts. A retry replaces the result only if it is at least 1 mm better,
+        so a dragged arm does not hop between branches.
         """
         checked = {name: self._check_target(name, t) for name, t in targets.items()}
         modes = {name: (mode.get(name) if isinstance(mode, Mapping) else mode) or self.effector_specs[name].mode
@@ -356,8 +365,11 @@ class Rig:
             if best[0] > RESTART_TOLERANCE:
                 # A miss may be a trap, not the reach: HOAP-3's elbow stops at +1 deg, just past
                 # straight, where the gradient to re-bend vanishes. Retry once from halfway to
-                # the ready pose; then, on request, from fixed seeds (far jumps from a cold start).
-                attempts = [best_q + 0.5 * (self._ready - best_q), *self._seeds[:restarts]]
+                # the ready pose; then from fixed seeds (a far jump lands in another branch).
+                n_seeds = restarts
+                if n_seeds is None:
+                    n_seeds = 0 if self._beyond_reach(checked) else DEFAULT_RESTARTS
+                attempts = [best_q + 0.5 * (self._ready - best_q), *self._seeds[:n_seeds]]
             for seed in attempts:
                 robot.state.q[self._ik_idx] = seed
                 done += self._iterate(checked, modes, n_iter)
@@ -370,8 +382,21 @@ class Rig:
             if attempts:
                 robot.state.q[self._ik_idx] = best_q
                 robot.update_kinematics()
+            self._missed = ({name: self._position(t) for name, t in checked.items()}
+                            if best[0] > RESTART_TOLERANCE and checked else None)
         _, poses, errors, angle_errors = best
         return IKResult(self.q_dict(best_q), errors, angle_errors, poses, done)
+
+    @staticmethod
+    def _position(target: np.ndarray) -> np.ndarray:
+        return target if target.shape == (3,) else target[:3, 3]
+
+    def _beyond_reach(self, targets: dict[str, np.ndarray]) -> bool:
+        """True when the last solve missed (seeds and all) targets of the same effectors,
+        each within :data:`MAX_STEP` of its target now (lock held)."""
+        missed = self._missed
+        return missed is not None and missed.keys() == targets.keys() and all(
+            np.linalg.norm(self._position(t) - missed[name]) <= MAX_STEP for name, t in targets.items())
 
     def _clipped_q(self) -> np.ndarray:
         """The IK state clipped to the limits (the QP keeps them only up to its tolerance)."""
