@@ -165,7 +165,7 @@ def test_state_graph_draws_an_arrow_where_leaving_goes_with_probability_above_th
     edges = sorted((int(e.get("data-from")), int(e.get("data-to"))) for e in root.iter("{http://www.w3.org/2000/svg}line")
                    if e.get("class") == "transition")
     assert edges == [(0, 1), (1, 2), (2, 3), (3, 0)]  # not 1 -> 3 (0.05 of its leaving), no self-loops
-    priors_drawn = [e for e in root.iter("{http://www.w3.org/2000/svg}line") if e.get("class") is None
+    priors_drawn = [e for e in root.iter("{http://www.w3.org/2000/svg}line") if e.get("class") == "prior"
                     and e.get("marker-end")]
     assert len(priors_drawn) == 2
     assert len(list(root.iter("{http://www.w3.org/2000/svg}circle"))) == 4
