@@ -16,12 +16,15 @@ import numpy as np
 
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import LOG_2PI, precision_cholesky, product, regression
+from teach_app.model.guard import Region, guard_rollout
 from teach_app.model.hmm import HMM
+from teach_app.model.tp_hmm import TPHMM
 from teach_app.model._adaptive_gain import GAIN, GAIN_MARGIN, GAIN_REACH, gain_fraction, log_likelihood_range
 from teach_app.model._goal import goal_attractor as _goal_attractor
 from teach_app.model._lean_rollout import lean_layout, rollout_one
 from teach_app.model._rollout_inputs import rollout_inputs
 from teach_app.model._start_offset import StartFrame, goal_distances
+from teach_app.model._tracking import StateTracker
 
 #: The paper's exact form (Calinon et al. 2009, eq. 3-5): ``Reproducer(model, ..., **PAPER)``.
 PAPER = {"controller": "extended", "position_target": "conditional", "emission_weight": 1.0,
@@ -65,6 +68,11 @@ class Rollout:
     dx: np.ndarray
     h: np.ndarray
     kp: np.ndarray
+    #: With a ``region`` (or a TPHMM's goal): the step the hand stopped at, else None, and a
+    #: sentence for the user when it stopped or missed its goal, else None (one per start with
+    #: a batch). See :func:`teach_app.model.guard.guard`.
+    stop_step: int | None | list = None
+    message: str | None | list = None
 
 
 @dataclass
@@ -147,13 +155,20 @@ class Reproducer:
 
     Parameters
     ----------
-    model : an :class:`HMM` over ``[position, velocity]``, or ``{frame_name: HMM}`` with
+    model : an :class:`HMM` over ``[position, velocity]``; or ``{frame_name: HMM}`` with
         ``frames={frame_name: TaskFrame}`` giving each landmark's pose *for this reproduction*
-        (each model is learned on data expressed in its frame).
+        (each model is learned on data expressed in its frame, their regressions fused at
+        every step); or a :class:`~teach_app.model.tp_hmm.TPHMM` with ``frames``: its states
+        are fused once for these poses (:meth:`TPHMM.fused`) and reproduced as one world HMM.
     pos_dims, vel_dims : which model dimensions are the position and the velocity (P each).
     dt : control period in seconds.
-    controller : "extended" (the acceleration controller of the paper's eq. 3-5, default; its
-        position target and gains are the options below) or "basic" (Euler on GMR velocity).
+    controller : "extended" (the acceleration controller of the paper's eq. 3-5; its position
+        target and gains are the options below), "basic" (Euler on GMR velocity), or "lqr" (one
+        model: minimal-intervention tracking of its state sequence,
+        :class:`~teach_app.model._tracking.StateTracker`, ``lqr_bandwidth`` rad/s for a typical
+        state; the forward variable, GMR and the gain options are then unused). Default: "lqr"
+        for a TPHMM (the paper's controller on fused states misses moved landmarks:
+        docs/landmarks.md), "extended" otherwise.
     kp_max : largest position gain (1/s^2). Default: with ``position_target="mean"``, ``1/dt^2``
         (with the default ``kv = 1/dt``, half the gain at which the discrete position loop
         ``1 - dt^2 kP`` leaves the unit circle; another ``kv`` changes that loop, so give
@@ -199,21 +214,28 @@ class Reproducer:
         states the motion has no reason to visit).
     workspace : ``(lo (P,), hi (P,))`` box used for L_min of the adaptive gain (default: the
         box of the states' centres with ``gain="margin"``, the paper's box with "paper").
+    region : a :class:`~teach_app.model.guard.Region` (world positions): the hand stops where
+        it would leave it, and the rollout's ``message`` says why; with a TPHMM, a goal outside
+        the region stops it at the start, and an end more than 2 cm from the goal is reported.
+        Default None: no bound.
     """
 
-    def __init__(self, model: HMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
-                 controller: str = "extended", kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
+    def __init__(self, model: HMM | TPHMM | Mapping[str, HMM], *, pos_dims, vel_dims, dt: float,
+                 controller: str | None = None, kp_max: float | None = None, frames: Mapping[str, TaskFrame] | None = None,
                  kv: float | None = None, position_target: str = "mean",
                  emission_weight: float | None = None, goal_attractor: bool | None = None,
                  forward_pull: bool = FORWARD_PULL, start_offset: bool = START_OFFSET,
                  frame_gain: str = FRAME_GAIN,
-                 workspace: tuple[np.ndarray, np.ndarray] | None = None, gain: str | None = None) -> None:
-        if controller not in ("extended", "basic"):
-            raise ValueError(f"controller must be 'extended' or 'basic', got {controller!r}")
+                 workspace: tuple[np.ndarray, np.ndarray] | None = None, gain: str | None = None,
+                 lqr_bandwidth: float | None = None, region: Region | None = None) -> None:
+        if controller is None:  # chosen by measurement (docs/landmarks.md)
+            controller = "lqr" if isinstance(model, TPHMM) else "extended"
+        if controller not in ("extended", "basic", "lqr"):
+            raise ValueError(f"controller must be 'extended', 'basic' or 'lqr', got {controller!r}")
         if position_target not in ("conditional", "mean"):
             raise ValueError(f"position_target must be 'conditional' or 'mean', got {position_target!r}")
         if gain is None:
-            gain = GAIN if isinstance(model, HMM) or len(model) == 1 else "paper"
+            gain = GAIN if isinstance(model, (HMM, TPHMM)) or len(model) == 1 else "paper"
         if gain not in ("margin", "paper"):
             raise ValueError(f"gain must be 'margin' or 'paper', got {gain!r}")
         if frame_gain not in ("max", "min"):
@@ -227,6 +249,10 @@ class Reproducer:
         self.kv = 1.0 / self.dt if kv is None else float(kv)
         # The step's short form dx = vel + dt kP err is exact for kv = 1/dt, given or not.
         self._kv_default = abs(self.kv * self.dt - 1.0) < 1e-12
+        #: A TPHMM fused for ``frames`` (:class:`~teach_app.model.tp_hmm.Fused`), else None.
+        self.fused = model.fused(frames, self.pos_dims, self.vel_dims) if isinstance(model, TPHMM) else None
+        if self.fused is not None:  # a step then runs on a plain HMM in the world
+            model, frames = self.fused.world, None
         if isinstance(model, HMM):
             models, frames = {"world": model}, {"world": TaskFrame.identity(len(self.pos_dims))}
         else:
@@ -234,6 +260,9 @@ class Reproducer:
             if frames is None or set(frames) != set(models):
                 raise ValueError("with several models, frames must give a TaskFrame for each model's name: "
                                  f"models {sorted(models)}, frames {sorted(frames or {})}")
+        if controller == "lqr" and len(models) != 1:
+            raise ValueError('controller="lqr" tracks one model\'s states: pass an HMM, or a TPHMM with frames '
+                             "(per-frame models are fused step by step and have no states to track)")
         self.models = models
         self.frames = dict(frames)
         if emission_weight is None:
@@ -265,6 +294,11 @@ class Reproducer:
         # The speed below which the desired velocity is taken as "stopping" (forward_pull):
         # a fifth of the fastest state's mean speed.
         self._speed_ref = 0.2 * float(np.linalg.norm(first.means[:, self.vel_dims], axis=1).max()) + 1e-12
+        self.region = region
+        goal = None if self.fused is None else self.fused.goal
+        self._tracker = None if controller != "lqr" else StateTracker(
+            first, self.pos_dims, self.vel_dims, self.dt, goal=goal,
+            **({} if lqr_bandwidth is None else {"bandwidth": lqr_bandwidth}))
 
     def _default_kp_max(self) -> float:
         from teach_app.model.analysis import max_stable_kp
@@ -281,11 +315,26 @@ class Reproducer:
         """Reproduce from ``x0 (P,)`` (or ``(B, P)`` start points at once) for ``n_steps`` steps.
 
         ``dx0`` defaults to zero. ``perturb`` maps a step index to a displacement ``(P,)`` or
-        ``(B, P)`` added to the position at that step, before that step's command.
+        ``(B, P)`` added to the position at that step, before that step's command. With a
+        ``region`` (or a TPHMM's goal) the rollout is checked by
+        :func:`~teach_app.model.guard.guard`: the hand stops where it would leave the region.
         """
+        out = self._rollout(x0, n_steps, dx0, perturb)
+        if self.region is None and self.fused is None:
+            return out
+        goal, note = (None, None) if self.fused is None else (self.fused.goal_position, self.fused.note)
+        x, dx, stop_step, message = guard_rollout(out.x, out.dx, self.region, goal, note)
+        return Rollout(x, dx, out.h, out.kp, stop_step, message)
+
+    def _rollout(self, x0: np.ndarray, n_steps: int, dx0: np.ndarray | None,
+                 perturb: Mapping[int, np.ndarray] | None) -> Rollout:
         single = np.ndim(x0) == 1
         x, dx, n_steps, perturb = rollout_inputs(x0, n_steps, dx0, perturb, len(self.pos_dims))
         b, p = x.shape
+        if self._tracker is not None:
+            xs, dxs, hs, kps = self._tracker.rollout(x, dx, n_steps, perturb)
+            out = Rollout(xs.transpose(1, 0, 2), dxs.transpose(1, 0, 2), hs.transpose(1, 0, 2), kps.T)
+            return Rollout(out.x[0], out.dx[0], out.h[0], out.kp[0]) if single else out
         if single and self._lean is not None:
             # Same arithmetic, a third of the numpy calls (the step's cost is their overhead).
             return self._lean_rollout(x[0], dx[0], n_steps, perturb)

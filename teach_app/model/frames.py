@@ -55,15 +55,13 @@ class TaskFrame:
         """Positions ``(..., P)`` given in this frame, in the world."""
         return np.asarray(positions) @ self.rotation.T + self.origin
 
-    def model_to_world(self, model: HMM, pos_dims: Sequence[int], vel_dims: Sequence[int]) -> HMM:
-        """The HMM learned in this frame, with its states carried to the world by this pose.
-
-        Positions map to ``R mu + o``, velocities to ``R mu``; covariances to ``R Sigma R^T``
-        (block-wise). Other dimensions are unchanged. Priors and transitions are shared.
-        """
-        d = model.means.shape[1]
-        transform = np.eye(d)
-        offset = np.zeros(d)
+    def transform(self, n_dims: int, pos_dims: Sequence[int], vel_dims: Sequence[int]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """``(T (D, D), t (D,))`` with ``y_world = T y_frame + t`` for a model's ``n_dims``
+        dimensions: positions ``R y + o``, velocities ``R y``, other dimensions unchanged.
+        ``T`` is orthogonal (a rotation per block)."""
+        transform = np.eye(n_dims)
+        offset = np.zeros(n_dims)
         pos, vel = list(pos_dims), list(vel_dims)
         if len(pos) != len(self.origin) or len(vel) != len(self.origin):
             raise ValueError(f"the frame has {len(self.origin)} coordinates but the model has "
@@ -71,6 +69,15 @@ class TaskFrame:
         transform[np.ix_(pos, pos)] = self.rotation
         transform[np.ix_(vel, vel)] = self.rotation
         offset[pos] = self.origin
+        return transform, offset
+
+    def model_to_world(self, model: HMM, pos_dims: Sequence[int], vel_dims: Sequence[int]) -> HMM:
+        """The HMM learned in this frame, with its states carried to the world by this pose.
+
+        Positions map to ``R mu + o``, velocities to ``R mu``; covariances to ``R Sigma R^T``
+        (block-wise). Other dimensions are unchanged. Priors and transitions are shared.
+        """
+        transform, offset = self.transform(model.means.shape[1], pos_dims, vel_dims)
         means, covs = affine(model.means, model.covs, transform, offset)
         ends = getattr(model, "ends", None)
         world = HMM.from_params(model.priors, model.trans, means, 0.5 * (covs + np.swapaxes(covs, 1, 2)),

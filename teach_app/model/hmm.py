@@ -148,13 +148,7 @@ class HMM:
         least = 1e-10 * data.n_samples
         if weight.min() < least:
             means, covs = self._reseed(data.x, means, covs, weight < least, reg_diag)
-        rows = post.xi_sum @ np.ones(len(weight))
-        if rows.min() > 0:
-            self.trans = post.xi_sum / rows[:, None]
-        else:  # a state never left (or never reached): its row stays
-            self.trans = np.where(rows[:, None] > 0, post.xi_sum / np.where(rows > 0, rows, 1.0)[:, None], self.trans)
-        first, last = np.ones(len(post.first)) @ post.first, np.ones(len(post.last)) @ post.last
-        self.priors, self.finals = first / first.sum(), last / last.sum()
+        self.priors, self.trans, self.finals = chain_update(post, self.trans)
         self.ends = _ends(post.last, data.x[data.batch.ends], means)
         self.means, self.covs = means, covs
         return float(post.log_likelihood.sum())
@@ -219,26 +213,40 @@ class HMM:
             centred = members - means[i]
             covs[i] = centred.T @ centred / len(members) + np.diag(np.maximum(reg_diag, floor))
         self.means, self.covs = means, covs
-        self.priors, self.trans = self._initial_chain(labels, data.batch.starts, data.batch.ends)
+        self.priors, self.trans = initial_chain(labels, data.batch.starts, data.batch.ends, k, self.left_to_right)
 
-    def _initial_chain(self, labels: np.ndarray, starts: np.ndarray, last: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Priors and transitions counted from the state ``labels (N,)`` of sequences that start
-        at rows ``starts (M,)`` and end at rows ``last (M,)``, floored by :data:`TRANS_FLOOR`."""
-        k = self.n_states
-        ends = np.zeros(len(labels), dtype=bool)
-        ends[last] = True
-        counts = np.zeros((k, k))
-        np.add.at(counts, (labels[:-1][~ends[:-1]], labels[1:][~ends[:-1]]), 1.0)
-        first = np.bincount(labels[starts], minlength=k).astype(float)
-        if self.left_to_right:
-            allowed = np.eye(k) + np.eye(k, k=1)
-            counts = (counts + TRANS_FLOOR) * allowed
-            first = np.eye(k)[0]
-        else:
-            counts += TRANS_FLOOR * np.maximum(counts.sum(1, keepdims=True), 1.0)
-            first = first + TRANS_FLOOR * first.sum()
-        return first / first.sum(), counts / counts.sum(1, keepdims=True)
+
+def chain_update(post: Posteriors, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Baum-Welch's priors ``(K,)``, transitions ``(K, K)`` and finals ``(K,)`` (where the
+    sequences end) from the E-step ``post``; ``trans`` is the current matrix, whose row stays
+    for a state never left (or never reached)."""
+    rows = post.xi_sum @ np.ones(len(trans))
+    if rows.min() > 0:
+        trans = post.xi_sum / rows[:, None]
+    else:
+        trans = np.where(rows[:, None] > 0, post.xi_sum / np.where(rows > 0, rows, 1.0)[:, None], trans)
+    first, last = np.ones(len(post.first)) @ post.first, np.ones(len(post.last)) @ post.last
+    return first / first.sum(), trans, last / last.sum()
+
+
+def initial_chain(labels: np.ndarray, starts: np.ndarray, last: np.ndarray, k: int, left_to_right: bool
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Priors and transitions of ``k`` states counted from the state ``labels (N,)`` of
+    sequences that start at rows ``starts (M,)`` and end at rows ``last (M,)``, floored by
+    :data:`TRANS_FLOOR` (``left_to_right``: hard zeros off the diagonal and the next state)."""
+    ends = np.zeros(len(labels), dtype=bool)
+    ends[last] = True
+    counts = np.zeros((k, k))
+    np.add.at(counts, (labels[:-1][~ends[:-1]], labels[1:][~ends[:-1]]), 1.0)
+    first = np.bincount(labels[starts], minlength=k).astype(float)
+    if left_to_right:
+        allowed = np.eye(k) + np.eye(k, k=1)
+        counts = (counts + TRANS_FLOOR) * allowed
+        first = np.eye(k)[0]
+    else:
+        counts += TRANS_FLOOR * np.maximum(counts.sum(1, keepdims=True), 1.0)
+        first = first + TRANS_FLOOR * first.sum()
+    return first / first.sum(), counts / counts.sum(1, keepdims=True)
 
 
 def check_params(priors: np.ndarray, trans: np.ndarray, means: np.ndarray, covs: np.ndarray,
