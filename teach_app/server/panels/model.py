@@ -30,11 +30,12 @@ class ModelPanel:
         self.modeling = modeling = app.modeling
         gui = app.server.gui
         with gui.add_folder("Model", order=3):
-            self.by_bic = gui.add_checkbox("Choose states by BIC", modeling.by_bic,
-                                           hint="Pick the number of states K with the lowest BIC (1 to 12).")
+            self.by_bic = gui.add_checkbox("Choose states automatically", modeling.by_bic,
+                                           hint="The smallest number of states K (1 to 12) whose model reproduces "
+                                                "every demonstration from its start to rest at its end.")
             self.states = gui.add_slider("States", min=1, max=max(CANDIDATES), step=1,
                                          initial_value=modeling.n_states, disabled=modeling.by_bic,
-                                         hint="K when 'Choose states by BIC' is off.")
+                                         hint="K when 'Choose states automatically' is off.")
             self.orientation = gui.add_checkbox("Learn orientation", modeling.orientation,
                                                 hint="Also learn the hand's orientation (e.g. the racket's face).")
             self.fit = gui.add_button("Fit model", hint="Fit again now (fits also run by themselves).")
@@ -90,7 +91,7 @@ class ModelPanel:
         self.bar.visible = True
         self.bar.value = float(100.0 * info.get("fraction", 0.0))
         if "K" in info:
-            what = "choosing K by BIC" if info.get("phase") == "bic" else "fitting"
+            what = "choosing K" if info.get("phase") == "bic" else "fitting"
             self.status.content = (f"Learning in frame **{markdown_text(str(info.get('frame')))}**: {what}, K = {info['K']}, "
                                    f"EM iteration {info.get('iteration', 0)}")
 
