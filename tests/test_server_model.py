@@ -9,6 +9,7 @@ import signal
 import numpy as np
 import pytest
 
+from teach_app.model.analysis import exit_probabilities
 from teach_app.poses import matrix_to_quat, quat_multiply
 from teach_app.session import load_session
 from teach_app.testing import HeadlessClient, running_app
@@ -84,7 +85,7 @@ def test_the_model_appears_without_a_click(taught):
         assert f'data-states="{k}"' in graph
         drawn = sorted((int(i), int(j)) for i, j in re.findall(r'class="transition" data-from="(\d+)" data-to="(\d+)"',
                                                               graph))
-        exits = result.trans / (1.0 - np.diag(result.trans))[:, None]
+        exits = exit_probabilities(result.trans)  # a_ij / (1 - a_ii), zero on the diagonal
         assert drawn == [(i, j) for i in range(k) for j in range(k) if i != j and exits[i, j] > 0.1]
         assert k == 1 or drawn  # the chain is drawn, not only self-loops
         # The curve is the criterion's: every K scored, up to the one chosen (the search stops there).

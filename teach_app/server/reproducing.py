@@ -296,7 +296,7 @@ class Reproducing:
             item.push(k, push)
         self._draw(i, dmp=False)
         if item.n != n:
-            self._emit("list")  # the time slider's range follows the new length
+            self._listeners.emit(PlaybackEvent.LIST)  # the time slider's range follows the new length
 
     def _show(self, item: Played, k: int) -> None:
         """Step ``k`` of ``item`` on the robot, solving its IK if needed."""
