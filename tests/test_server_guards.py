@@ -132,7 +132,7 @@ def test_values_the_page_did_not_offer_are_refused(app):
         raw("Record drags", {"value": "yes"})               # a checkbox takes a bool
         raw("Session name", {"value": "x" * 20_000})        # bounded text
         raw("Model frame", {"value": "/etc/passwd"})        # a dropdown takes its options
-        client.set("Choose states automatically", False)
+        client.set("Choose states by BIC", False)
         client.wait_for(lambda c: not c.find_gui("States")["disabled"], 5.0)
         raw("States", {"value": 10**6})                     # out of the slider's range
         raw("States", {"value": float("nan")})

@@ -103,7 +103,7 @@ def test_with_bic_off_the_slider_k_is_used(taught):
     app = taught
     with HeadlessClient(app.url) as client:
         client.wait_for(lambda c: GAUSSIANS in c.nodes and app.modeling.final, 30.0)
-        client.set("Choose states automatically", False)
+        client.set("Choose states by BIC", False)
         client.set("States", 3)
         client.wait_for(lambda c: _n_instances(c) == 3 and app.modeling.final, 30.0)
         result = app.modeling.results["ball"]
@@ -115,7 +115,7 @@ def test_with_bic_off_the_slider_k_is_used(taught):
         client.click("Fit model")
         client.wait_for(lambda c: app.modeling._job > job and app.modeling.final, 30.0)
         assert app.modeling.results["ball"].n_states == 3
-        client.set("Choose states automatically", True)
+        client.set("Choose states by BIC", True)
         client.wait_for(lambda c: app.modeling.final
                         and app.modeling.results["ball"].settings["chosen_by"] == "reproduction", 30.0)
 

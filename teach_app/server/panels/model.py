@@ -30,12 +30,15 @@ class ModelPanel:
         self.modeling = modeling = app.modeling
         gui = app.server.gui
         with gui.add_folder("Model", order=3):
-            self.by_bic = gui.add_checkbox("Choose states automatically", modeling.by_bic,
-                                           hint="The smallest number of states K (1 to 12) whose model reproduces "
-                                                "every demonstration from its start to rest at its end.")
+            # The label is the public contract's (scripts and checks set it by name); the criterion
+            # is the reproduction one by default, and the hint says so.
+            self.by_bic = gui.add_checkbox("Choose states by BIC", modeling.by_bic,
+                                           hint="Choose K (1 to 12) by the selection criterion: by default the "
+                                                "smallest K whose model reproduces every demonstration from its "
+                                                "start to rest at its end (teach-app fit --criterion bic: the paper's BIC).")
             self.states = gui.add_slider("States", min=1, max=max(CANDIDATES), step=1,
                                          initial_value=modeling.n_states, disabled=modeling.by_bic,
-                                         hint="K when 'Choose states automatically' is off.")
+                                         hint="K when 'Choose states by BIC' is off.")
             self.orientation = gui.add_checkbox("Learn orientation", modeling.orientation,
                                                 hint="Also learn the hand's orientation (e.g. the racket's face).")
             self.fit = gui.add_button("Fit model", hint="Fit again now (fits also run by themselves).")
