@@ -104,13 +104,13 @@ def generated_cases(n_demos: tuple[int, ...], seeds: tuple[int, ...], n_layouts:
 
 def session_case(n_layouts: int) -> Case:
     """The shipped feeding session: its 4 recorded demonstrations and the feeding scene's layouts."""
-    from teach_app import SESSIONS_DIR
+    from teach_app.resources import SHIPPED_SESSIONS_DIR, require
     from teach_app.experiments.feeding_scene import random_layout, waypoint_positions
     from teach_app.kinematics import load_rig
     from teach_app.session import load_session
     from teach_app.learning.training_data import frame_data, training_data
 
-    session = load_session(SESSIONS_DIR / "hoap3_feeding.h5")
+    session = load_session(require(SHIPPED_SESSIONS_DIR / "hoap3_feeding.h5"))
     data = {d.frame: d for d in training_data(session)}
     first = next(iter(data.values()))
     world = frame_data(session, "world", effector=first.effector)
