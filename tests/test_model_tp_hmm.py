@@ -231,3 +231,17 @@ def test_reproducer_with_a_tp_model_needs_the_frames():
     rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, start_offset=False, frames=frames,
                      controller="extended")
     assert rep.rollout(np.zeros(2), 10).x.shape == (11, 2)
+
+
+def test_kmeans_init_left_to_right_and_continuing_from_params():
+    framed, _ = framed_data(seed=12)
+    km = TPHMM(4, init="kmeans").fit(framed)
+    assert np.all(np.isfinite(km.means)) and np.isfinite(km.score(framed))
+    ltr = TPHMM(4, left_to_right=True).fit(framed)
+    assert np.all(np.tril(ltr.trans, -1) == 0) and np.all(np.triu(ltr.trans, 2) == 0)
+    before = ltr.score(framed)
+    more = TPHMM.from_params(ltr.priors, ltr.trans, ltr.means, ltr.covs, frame_names=ltr.frame_names,
+                             init="params", max_iter=3, tol=-np.inf).fit(framed)
+    assert more.n_iter_ == 3 and more.score(framed) >= before - 1e-6 * abs(before)
+    with pytest.raises(ValueError, match="n_states"):
+        TPHMM(0).fit(framed)
