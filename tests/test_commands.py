@@ -125,7 +125,7 @@ def test_the_command_line_is_built_without_the_heavy_libraries():
 
 
 def test_the_fit_criteria_on_the_command_line_are_the_models():
-    from teach_app.commands import FIT_CRITERIA
+    from teach_app.cli.commands import FIT_CRITERIA
     from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
     from teach_app.session import model_settings
 

@@ -2,7 +2,7 @@
 point -> a reproduction with its joint motion, kept in the session (docs/method.md 3).
 
 The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduce``
-(:func:`teach_app.commands.reproduce_session`) both take the same three steps:
+(:func:`teach_app.cli.commands.reproduce_session`) both take the same three steps:
 
 1. :func:`prepare` reads the session (the page holds its lock for this only): the models and
    their settings, checked; the effector; each model frame's landmark pose now

@@ -2,7 +2,7 @@
 
 ``teach-app`` alone is ``teach-app serve``: the teaching server on http://127.0.0.1:8080.
 ``fit``, ``reproduce`` and ``export`` work on session files without a browser
-(:mod:`teach_app.commands`).
+(:mod:`teach_app.cli.commands`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from teach_app import ROBOTS, __version__, limit_blas_threads
 from teach_app.resources import SHIPPED_SESSIONS_DIR, default_sessions_dir
-from teach_app.cli_checks import host_address, origin, port_number
+from teach_app.cli.checks import host_address, origin, port_number
 
 
 def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
     serve = sub.add_parser("serve", help="run the teaching server (the default)", epilog=_folders())
     _add_serve_arguments(serve)
-    from teach_app.commands import add_arguments
+    from teach_app.cli.commands import add_arguments
 
     add_arguments(sub)
     bench = sub.add_parser("bench", help="run a benchmark and print a table and JSON")
@@ -83,7 +83,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
         return experiments.run(args.name, args.args)
     if args.command in ("fit", "reproduce", "export"):
-        from teach_app import commands
+        from teach_app.cli import commands
 
         return commands.run(args)
     if args.command == "serve":

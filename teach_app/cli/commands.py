@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from teach_app.cli_checks import bounded_int, finite_float
+from teach_app.cli.checks import bounded_int, finite_float
 from teach_app.session.checks import MAX_REPRODUCTION_STEPS, MAX_STATES
 
 # The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 
 def __getattr__(name: str):
-    # ``teach_app.commands.fit_session`` is the fit's own function, imported when first asked
+    # ``teach_app.cli.commands.fit_session`` is the fit's own function, imported when first asked
     # for (it needs scipy; building the command line must not).
     if name == "fit_session":
         from teach_app.learning.fitting import fit_session
