@@ -193,17 +193,28 @@ def figure(panels: list, columns: int = 2, title: str = "") -> str:
 
 
 def line_chart_svg(x, y, *, title: str, xlabel: str, mark: float | None = None, width: int = 260,
-                   height: int = 140) -> str:
+                   height: int = 140, missing: dict[int, str] | None = None) -> str:
     """A small inline chart of ``y`` over ``x`` (the page's BIC and EM curves): non-finite
-    points left out, ``mark`` a dot at that x (e.g. the chosen K); ``data-points`` is ``len(x)``."""
+    points left out, ``mark`` a dot at that x (e.g. the chosen K); ``data-points`` is ``len(x)``.
+    ``missing`` maps x values that have no y (a K whose fit failed) to why: each is a red cross
+    on the axis (``<g class="missing" data-x=..>``) with the reason as its tooltip;
+    ``data-missing`` is their number."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    missing = {int(k): str(why) for k, why in (missing or {}).items()}
     panel = Panel(title, xlabel, width=width, height=height, margins=(46, 8, 22, 34))
     ok = np.isfinite(x) & np.isfinite(y)
     if ok.any():
         panel.line(x[ok], y[ok], PALETTE[0])
         if mark is not None and np.any(x[ok] == mark):
             panel.points([mark], [y[ok][x[ok] == mark][0]], "#e8590c", 3.5)
-    return panel.svg("chart", points=len(x))
+        if missing:  # on the lowest value, so they widen the x range but not the y range
+            panel.points(list(missing), [float(y[ok].min())] * len(missing), "#c92a2a", 3.0, "cross")
+    body = panel.render()
+    if missing and ok.any():
+        tips = "".join(f'<g class="missing" data-x="{k}"><title>{escape(f"{k}: {why}")}</title></g>'
+                       for k, why in sorted(missing.items()))
+        body += tips
+    return _inline(panel.width, panel.height, body, "chart", {"points": len(x), "missing": len(missing)})
 
 
 def to_hex(color: str | tuple[int, ...]) -> str:
@@ -265,10 +276,13 @@ def state_graph(priors: np.ndarray, trans: np.ndarray, groups: list[str] | None 
         if priors[i] > 0.01:
             u = np.array([np.cos(angle[i] + 0.9), np.sin(angle[i] + 0.9)])
             p0, p1 = pos[i] + u * (node + 22), pos[i] + u * (node + 3)
+            # The label just beyond the arrow's start, kept inside the picture (a 6-character label fits).
+            lx = float(np.clip(p0[0] + 8 * u[0], 20.0, size - 20.0))
+            ly = float(np.clip(p0[1] + 8 * u[1] + 4, 12.0, size - 3.0))
             out.append(f'<line class="prior" data-state="{i}" x1="{_num(p0[0])}" y1="{_num(p0[1])}" '
                        f'x2="{_num(p1[0])}" y2="{_num(p1[1])}" stroke="#1c7ed6" '
                        f'stroke-width="{_num(0.5 + 3 * priors[i])}" marker-end="url(#arrow)"/>'
-                       f'<text x="{_num(p0[0] + 8 * u[0])}" y="{_num(p0[1] + 8 * u[1] + 4)}" text-anchor="middle" '
+                       f'<text class="prior-label" x="{_num(lx)}" y="{_num(ly)}" text-anchor="middle" '
                        f'font-size="10" fill="#1c7ed6" {FONT}>π={priors[i]:.2f}</text>')
     for i in range(k):
         on = i == active

@@ -147,24 +147,43 @@ def test_two_tabs_one_recording_at_a_time(app):
 
 
 def test_demonstrations_panel_rename_disable_delete_replay(app):
+    from teach_app.server.panels.demonstrations import entry_label
+
     with HeadlessClient(app.url) as client:
         for offset in ([0.0, 0.12, 0.0], [0.0, -0.12, 0.05]):
             client.drag(GIZMO, _path(client, GIZMO, offset, n=11))
         client.wait_for(lambda c: "/demos/1" in c.nodes, 10.0)
-        client.wait_for(lambda c: c.find_gui("Name", within="2. demo 2") is not None, 5.0)
-        client.set("Name", "backhand", within="2. demo 2")
-        client.wait_for(lambda c: c.find_gui("Enabled", within="2. backhand") is not None, 5.0)
-        assert app.session.demonstrations[1].name == "backhand"  # and the panel shows the new name
-        client.set("Enabled", False, within="1. demo 1")
+        first, second = app.session.demonstrations
+        # The collapsed entry says what it is: name, duration and samples.
+        label = entry_label(1, second)
+        assert label.startswith("2. demo 2 · ") and f"{second.t[-1]:.2f} s" in label \
+            and f"{second.n_samples} samples" in label
+        client.wait_for(lambda c: c.find_gui("Name", within=label) is not None, 5.0)
+        client.set("Name", "backhand", within=label)
+        client.wait_for(lambda c: c.find_gui("Enabled", within="2. backhand · " + label.split(" · ", 1)[1])
+                        is not None, 5.0)
+        assert second.name == "backhand"  # and the panel shows the new name
+        client.set("Enabled", False, within=entry_label(0, first))
         client.wait_for(lambda c: not app.session.demonstrations[0].enabled, 5.0)
         assert not app.session.demonstrations[0].enabled and app.session.dirty
-        first = app.session.demonstrations[0]
         app.replay_demonstration(0, wait=True, speed=4.0)
         assert np.allclose([app.q[j] for j in app.rig.joint_names],
                            [first.joints[j][-1] for j in app.rig.joint_names])
-        client.click("Delete", within="1. demo 1")
+        # Replay never looks like Delete: Delete is red, Replay never is.
+        replay = client.find_gui("Replay", within=entry_label(0, first))
+        delete = client.find_gui("Delete", within=entry_label(0, first))
+        assert delete["color"] == "red" and replay["color"] != "red" and delete["_icon_html"] != replay["_icon_html"]
+        client.click("Delete", within=entry_label(0, first))
         client.wait_for(lambda c: "/demos/1" not in c.nodes, 5.0)
-    assert [d.name for d in app.session.demonstrations] == ["backhand"]
+        assert [d.name for d in app.session.demonstrations] == ["backhand"]
+        # Undo puts the same demonstration back where it was.
+        client.wait_for(lambda c: c.find_gui("Undo delete (demo 1)")["visible"], 5.0)
+        client.click("Undo delete (demo 1)")
+        client.wait_for(lambda c: "/demos/1" in c.nodes, 5.0)
+        assert app.session.demonstrations == [first, second] and app.undoable is None
+        client.wait_for(lambda c: not c.find_gui("Undo delete (demo 1)")["visible"], 5.0)
+        assert not app.session.dirty  # the undo is autosaved like the delete
+    assert load_session(app.store.file_of(app.session)).demonstrations[0].uid == first.uid
 
 
 def test_switching_robot_with_unsaved_changes_asks_first(app):

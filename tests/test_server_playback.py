@@ -23,6 +23,9 @@ GIZMO = "/gizmos/wam/racket"
 @pytest.fixture(scope="module")
 def taught(tmp_path_factory):
     with running_app(robot="wam", new=True, sessions_dir=tmp_path_factory.mktemp("playback")) as app:
+        # Position only at first (the WAM's default learns the orientation too): the tests below
+        # check the hand's path; test_an_orientation_model_reproduces_poses turns it on.
+        app.modeling.set_k(orientation=False)
         teach(app, turn=0.5)  # the racket turns as it reaches (used once the orientation is learned)
         assert app.modeling.wait(30.0) and app.modeling.results["ball"].ok
         yield app

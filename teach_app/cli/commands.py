@@ -84,17 +84,27 @@ def export_session(session: Session, out_dir: str | Path, *, fmt: str = "csv") -
 
 # -- the command line ---------------------------------------------------------------------------
 
+def _states(text: str) -> int | str:
+    """``--states``: "bic", or a whole number of states from 1 to ``MAX_STATES``."""
+    if text.strip().lower() == "bic":
+        return "bic"
+    return bounded_int(1, MAX_STATES, "the number of states (or bic)")(text)
+
+
 def add_arguments(sub) -> None:
     """The ``fit``, ``reproduce`` and ``export`` sub-commands of ``teach-app``."""
     fit = sub.add_parser("fit", help="learn one HMM per landmark frame of a session file")
     fit.add_argument("session", help="session file (.h5)")
-    fit.add_argument("--states", type=bounded_int(1, MAX_STATES, "the number of states"), default=None,
-                     help="number of states K (default: chosen over 1..12 by --criterion)")
+    fit.add_argument("--states", type=_states, default=None, metavar="K|bic",
+                     help=f"number of states K (1 to {MAX_STATES}), or bic to choose K over 1..12 by --criterion "
+                          "(default: the robot's [learning] in its rig.toml, as the page: chosen)")
     fit.add_argument("--criterion", default=None, choices=FIT_CRITERIA,
                      help="how K is chosen: reproduction (default: the smallest K that reproduces every "
                           "demonstration), bic (the paper's), bic-effective, bic-resampled, heldout, "
                           "heldout-reproduction")
-    fit.add_argument("--orientation", action="store_true", help="also learn the hand's orientation")
+    fit.add_argument("--orientation", action=argparse.BooleanOptionalAction, default=None,
+                     help="also learn the hand's orientation (default: the robot's [learning] in its rig.toml, "
+                          "as the page: yes for the WAM's racket, no for HOAP-3)")
     fit.add_argument("--out", default=None, help="save the session with its models here (may be the same file)")
     rep = sub.add_parser("reproduce", help="reproduce a session's motion from a start point, with IK")
     rep.add_argument("session", help="session file (.h5) with models (see `teach-app fit`)")
@@ -120,8 +130,12 @@ def run(args: argparse.Namespace) -> int:
         session = load_session(args.session)
         if args.command == "fit":
             from teach_app.learning.fitting import fit_session
+            from teach_app.robot.config import load_rig_config
 
-            results = fit_session(session, n_states=args.states, orientation=args.orientation,
+            # Unless told, the robot's defaults: the page starts a session without models with them too.
+            defaults = load_rig_config(session.robot).learning
+            states = defaults.n_states if args.states is None else None if args.states == "bic" else args.states
+            results = fit_session(session, n_states=states, orientation=args.orientation,
                                   **({} if args.criterion is None else {"criterion": args.criterion}))
             for frame, r in results.items():
                 if r.ok:

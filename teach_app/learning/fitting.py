@@ -160,11 +160,16 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
 
 
 def fit_session(session: Session, *, n_states: int | None = None, candidates: Iterable[int] = CANDIDATES,
-                orientation: bool = False, **hmm_options: Any) -> dict[str, FitResult]:
+                orientation: bool | None = None, **hmm_options: Any) -> dict[str, FitResult]:
     """Fit every frame of ``session``'s enabled demonstrations (:func:`fit_frames`) and make
     ``session.models`` the models that could be fitted (:func:`store_results`, as the teaching
     page does: a frame that is gone or whose fit failed loses its old model); returns
-    ``{frame: FitResult}`` (failed ones say why)."""
+    ``{frame: FitResult}`` (failed ones say why). ``orientation`` None: as the robot's rig.toml
+    says (its ``[learning]``, the page's default too: the WAM's racket learns it)."""
+    if orientation is None:
+        from teach_app.robot.config import load_rig_config
+
+        orientation = load_rig_config(session.robot).learning.orientation
     results = fit_frames(session, n_states=n_states, candidates=candidates, orientation=orientation, **hmm_options)
     store_results(session, results)
     return results

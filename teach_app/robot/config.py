@@ -100,6 +100,36 @@ class Landmark:
 
 
 @dataclass(frozen=True)
+class LearningDefaults:
+    """How a robot's demonstrations are learned unless the person says otherwise (the page's
+    Model panel on a session without models, and ``teach-app fit`` without flags): the
+    ``[learning]`` table of rig.toml.
+
+    ``orientation``: also learn the effector's orientation (the WAM's racket face);
+    ``n_states``: a fixed number of states K, or None to choose K by BIC.
+    """
+
+    orientation: bool = False
+    n_states: int | None = None
+
+    @property
+    def by_bic(self) -> bool:
+        return self.n_states is None
+
+
+def _learning(table: Any, where: str) -> LearningDefaults:
+    if not isinstance(table, dict) or set(table) - {"orientation", "states"}:
+        raise RigConfigError(f"{where}: [learning] takes orientation = true/false and states = \"bic\" or a number")
+    orientation = table.get("orientation", False)
+    states = table.get("states", "bic")
+    if not isinstance(orientation, bool):
+        raise RigConfigError(f"{where}: learning.orientation must be true or false, not {orientation!r}")
+    if states != "bic" and (isinstance(states, bool) or not isinstance(states, int) or states < 1):
+        raise RigConfigError(f"{where}: learning.states must be \"bic\" or a number of states >= 1, not {states!r}")
+    return LearningDefaults(orientation, None if states == "bic" else int(states))
+
+
+@dataclass(frozen=True)
 class RigConfig:
     """The parsed rig.toml of one robot (see the module docstring for frames and units)."""
 
@@ -114,6 +144,7 @@ class RigConfig:
     landmarks: dict[str, Landmark]
     companions: dict[str, Companion]
     world: str = ""
+    learning: LearningDefaults = field(default_factory=LearningDefaults)
 
 
 def _pose(table: dict[str, Any], where: str) -> np.ndarray:
@@ -230,4 +261,5 @@ def load_rig_config(name: str, robots_dir: Path = ROBOTS_DIR) -> RigConfig:
             raise RigConfigError(f"{path}: prop {prop.name!r} follows unknown landmark {prop.landmark!r}")
     return RigConfig(name=str(data.get("name", name)), urdf_path=urdf_path, base_pose=_pose(data.get("base", {}), "base"),
                      joint_names=joint_names, joint_limits=joint_limits, ready_q=ready_q, effectors=effectors,
-                     props=props, landmarks=landmarks, companions=companions, world=str(data.get("world", "")))
+                     props=props, landmarks=landmarks, companions=companions, world=str(data.get("world", "")),
+                     learning=_learning(data.get("learning", {}), str(path)))

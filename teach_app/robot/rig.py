@@ -274,6 +274,7 @@ class Rig:
             if not near:
                 far.append((effector, position, axis))
         step, best_cost, last_cost, best_q = 1.0, np.inf, np.inf, None
+        begin = robot.state.q[self._ik_idx].copy()
         done = 0
         for done in range(1, n_iter + 1):
             robot.update_kinematics()
@@ -295,7 +296,14 @@ class Rig:
                     if not reached:
                         remaining.append((effector, position, axis))
                 far = remaining
-            dq = solver.solve(True)
+            try:
+                dq = solver.solve(True)
+            except RuntimeError:
+                # placo's QP can fail (a NaN solution) at a degenerate configuration, e.g. a
+                # restart seed at a singularity: this attempt ends where it began, best effort.
+                robot.state.q[self._ik_idx] = begin
+                robot.update_kinematics()
+                break
             if not far and np.abs(dq).max() < self.tolerance:
                 break
         if far and best_q is not None:

@@ -33,11 +33,12 @@ from teach_app.robot import Rig, load_rig
 from teach_app.server.demonstrating import Demonstrating
 from teach_app.server.drags import EventWorker, GizmoEvent
 from teach_app.server.guards import protect
+from teach_app.server.gizmo_layout import GizmoLayout
 from teach_app.server.modeling import Modeling
 from teach_app.server.panels import default_panels
 from teach_app.server.reproducing import Reproducing
 from teach_app.server.scene import RigScene, build_scene, draw_demonstrations, frame_camera, set_pose
-from teach_app.server.store import SessionStore
+from teach_app.server.store import SaveConflict, SessionStore
 from teach_app.session import MAX_UPLOAD_BYTES, Session, SessionError
 
 
@@ -77,6 +78,10 @@ class TeachingServer:
         self._listeners: list[Callable[[], None]] = []
         self._extra_gizmos: dict[str, Callable[[GizmoEvent], None]] = {}
         self._rigs: dict[str, Rig] = {}
+        # robot -> the session to show when the person comes back to that robot: the one left
+        # (nothing unsaved), or the file of one whose unsaved changes were discarded.
+        self._returns: dict[str, Session | Path] = {}
+        self._deleted: list[tuple[int, int, Any]] = []  # (id of the session, index, demonstration)
         self.status = "Drag the gizmo at the robot's hand to demonstrate."
         self.rig: Rig | None = None
         self.scene: RigScene | None = None
@@ -105,6 +110,7 @@ class TeachingServer:
             lambda client: self._worker.call(lambda: self.demonstrating.release_client(client.client_id)))
         self.modeling = Modeling(self, self._lock)
         self.reproducing = Reproducing(self, self._lock)
+        self.gizmos = GizmoLayout(self)  # after the player: it lays out the start gizmo too
         self.panels = [cls(self) for cls in default_panels()]
         self._open(opened)
 
@@ -195,6 +201,8 @@ class TeachingServer:
         with self._lock:
             rig = self.rig_for(session.robot)
             self.demonstrating.reset()
+            if session is not self.session:
+                self._deleted.clear()  # Undo brings back only the shown session's demonstrations
             self.session = session
             rig.reset(rig.ready_q)
             self.q = rig.q
@@ -254,6 +262,15 @@ class TeachingServer:
             for name, handle in self.scene.landmark_gizmos.items():
                 set_pose(handle, self.landmark_matrix(name))
 
+    def reset_view(self, client: viser.ClientHandle | None = None) -> None:
+        """Point ``client``'s camera (default: every tab's, and the initial one) at the robot
+        as when the page opened."""
+        with self._lock:
+            rig = self.rig
+        targets = [client] if client is not None else [self.server, *self.server.get_clients().values()]
+        for target in targets:
+            frame_camera(target, rig)
+
     def show_joints(self, q: dict[str, float], *, snap: bool = True) -> None:
         """Put the robot at joint angles ``q`` (the IK continues from there); ``snap`` moves
         the effector gizmos to the reached poses."""
@@ -266,7 +283,9 @@ class TeachingServer:
                 self.snap_gizmos()
 
     def select_robot(self, robot: str, *, discard: bool = False) -> bool:
-        """Switch to ``robot`` with its own (example or empty) session.
+        """Switch to ``robot`` and its own session: the one shown when the person left that
+        robot (reloaded from its file if its unsaved changes were discarded), else the robot's
+        example (or an empty session with ``new``). The scene and the panels show only it.
 
         Returns False, changing nothing, when the current session has unsaved changes and
         ``discard`` is False (the page then asks the user).
@@ -276,17 +295,65 @@ class TeachingServer:
         with self._lock:
             if robot == self.robot:
                 return True
-            if self.session is not None and self.session.dirty and not discard:
+            if self.unsaved and not discard:
                 return False
-            session = self.store.initial(robot, new=self.new)
-            self._open(session)
-        self.notify(f"Switched to {robot}.")
+            self._leave(robot, discard=discard)
+            self._open(self._session_for(robot))
+        self.notify(f"Switched to {robot}: session {self.session_name or '(not saved yet)'}.")
         return True
+
+    def _leave(self, robot: str, *, discard: bool) -> None:
+        """Remember the current session for when the person comes back to its robot, before
+        showing a session of ``robot`` (lock held)."""
+        session = self.session
+        if session is None or session.robot == robot:
+            return
+        if discard and session.dirty:
+            own = self.store.file_of(session)
+            if own is None:
+                self._returns.pop(session.robot, None)
+            else:
+                self._returns[session.robot] = own
+        else:
+            self._returns[session.robot] = session
+
+    def _session_for(self, robot: str) -> Session:
+        back = self._returns.pop(robot, None)
+        if isinstance(back, Session):
+            return back
+        if isinstance(back, Path):
+            try:
+                return self.store.load(back)
+            except SessionError as exc:
+                print(f"teach-app: could not reopen {back}: {exc}")
+        return self.store.initial(robot, new=self.new)
+
+    @property
+    def unsaved(self) -> bool:
+        """True when the session holds changes that no save or autosave has stored: the one
+        truth the Session panel and every "unsaved changes" question show."""
+        with self._lock:
+            return self.session is not None and self.session.dirty
+
+    @property
+    def session_name(self) -> str:
+        """The session's own name (its file's, without .h5; "" before it has one)."""
+        with self._lock:
+            return "" if self.session is None else self.store.name_of(self.session)
+
+    def session_changed(self) -> None:
+        """The session changed without a user action on it (a fit stored its models, a
+        reproduction was added): autosave it when it has its own file, and refresh the panels
+        so that they all show the same unsaved state."""
+        with self._lock:
+            if self.session is not None and self.session.dirty and self.store.file_of(self.session) is not None:
+                self.autosave()
+        self._changed()
 
     def new_session(self, *, discard: bool = False) -> bool:
         """Start an empty session for the current robot (False if unsaved changes, unless ``discard``)."""
         with self._lock:
-            if self.session is not None and self.session.dirty and not discard:
+            if self.unsaved and not discard:
                 return False
             self._open(self.store.new(self.robot))
         self.notify("New empty session.")
@@ -331,11 +398,35 @@ class TeachingServer:
         self.changed()
 
     def delete_demonstration(self, i: int) -> None:
+        """Delete demonstration ``i`` (at once, autosaved); :meth:`undo_delete` brings it back."""
         with self._lock:
-            demo = self.session.remove_demonstration(i)
+            index = self.session._index(i)
+            demo = self.session.remove_demonstration(index)
+            self._deleted.append((id(self.session), index, demo))
             draw_demonstrations(self.server, self.scene, self.session.demonstrations)
             self.autosave()
-        self.notify(f"Deleted {demo.name}.")
+        self.notify(f"Deleted {demo.name}: Undo delete (Demonstrations panel) brings it back.")
+
+    @property
+    def undoable(self) -> str | None:
+        """The name of the demonstration :meth:`undo_delete` would bring back (None: nothing)."""
+        with self._lock:
+            last = self._deleted[-1] if self._deleted else None
+            return last[2].name if last is not None and last[0] == id(self.session) else None
+
+    def undo_delete(self) -> bool:
+        """Put the last deleted demonstration of this session back where it was (the same
+        demonstration: data, name, id); False when there is none."""
+        with self._lock:
+            if self.undoable is None:
+                return False
+            _, index, demo = self._deleted.pop()
+            demos = self.session.demonstrations
+            demos.insert(min(index, len(demos)), demo)
+            draw_demonstrations(self.server, self.scene, demos)
+            self.autosave()
+        self.notify(f"Restored {demo.name}.")
+        return True
 
     def replay_demonstration(self, i: int, *, wait: bool = False, speed: float = 1.0) -> None:
         """Play demonstration ``i``'s joint angles on the robot in real time (``speed`` x)."""
@@ -348,12 +439,22 @@ class TeachingServer:
         except (SessionError, OSError) as exc:
             self.notify(f"Autosave failed: {exc}", error=True)
 
-    def save_session(self, name: str | None = None) -> Path:
-        """Save atomically to ``sessions_dir/<name>.h5`` (default: the current file's name)."""
+    def save_session(self, name: str | None = None, *, replace: bool = False) -> Path:
+        """Save atomically to ``sessions_dir/<name>.h5`` (default: the session's own file).
+
+        Raises :class:`~teach_app.server.store.SaveConflict` (a ``ValueError``; nothing is
+        written) when that file holds another session -- another robot's, or another session
+        of this robot -- unless ``replace`` (the page asks first); ``ValueError`` for a bad name.
+        """
         with self._lock:
-            path = self.store.save(self.session, name)
+            path = self.store.save(self.session, name, replace=replace)
         self.notify(f"Saved {path.name}.")
         return path
+
+    def save_conflict(self, name: str | None = None) -> SaveConflict | None:
+        """Why saving as ``name`` would need the person's yes (None: it would not)."""
+        with self._lock:
+            return self.store.conflict(self.session, self.store.target(self.session, name))
 
     def session_bytes(self) -> bytes:
         """The session as .h5 file bytes (what "Download session" sends)."""
@@ -366,7 +467,8 @@ class TeachingServer:
     def load_session_bytes(self, data: bytes, filename: str = "upload.h5", *, client_id: int | None = None,
                            discard: bool = True) -> bool:
         """Open an uploaded session; a bad file leaves the current one untouched and shows why."""
-        return self._replace_session(lambda: self.store.from_bytes(data), f"load {filename}", client_id, discard)
+        return self._replace_session(lambda: self.store.from_bytes(data, filename), f"load {filename}", client_id,
+                                     discard)
 
     def open_session(self, name_or_path: str | Path, *, discard: bool = True, client_id: int | None = None) -> bool:
         """Open a saved session (a name in the sessions folder, or a path)."""
@@ -386,8 +488,10 @@ class TeachingServer:
             self.notify(f"Could not {what}: {exc}", client_id=client_id, error=True)
             return False
         with self._lock:
-            if self.session is not None and self.session.dirty and not discard:
+            if self.unsaved and not discard:
                 return False
+            self._leave(session.robot, discard=discard)
+            self._returns.pop(session.robot, None)
             self._open(session)
         self.notify(f"Done: {what} ({len(session.demonstrations)} demonstrations).")
         return True

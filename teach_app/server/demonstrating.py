@@ -26,6 +26,12 @@ if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
 
+def hand_travel(poses: dict[str, np.ndarray]) -> float:
+    """How far the hand got from where it started (m): the largest distance of any effector's
+    position from its first one, over ``poses`` effector -> ``(T, 7)``."""
+    return max((float(np.max(np.linalg.norm(p[:, :3] - p[0, :3], axis=1))) for p in poses.values()), default=0.0)
+
+
 class Demonstrating:
     """The drags of the app's effector and landmark gizmos (see the module docstring).
 
@@ -180,6 +186,14 @@ class Demonstrating:
             recording = recorder.finish()
         except RecordingError as exc:
             app.notify(str(exc), client_id=client_id)
+            return None
+        moved = hand_travel(recording.poses)
+        if moved < recorder.min_travel and not self.modeling.orientation:
+            # A grab of a rotation ring: the hand turned in place. Without the orientation
+            # learned it would be a demonstration of standing still.
+            self.notify(f"Drag not recorded: the hand turned but did not move ({moved * 1000:.1f} mm). Only the "
+                        "hand's path is learned now: drag the gizmo's arrows or centre, not its rings (or turn "
+                        "on 'Learn orientation' in the Model panel).", client_id=client_id, error=True)
             return None
         self.last_recording = recording
         try:

@@ -6,7 +6,13 @@ learner (a spawn process, so drags keep their latency); a newer submission super
 running fit. Results come back on the learner's thread and are handed to this module's own
 worker, which stores them (``session.set_model``) and draws them; nothing here runs in a viser
 callback. The highlight of the active state (asked for by the player thread) runs on that
-worker too, so the ellipsoid nodes are only ever replaced and changed there. A session opened with models that match its demonstrations shows them without a fit.
+worker too, so the ellipsoid nodes are only ever replaced and changed there.
+
+Opening a session shows what was saved: its stored models, and their way of choosing K (by
+BIC or fixed), their K and whether they learned the orientation become the panel's settings,
+so nothing is refitted until the person changes a setting or the demonstrations. A session
+without models starts from the robot's defaults (the ``[learning]`` table of its rig.toml,
+the same ``teach-app fit`` uses). The previous session's ellipsoids go at once.
 
 Lock order: the app lock may be held while submitting (which takes the learner's lock); the
 learner's callbacks only queue work, so they never wait for the app lock.
@@ -23,7 +29,8 @@ import numpy as np
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
 from teach_app.model import CANDIDATES
-from teach_app.model.selection import DEFAULT_CRITERION
+from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
+from teach_app.robot.config import load_rig_config
 from teach_app.server.drags import EventWorker
 from teach_app.server.events import Listeners, ModelEvent
 from teach_app.server.guards import markdown_text
@@ -64,7 +71,9 @@ class Modeling:
         self.progress: dict[str, Any] | None = None
         self.message = "No model yet: record demonstrations."
         self.active_state: int | None = None
+        self.candidates: tuple[int, ...] = CANDIDATES
         self._learner: Learner | None = None
+        self._session_id: int | None = None  # id() of the session whose settings are adopted
         self._key: tuple | None = None
         self._job = 0
         self._listeners: Listeners[ModelEvent] = Listeners()
@@ -86,18 +95,17 @@ class Modeling:
             session = app.session
             if session is None:
                 return None
+            if id(session) != self._session_id:
+                self._open(session)
             key = self._data_key()
             if not force and key == self._key:
                 return None
-            previous, self._key = self._key, key
+            self._key = key
             if not session.enabled_demonstrations():
                 self._show({}, final=True, message="No model yet: record demonstrations (or enable some).")
                 return None
-            opened = previous is None or previous[0] != id(session)
-            if not force and opened and self._adopt_stored():  # a session just opened
-                return None
             settings: dict[str, Any] = {"n_states": None if self.by_bic else int(self.n_states),
-                                        "candidates": list(CANDIDATES), "orientation": self.orientation,
+                                        "candidates": list(self.candidates), "orientation": self.orientation,
                                         "criterion": self.criterion, **self.hmm_options}
             shown = next((r for r in self.results.values() if r.ok), None)
             if self.by_bic and shown is not None:
@@ -166,27 +174,59 @@ class Modeling:
     def _data_key(self) -> tuple:
         session = self.app.session
         demos = tuple((d.uid, d.n_samples) for d in session.enabled_demonstrations())
-        return (id(session), demos, self.by_bic, None if self.by_bic else self.n_states, self.orientation,
-                self.criterion)
+        return (id(session), demos, self.by_bic, self.candidates if self.by_bic else self.n_states,
+                self.orientation, self.criterion)
 
-    def _adopt_stored(self) -> bool:
-        """Show the session's stored models if they were fitted on exactly these demonstrations."""
-        session = self.app.session
+    def _open(self, session: Any) -> None:
+        """A session was opened (app lock held): the previous one's models go; the stored
+        models' settings (else the robot's defaults) become the settings; stored models fitted
+        on exactly the enabled demonstrations are shown as they are, without a fit."""
+        self._session_id = id(session)
+        if self._learner is not None:
+            self._learner.cancel()  # the previous session's fit: never stored in this one
+        self.progress = None
+        stored = self._stored(session)
+        first = next(iter(stored.values()), None)
+        chosen = first.settings.get("chosen_by") if first is not None else None
+        if first is not None and (chosen == "fixed" or chosen in CRITERIA):
+            self.by_bic = chosen != "fixed"  # K chosen (by the stored criterion) or fixed
+            self.criterion = chosen if self.by_bic else DEFAULT_CRITERION
+            self.n_states = int(first.n_states)
+            self.orientation = bool(first.settings.get("orientation"))
+            ks = first.settings.get("candidates")
+            if self.by_bic and isinstance(ks, list) and ks and all(
+                    isinstance(k, int) and 1 <= k <= max(CANDIDATES) for k in ks):
+                self.candidates = tuple(sorted(set(ks)))
+            else:
+                self.candidates = CANDIDATES
+        else:
+            defaults = load_rig_config(session.robot).learning
+            self.by_bic, self.orientation, self.candidates = defaults.by_bic, defaults.orientation, CANDIDATES
+            self.criterion = DEFAULT_CRITERION
+            if defaults.n_states is not None:
+                self.n_states = min(defaults.n_states, max(CANDIDATES))
         names = [d.name for d in session.enabled_demonstrations()]
         frames = session_frames(session)
-        if not frames or any(f not in session.models for f in frames):
-            return False
-        results = {f: FitResult.from_record(f, session.models[f]) for f in frames}
-        for r in results.values():
-            chosen = r.settings.get("chosen_by")
-            if r.settings.get("demonstrations") != names or (chosen not in (None, "fixed")) != self.by_bic \
-                    or (self.by_bic and chosen != self.criterion) or (not self.by_bic and r.n_states != self.n_states):
-                return False
-        # A stored model keeps its own choice of orientation (the checkbox follows it).
-        self.orientation = any(bool(r.settings.get("orientation")) for r in results.values())
-        self._key = self._data_key()
-        self._show(results, final=True, message=self._describe(results))
-        return True
+        adopted = bool(names and frames and set(frames) == set(stored) and all(
+            r.settings.get("demonstrations") == names for r in stored.values()))
+        shown = {f: stored[f] for f in frames} if adopted else {}
+        self._key = self._data_key() if adopted else None
+        message = self._describe(shown) if adopted else (
+            "Learning the opened session's demonstrations..." if names else "No model yet: record demonstrations.")
+        # The drawing goes to the modeling worker (the only thread that touches the ellipsoid
+        # nodes); what the app and wait() read is set now.
+        self.results = dict(shown)
+        with self._done:
+            self.final = adopted
+        self._worker.call(lambda: self._show(shown, final=adopted or not names, message=message))
+
+    @staticmethod
+    def _stored(session: Any) -> dict[str, FitResult]:
+        """The session's stored models as fit results ({} when one of them cannot be read)."""
+        try:
+            return {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
+        except (TypeError, ValueError, KeyError, AttributeError):
+            return {}
 
     def _on_app_change(self) -> None:
         if self.app.session is None or self.app.rig is None:
@@ -202,13 +242,17 @@ class Modeling:
         self._worker.call(lambda: self._deliver(job, results))
 
     def _deliver(self, job: int, results: dict[str, FitResult]) -> None:
-        if job != self._job:
-            return
         provisional = any(r.provisional for r in results.values())
-        if not provisional:
-            with self._lock:
+        # Under the app lock: a newer fit (submitted under it) can neither be overtaken by this
+        # older job's results nor have its "not final yet" overwritten by them.
+        with self._lock:
+            if job != self._job:
+                return
+            if not provisional:
                 store_results(self.app.session, results)
-        self._show(results, final=not provisional, message=self._describe(results))
+            self._show(results, final=not provisional, message=self._describe(results))
+        if not provisional:
+            self.app.session_changed()  # autosaved with its file; every panel shows the same state
 
     def _describe(self, results: dict[str, FitResult]) -> str:
         """Markdown for the panel; names, errors and notes (they quote demonstration names and
@@ -230,6 +274,9 @@ class Modeling:
         self.results = dict(results)
         self.message = message
         self.active_state = None
+        shown = next((r for r in results.values() if r.ok), None)
+        if final and shown is not None and self.by_bic:
+            self.n_states = int(shown.n_states)  # the "States" slider shows the K in use
         self._draw()
         if final:
             self.progress = None

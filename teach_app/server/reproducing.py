@@ -35,6 +35,7 @@ from teach_app.learning.reproduction import Played
 from teach_app.robot import Rig, load_rig
 from teach_app.server.drags import GizmoEvent, Phase
 from teach_app.server.events import Listeners, PlaybackEvent
+from teach_app.server.gizmo_layout import apart
 from teach_app.server.scene import ReproductionLines, add_start_gizmo
 from teach_app.session import SessionError
 
@@ -158,6 +159,7 @@ class Reproducing:
         self._listeners.emit(PlaybackEvent.LIST)
         if play:
             self.play(i, from_start=True)
+        app.session_changed()  # after play(): whoever saw the line drawn may wait for the playback
         return i
 
     def play(self, i: int | None = None, *, from_start: bool = False) -> None:
@@ -298,12 +300,22 @@ class Reproducing:
         if item.n != n:
             self._listeners.emit(PlaybackEvent.LIST)  # the time slider's range follows the new length
 
+    def _stale(self, item: Played) -> bool:
+        """True when ``item`` is no longer listed (another session or robot is shown)."""
+        return not any(it is item for it in self.items)
+
     def _show(self, item: Played, k: int) -> None:
-        """Step ``k`` of ``item`` on the robot, solving its IK if needed."""
+        """Step ``k`` of ``item`` on the robot, solving its IK if needed; nothing once the
+        item is stale (a switch of session or robot cleared the list meanwhile)."""
+        if self._stale(item):
+            return
         if not item.q_valid[k]:
             self._solve(item, k, k + 1, None if k > 0 and item.q_valid[k - 1] else dict(self.app.q))
         q = dict(zip(item.joint_names, item.q[k]))
-        self.app.show_joints(q, snap=not self._dragging)
+        with self.app._lock:  # a switch clears the list under this lock: never another robot's joints
+            if self._stale(item):
+                return
+            self.app.show_joints(q, snap=not self._dragging)
         self.played.append((k, item.q[k].copy(), item.x[k, :3].copy()))
         if item.h is not None:
             self.app.modeling.highlight(int(np.argmax(item.h[k])))
@@ -318,8 +330,10 @@ class Reproducing:
             try:
                 self._play_step(i, k)
             except Exception as exc:  # the player must survive; say what happened
-                traceback.print_exc()
-                self.error = f"playback stopped: {exc}"
+                stale = i is None or i >= len(self.items)
+                if not stale:  # a step of a reproduction the switch removed: nothing to say
+                    traceback.print_exc()
+                    self.error = f"playback stopped: {exc}"
                 self._stop()
 
     def _play_step(self, i: int, k: int) -> None:
@@ -327,6 +341,9 @@ class Reproducing:
         step's time; at the end, tidy up and stop."""
         item = self.items[i]
         t0 = time.perf_counter()
+        if self._stale(item):
+            self._stop()
+            return
         self._apply_push(i, item, k)
         self._show(item, k)
         now = time.perf_counter()
@@ -347,6 +364,7 @@ class Reproducing:
             try:
                 with self._lock:
                     reproduction.update_stored(self.app.session, item)
+                self.app.session_changed()
             except SessionError as exc:  # played, but the session keeps it as first made
                 self.error = f"the pushed reproduction is not stored in the session: {exc}"
             self._listeners.emit(PlaybackEvent.TIME)
@@ -380,9 +398,18 @@ class Reproducing:
         if not self.start_moved:
             self._place_start()
 
+    @property
+    def start_gizmo(self) -> Any:
+        """The ``/gizmos/start`` handle (None before the first session is shown)."""
+        return self._gizmo
+
     def _place_start(self) -> None:
-        """The start gizmo at the demonstrations' mean start point (until the user moves it)."""
+        """The start gizmo at the demonstrations' mean start point, moved out of the landmarks'
+        gizmos so that both can be grabbed (until the user moves it)."""
         start = reproduction.default_start(self.app.session)
+        layout = getattr(self.app, "gizmos", None)
+        if start is not None and layout is not None:
+            start = apart(start, layout.landmark_obstacles(), layout.start_clearance())
         if start is not None:
             self.start = start
         elif self.start is None and self.app.reached:

@@ -5,22 +5,80 @@ The sessions folder is the user's own: ``--sessions-dir``, else the per-user dat
 inside the package. A session opened from a shipped example (or a generated ``example_*.h5``) is
 a template: saving or autosaving never writes into it; the first autosave of a session without a
 file of its own creates ``<robot>-<date>-<time>.h5`` in the sessions folder.
+
+A session is never overwritten by surprise. It is known by its robot and its creation time
+(``created``, to the microsecond, stored in every session file: the session's id); a template
+becomes a new session when it is opened. :meth:`SessionStore.save` refuses, with
+:class:`SaveConflict`, to replace a file that holds another session (another robot, another
+id, or something unreadable) unless ``replace=True`` (the page asks the person first), and an
+autosave whose file now holds another session goes to a new file instead.
 """
 
 from __future__ import annotations
 
 import time
+import weakref
+from dataclasses import dataclass
 from pathlib import Path
+
+import h5py
 
 from teach_app.resources import SHIPPED_SESSIONS_DIR, check_sessions_dir, default_sessions_dir, is_shipped
 from teach_app.session import (
     Session, SessionError, autosave, load_session, resolve_session_path, save_session,
     session_from_bytes, session_to_bytes,
 )
+from teach_app.session.checks import now_iso
+from teach_app.session.h5_read import open_image
 
 #: Example sessions shipped per robot (by the experiments), looked up in the sessions folders
 #: in this order; the first that loads is opened.
 SHIPPED_EXAMPLES = {"wam": ("wam_strokes.h5",), "hoap3": ("hoap3_feeding.h5", "feeding.h5")}
+
+
+@dataclass(frozen=True)
+class StoredSession:
+    """What a session file holds, read from its header: ``robot``, ``created`` (the session's
+    id), the number of demonstrations and when it was last written (ISO 8601 text)."""
+
+    robot: str
+    created: str
+    n_demonstrations: int
+    modified: str
+
+    def describe(self) -> str:
+        return (f"a {self.robot} session with {self.n_demonstrations} demonstration"
+                f"{'s' if self.n_demonstrations != 1 else ''}, saved {self.modified[:16].replace('T', ' ')}")
+
+
+def stored_session(path: Path) -> StoredSession | None:
+    """The header of the session file ``path``; None when it cannot be read as one (the file
+    is inspected as every session file is before anything of it is read)."""
+    if not path.is_file():  # a folder, a FIFO, a device: no session (and never read)
+        return None
+    try:
+        with open_image(path.read_bytes()) as f:
+            attrs = f.attrs
+            demos = f.get("demos")
+            count = int(demos.attrs.get("count", len(demos))) if isinstance(demos, h5py.Group) else 0
+            return StoredSession(str(attrs["robot"]), str(attrs["created"]), count, str(attrs.get("modified", "")))
+    except Exception:  # damaged, not HDF5, not a session: then it is not this session either
+        return None
+
+
+def same_session(session: Session, stored: StoredSession | None) -> bool:
+    """True when ``stored`` is ``session`` (same robot, same id)."""
+    return stored is not None and (stored.robot, stored.created) == (session.robot, session.created)
+
+
+class SaveConflict(ValueError):
+    """A save would replace ``path``, which holds another session (``stored``; None when the
+    file is not a readable session). Save again with ``replace=True`` to replace it."""
+
+    def __init__(self, path: Path, stored: StoredSession | None) -> None:
+        self.path, self.stored = path, stored
+        what = stored.describe() if stored is not None else "a file that is not a readable session"
+        super().__init__(f"{path.name} holds another session ({what}); replace it, or choose another name.")
 
 
 class SessionStore:
@@ -34,16 +92,28 @@ class SessionStore:
     def __init__(self, sessions_dir: str | Path | None = None) -> None:
         self.sessions_dir = check_sessions_dir(default_sessions_dir() if sessions_dir is None else sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
-        self._files: dict[int, Path] = {}  # id(session) -> the file it saves/autosaves to
-        self._templates: set[int] = set()
+        # session -> the file it saves/autosaves to; weak: a dropped session takes its entry along
+        self._files: weakref.WeakKeyDictionary[Session, Path] = weakref.WeakKeyDictionary()
+        self._names: weakref.WeakKeyDictionary[Session, str] = weakref.WeakKeyDictionary()
 
     def file_of(self, session: Session) -> Path | None:
         """The file ``session`` saves and autosaves to (None until it has one)."""
-        return self._files.get(id(session))
+        return self._files.get(session)
+
+    def name_of(self, session: Session) -> str:
+        """The session's own name: its file's stem, else the name it came with (an uploaded
+        file's), else "" (a new session, or one made from an example)."""
+        path = self.file_of(session)
+        return path.stem if path is not None else self._names.get(session, "")
 
     def _adopt(self, session: Session, path: Path | None, *, template: bool = False) -> Session:
-        if path is not None and not template:
-            self._files[id(session)] = path
+        if template:
+            # Made from an example: a new session (its own id), equal to the example until changed.
+            session.created = now_iso()
+            session.store = None
+            session._clean_token = session.state_token()
+        elif path is not None:
+            self._files[session] = path
         return session
 
     def new(self, robot: str) -> Session:
@@ -98,21 +168,41 @@ class SessionStore:
         own = self.sessions_dir / f"{name}.h5"
         return self.load(own if own.is_file() else SHIPPED_SESSIONS_DIR / f"{name}.h5")
 
-    def save(self, session: Session, name: str | None = None) -> Path:
-        """Save atomically to ``sessions_dir/<name>.h5`` (default: the session's own file)."""
+    def target(self, session: Session, name: str | None = None) -> Path:
+        """The file :meth:`save` would write: ``sessions_dir/<name>.h5``, or the session's own."""
         if name:
-            path = resolve_session_path(self.sessions_dir, name)
-        else:
-            path = self.file_of(session) or self._untitled(session)
+            return resolve_session_path(self.sessions_dir, name)
+        return self.file_of(session) or self._untitled(session)
+
+    def conflict(self, session: Session, path: Path) -> SaveConflict | None:
+        """Why saving ``session`` to ``path`` needs the person's yes (None: it does not)."""
+        if not path.exists():
+            return None
+        stored = stored_session(path)
+        return None if same_session(session, stored) else SaveConflict(path, stored)
+
+    def save(self, session: Session, name: str | None = None, *, replace: bool = False) -> Path:
+        """Save atomically to ``sessions_dir/<name>.h5`` (default: the session's own file).
+
+        Raises :class:`SaveConflict` (nothing written) when that file holds another session,
+        unless ``replace``; then the other session stays in ``<name>.h5.bak``."""
+        path = self.target(session, name)
+        if not replace:
+            conflict = self.conflict(session, path)
+            if conflict is not None:
+                raise conflict
         save_session(session, path)
-        self._files[id(session)] = path
+        self._files[session] = path
         return path
 
     def autosave(self, session: Session) -> Path:
-        """Cheap journal entry into the session's file (creating it on first use)."""
-        path = self.file_of(session) or self._untitled(session)
+        """Cheap journal entry into the session's file (creating it on first use); when that
+        file holds another session now, into a new file."""
+        path = self.file_of(session)
+        if path is None or self.conflict(session, path) is not None:
+            path = self._untitled(session)
         autosave(session, path)
-        self._files[id(session)] = path
+        self._files[session] = path
         return path
 
     def _untitled(self, session: Session) -> Path:
@@ -127,8 +217,13 @@ class SessionStore:
     def to_bytes(self, session: Session) -> bytes:
         return session_to_bytes(session)
 
-    def from_bytes(self, data: bytes) -> Session:
-        return session_from_bytes(data)
+    def from_bytes(self, data: bytes, filename: str = "") -> Session:
+        """An uploaded session; its own name is the file's (``my strokes.h5`` -> "my strokes")."""
+        session = session_from_bytes(data)
+        stem = Path(filename).stem if filename else ""
+        if stem:
+            self._names[session] = stem
+        return session
 
     def download_name(self, session: Session) -> str:
         path = self.file_of(session)

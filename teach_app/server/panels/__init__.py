@@ -17,9 +17,10 @@ from teach_app.server.panels.model import ModelPanel
 from teach_app.server.panels.playback import PlaybackPanel
 from teach_app.server.panels.sessions import SessionPanel
 from teach_app.server.panels.teach import TeachPanel
+from teach_app.server.panels.view import ViewPanel
 
 
 def default_panels() -> list[Any]:
     """Panel classes of the teaching page, in the order they are built (each folder has its
     own place on the page)."""
-    return [TeachPanel, DemonstrationsPanel, SessionPanel, HelpPanel, ModelPanel, PlaybackPanel]
+    return [TeachPanel, DemonstrationsPanel, SessionPanel, HelpPanel, ModelPanel, PlaybackPanel, ViewPanel]

@@ -25,6 +25,29 @@ if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
 
+def missing_candidates(r: FitResult) -> dict[int, str]:
+    """The candidate K of ``r``'s search that have no BIC, and why (the fit failed: its error;
+    K fixed: no search)."""
+    if r.settings.get("chosen_by") in (None, "fixed"):
+        return {}
+    failed = {int(k): str(why) for k, why in (r.settings.get("failed") or {}).items()}
+    stops = r.settings.get("criterion") == "reproduction"  # the search stops at the first K that reproduces
+    out = {}
+    for k in r.settings.get("candidates") or []:
+        k = int(k)
+        if k in r.bic:
+            continue
+        if k in failed:
+            out[k] = f"the fit failed: {failed[k]}"
+        elif not (stops and k > r.n_states):  # beyond the chosen K: not needed, not missing
+            out[k] = "not fitted"
+    return out
+
+
+def _escape(text: str) -> str:
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
 class ModelPanel:
     def __init__(self, app: TeachingServer) -> None:
         self.modeling = modeling = app.modeling
@@ -76,7 +99,7 @@ class ModelPanel:
         elif event is ModelEvent.MODEL:
             self._draw_progress()
             self.status.content = self.modeling.message
-            self.orientation.value = self.modeling.orientation
+            self._show_settings()
             frames = tuple(self.modeling.results) or ("-",)
             if tuple(self.frame.options) != frames:
                 self.frame.options = frames
@@ -85,6 +108,15 @@ class ModelPanel:
             self._draw_frame()
         elif event is ModelEvent.HIGHLIGHT:
             self._draw_graph(self._result())
+
+    def _show_settings(self) -> None:
+        """The settings the shown model was made with (adopted from an opened session, or the
+        robot's defaults) and, in the "States" slider, the K in use."""
+        m = self.modeling
+        self.by_bic.value = m.by_bic
+        self.states.value = m.n_states
+        self.states.disabled = m.by_bic
+        self.orientation.value = m.orientation
 
     def _draw_progress(self) -> None:
         info = self.modeling.progress
@@ -111,8 +143,16 @@ class ModelPanel:
             return
         ks = sorted(r.bic)  # the curve of the criterion that chose K (or the BIC of a fixed K)
         label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
-        self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks], title=f"{label} over the number of states",
-                                          xlabel="K", mark=r.n_states)
+        missing = missing_candidates(r)
+        chosen = r.settings.get("chosen_by") not in (None, "fixed")
+        how = f"chosen by {label}" if chosen else "fixed"
+        self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks],
+                                          title=f"{label} over K (K = {r.n_states} in use, {how})",
+                                          xlabel="K", mark=r.n_states, missing=missing) + (
+            "".join(f'<div class="missing-k" style="font-size:0.75em;color:#c92a2a">K = {k}: {_escape(why)}</div>'
+                    for k, why in sorted(missing.items())) or (
+                '<div class="missing-k" style="font-size:0.75em;color:#666">K fixed: no other K was fitted (turn on '
+                "'Choose states by BIC' to compare them).</div>" if not chosen else ""))
         ll = r.log_likelihoods
         self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
                                              xlabel="iteration")

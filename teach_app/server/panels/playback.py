@@ -83,6 +83,12 @@ class PlaybackPanel:
             self.items.options = names
             if rep.current is not None:
                 self.items.value = names[rep.current]
+            elif self.items.value not in names:
+                self.items.value = names[0]
+            if rep.current is None:  # another session: nothing of the previous one stays
+                self.time.value = 0.0
+                self.status.content = (f"{len(rep.items)} stored reproduction{'s' if len(rep.items) != 1 else ''}: "
+                                       "choose one to play it." if rep.items else "No reproduction yet: press Reproduce.")
         if rep.current is not None and rep.current < len(rep.items):
             item = rep.items[rep.current]
             if event is PlaybackEvent.LIST:

@@ -10,6 +10,7 @@ if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
 from teach_app import ROBOTS
+from teach_app.server.panels.confirm import unless_unsaved
 
 
 class TeachPanel:
@@ -49,28 +50,6 @@ class TeachPanel:
         if event.client is None:  # Our own refresh() setting the value.
             return
         wanted = self.robot.value
-        if self.app.select_robot(wanted):
-            return
-        self.robot.value = self.app.robot
-        self._ask_discard(event.client, wanted)
-
-    def _ask_discard(self, client: viser.ClientHandle, wanted: str) -> None:
-        with client.gui.add_modal(f"Switch to {wanted}?") as modal:
-            client.gui.add_markdown("The current session has **unsaved changes**. "
-                                    "Save it first, or discard them?")
-            save = client.gui.add_button("Save and switch")
-            discard = client.gui.add_button("Discard changes and switch", color="red")
-            cancel = client.gui.add_button("Cancel")
-
-        @save.on_click
-        def _(_: viser.GuiEvent) -> None:
-            modal.close()
-            self.app.save_session()
-            self.app.select_robot(wanted, discard=True)
-
-        @discard.on_click
-        def _(_: viser.GuiEvent) -> None:
-            modal.close()
-            self.app.select_robot(wanted, discard=True)
-
-        cancel.on_click(lambda _: modal.close())
+        self.robot.value = self.app.robot  # until the switch is done (or asked and cancelled)
+        unless_unsaved(self.app, event.client, f"Switch to {wanted}?", "switch",
+                       lambda discard: self.app.select_robot(wanted, discard=discard))

@@ -17,9 +17,16 @@ REPRODUCTION_COLORS = ((230, 73, 128), (250, 176, 5), (18, 184, 134), (121, 80, 
 DMP_COLOR = (120, 120, 120)
 
 
+#: Demonstration hues keep this far (in hue, 0..1) from red, the colour of "Delete".
+RED_MARGIN = 0.1
+
+
 def demo_color(i: int) -> tuple[int, int, int]:
-    """A distinct RGB colour for demonstration ``i`` (golden-ratio hues)."""
-    r, g, b = colorsys.hsv_to_rgb((0.08 + 0.618034 * i) % 1.0, 0.75, 0.95)
+    """A distinct RGB colour for demonstration ``i`` (golden-ratio hues), never a red: hues
+    within :data:`RED_MARGIN` of red are left out, so a "Replay" button in the demonstration's
+    colour cannot be taken for "Delete"."""
+    hue = RED_MARGIN + (1.0 - 2 * RED_MARGIN) * ((0.08 + 0.618034 * i) % 1.0)
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.75, 0.95)
     return int(r * 255), int(g * 255), int(b * 255)
 
 

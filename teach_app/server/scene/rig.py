@@ -39,13 +39,14 @@ class RigScene:
     demo_lines: list[Any] = field(default_factory=list)
 
     def remove(self) -> None:
-        """Remove the scene's top-level nodes (viser removes their children with them)."""
-        for line in self.demo_lines:
-            line.remove()
+        """Remove every node drawn for the rig -- the props that move with a landmark (the
+        WAM's ball, stick and stand) and the effector gizmos' ``/gizmos/<robot>`` frame
+        included -- children before their parents, so nothing is removed twice and no client
+        keeps an orphan. The robot's links go with ``/robot``."""
+        handles = [*self.demo_lines, *self.effector_gizmos.values(), *self.landmark_gizmos.values(), *self.nodes]
+        for handle in sorted(handles, key=lambda h: h.name.count("/"), reverse=True):
+            handle.remove()
         self.demo_lines.clear()
-        for handle in [*self.effector_gizmos.values(), *self.landmark_gizmos.values(), *self.nodes]:
-            if not handle.name.startswith("/landmarks/"):  # Children of the landmark gizmos go with them.
-                handle.remove()
 
 
 def _add_prop(server: viser.ViserServer, name: str, prop: Any, T: np.ndarray) -> Any:
@@ -134,6 +135,9 @@ def build_scene(server: viser.ViserServer, rig: Any, q: dict[str, float],
         companions[comp.name].update({})
 
     effector_gizmos = {}
+    # The gizmos' own parent frame: removing the scene removes it (viser would otherwise leave
+    # an empty /gizmos/<previous robot> behind).
+    nodes.append(server.scene.add_frame(f"/gizmos/{rig.name}", show_axes=False))
     reached = rig.fk(q)
     for name, spec in rig.effector_specs.items():
         handle = server.scene.add_transform_controls(

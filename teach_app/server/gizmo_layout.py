@@ -1,0 +1,172 @@
+"""Gizmos easy to grab: sizes that keep them apart, a start point apart from the landmarks, the
+person's size factor, and hiding them.
+
+A gizmo of scale ``s`` (world metres: its arrows are ``s`` long) fills a ball of radius about
+``s`` around its centre. Each kind has a preferred size from the scene's radius
+(:data:`PREFERRED`); when a session is shown, every gizmo is shrunk to at most
+:data:`SHARE` times the distance to the nearest other gizmo, so no two overlap
+(``s_a + s_b <= 2 * SHARE * d < d``), and never below :data:`SMALLEST`. The default start point
+of a reproduction (the demonstrations' mean start) is moved out of the landmarks' gizmos
+(:func:`apart`) -- a start a few centimetres off is reproduced as well, and one that sits in a
+landmark's gizmo cannot be grabbed. The "Gizmo size" factor scales every size; "Show gizmos"
+off turns their handles off (the nodes stay, so what hangs on them -- the WAM's ball on its
+stick -- stays visible).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from teach_app.server.app import TeachingServer
+
+#: A gizmo is at most this share of the distance to its nearest neighbour.
+SHARE = 0.45
+#: Smallest automatic size, metres (a gizmo smaller than this is hard to grab at any zoom).
+SMALLEST = 0.025
+#: Preferred size per kind of gizmo, as a share of the scene radius, and its bounds (m).
+PREFERRED = {"effector": (0.35, 0.06, 0.3), "landmark": (0.25, 0.04, 0.2), "start": (0.2, 0.04, 0.15)}
+#: The "Gizmo size" factor's range.
+FACTOR_RANGE = (0.25, 3.0)
+
+
+def preferred_size(kind: str, scene_radius: float) -> float:
+    """The preferred scale (m) of a gizmo of ``kind`` in a scene of ``scene_radius`` (m)."""
+    share, lo, hi = PREFERRED[kind]
+    return float(np.clip(share * scene_radius, lo, hi))
+
+
+def fit_sizes(centres: Mapping[str, np.ndarray], preferred: Mapping[str, float], *, share: float = SHARE,
+              smallest: float = SMALLEST) -> dict[str, float]:
+    """Each gizmo's size: its ``preferred`` size, at most ``share`` times the distance from its
+    ``centre (3,)`` to the nearest other centre, at least ``smallest``."""
+    names = list(centres)
+    if len(names) < 2:
+        return {n: float(preferred[n]) for n in names}
+    points = np.array([np.asarray(centres[n], dtype=float) for n in names])  # (G, 3)
+    d = np.linalg.norm(points[:, None] - points[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    nearest = d.min(axis=1)
+    return {n: float(max(min(preferred[n], share * nearest[i]), smallest)) for i, n in enumerate(names)}
+
+
+def apart(point: np.ndarray, obstacles: Iterable[tuple[np.ndarray, float]], clearance: float) -> np.ndarray:
+    """``point (3,)`` moved the least so that it is at least ``radius + clearance`` from every
+    obstacle ``(centre (3,), radius)`` it was closer to (straight away from the centre; up when
+    it sits on it). A few passes, so that moving out of one does not leave it in another."""
+    p = np.asarray(point, dtype=float).copy()
+    obstacles = [(np.asarray(c, dtype=float), float(r)) for c, r in obstacles]
+    for _ in range(4):
+        moved = False
+        for centre, radius in obstacles:
+            need = radius + clearance
+            offset = p - centre
+            dist = float(np.linalg.norm(offset))
+            if dist < need - 1e-9:
+                direction = offset / dist if dist > 1e-9 else np.array([0.0, 0.0, 1.0])
+                p = centre + need * direction
+                moved = True
+        if not moved:
+            break
+    return p
+
+
+class GizmoLayout:
+    """Sizes and visibility of the app's gizmos (effectors, landmarks, the start point).
+
+    Attributes:
+        factor: the person's "Gizmo size" factor (1 = the automatic sizes).
+        visible: "Show gizmos".
+        sizes: gizmo node name -> automatic size (m), before the factor.
+    """
+
+    def __init__(self, app: TeachingServer) -> None:
+        self.app = app
+        self.factor = 1.0
+        self.visible = True
+        self.sizes: dict[str, float] = {}
+        self._shown: tuple[int, str] | None = None
+        self._flags: dict[str, tuple[bool, bool, bool]] = {}  # name -> the gizmo's own handles
+        app.on_change(self._on_app_change)
+
+    def handles(self) -> dict[str, Any]:
+        """Gizmo node name -> handle, for every gizmo of the scene."""
+        app = self.app
+        out: dict[str, Any] = {}
+        if app.scene is not None:
+            out.update({h.name: h for h in app.scene.effector_gizmos.values()})
+            out.update({h.name: h for h in app.scene.landmark_gizmos.values()})
+        start = getattr(app.reproducing, "start_gizmo", None)
+        if start is not None:
+            out[start.name] = start
+        return out
+
+    def kind(self, name: str) -> str:
+        return "landmark" if name.startswith("/landmarks/") else "start" if name == "/gizmos/start" else "effector"
+
+    def landmark_obstacles(self) -> list[tuple[np.ndarray, float]]:
+        """``(centre, preferred size)`` of each landmark gizmo (what a default start keeps clear of)."""
+        app = self.app
+        if app.scene is None or app.rig is None:
+            return []
+        size = preferred_size("landmark", self._radius())
+        return [(np.asarray(h.position, dtype=float), size) for h in app.scene.landmark_gizmos.values()]
+
+    def start_clearance(self) -> float:
+        return preferred_size("start", self._radius())
+
+    def _radius(self) -> float:
+        from teach_app.server.scene.rig import scene_extent
+
+        return scene_extent(self.app.rig)[1]
+
+    def layout(self) -> dict[str, float]:
+        """Size every gizmo for where they are now (see the module docstring); returns the
+        sizes applied (m, with the factor)."""
+        handles = self.handles()
+        if not handles or self.app.rig is None:
+            return {}
+        radius = self._radius()
+        preferred = {n: preferred_size(self.kind(n), radius) for n in handles}
+        self.sizes = fit_sizes({n: np.asarray(h.position, dtype=float) for n, h in handles.items()}, preferred)
+        return self._apply(handles)
+
+    def set_factor(self, factor: float) -> None:
+        lo, hi = FACTOR_RANGE
+        factor = float(factor)
+        if not (np.isfinite(factor) and lo - 1e-9 <= factor <= hi + 1e-9):
+            raise ValueError(f"the gizmo size factor must be {lo} to {hi}, not {factor}")
+        self.factor = factor
+        self._apply(self.handles())
+
+    def set_visible(self, visible: bool) -> None:
+        self.visible = bool(visible)
+        self._apply(self.handles())
+
+    def _apply(self, handles: Mapping[str, Any]) -> dict[str, float]:
+        applied = {}
+        with self.app.server.atomic():
+            for name, h in handles.items():
+                if name not in self._flags:
+                    self._flags[name] = (bool(h.disable_axes), bool(h.disable_sliders), bool(h.disable_rotations))
+                size = self.sizes.get(name, float(h.scale)) * self.factor
+                if abs(float(h.scale) - size) > 1e-9:
+                    h.scale = size
+                axes, sliders, rotations = (True, True, True) if not self.visible else self._flags[name]
+                if (bool(h.disable_axes), bool(h.disable_sliders), bool(h.disable_rotations)) != (axes, sliders, rotations):
+                    h.disable_axes, h.disable_sliders, h.disable_rotations = axes, sliders, rotations
+                applied[name] = size
+        return applied
+
+    def _on_app_change(self) -> None:
+        app = self.app
+        if app.session is None or app.rig is None:
+            return
+        shown = (id(app.session), app.robot)
+        if shown != self._shown:  # another session or robot: lay its gizmos out
+            self._shown = shown
+            self._flags = {n: f for n, f in self._flags.items() if n in self.handles()}
+            self.layout()
