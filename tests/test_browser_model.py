@@ -50,8 +50,8 @@ def test_the_page_shows_the_model_the_state_graph_and_a_reproduction(tmp_path):
             client = next(iter(app.server.get_clients().values()))
             item = app.reproducing.items[i]
             centre = 0.5 * (item.positions.min(0) + item.positions.max(0))
+            client.camera.position = centre + np.array([0.5, -0.65, 0.35])  # first: look_at moves with it
             client.camera.look_at = centre
-            client.camera.position = centre + np.array([0.5, -0.65, 0.35])
             time.sleep(2.0)  # let SwiftShader draw a few frames
             shot = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB"), dtype=float)
             assert shot.std(axis=(0, 1)).max() > 10.0, "the 3D canvas is blank"

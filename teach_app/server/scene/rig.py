@@ -75,8 +75,10 @@ def frame_camera(target: viser.ViserServer | viser.ClientHandle, rig: Any) -> No
     direction = np.array([1.6, -1.2, 0.8])
     position = centre + direction / np.linalg.norm(direction) * radius * 3.2
     camera = target.initial_camera if isinstance(target, viser.ViserServer) else target.camera
-    camera.look_at = centre
+    # Position first: a tab's camera keeps its view direction when moved (look_at moves along),
+    # so the point to look at is set after it.
     camera.position = position
+    camera.look_at = centre
     camera.up_direction = (0.0, 0.0, 1.0)
 
 
