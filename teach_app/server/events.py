@@ -19,6 +19,7 @@ class ModelEvent(enum.StrEnum):
     PROGRESS = "progress"    # the running fit moved on (``Modeling.progress``)
     MODEL = "model"          # the shown models changed and are drawn (``Modeling.results``)
     HIGHLIGHT = "highlight"  # the lit state changed (``Modeling.active_state``)
+    SETTINGS = "settings"    # K, its choice or the orientation changed by the app (a session opened, the K in use)
 
 
 class PlaybackEvent(enum.StrEnum):

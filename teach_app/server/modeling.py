@@ -218,6 +218,7 @@ class Modeling:
         self.results = dict(shown)
         with self._done:
             self.final = adopted
+        self._listeners.emit(ModelEvent.SETTINGS)  # the panel shows the adopted settings
         self._worker.call(lambda: self._show(shown, final=adopted or not names, message=message))
 
     @staticmethod
@@ -275,8 +276,9 @@ class Modeling:
         self.message = message
         self.active_state = None
         shown = next((r for r in results.values() if r.ok), None)
-        if final and shown is not None and self.by_bic:
-            self.n_states = int(shown.n_states)  # the "States" slider shows the K in use
+        if final and shown is not None and self.by_bic and self.n_states != shown.n_states:
+            self.n_states = int(shown.n_states)  # the "States" slider (disabled) shows the K in use
+            self._listeners.emit(ModelEvent.SETTINGS)
         self._draw()
         if final:
             self.progress = None

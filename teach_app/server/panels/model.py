@@ -99,13 +99,14 @@ class ModelPanel:
         elif event is ModelEvent.MODEL:
             self._draw_progress()
             self.status.content = self.modeling.message
-            self._show_settings()
             frames = tuple(self.modeling.results) or ("-",)
             if tuple(self.frame.options) != frames:
                 self.frame.options = frames
             if self.frame.value not in frames:
                 self.frame.value = frames[0]
             self._draw_frame()
+        elif event is ModelEvent.SETTINGS:
+            self._show_settings()
         elif event is ModelEvent.HIGHLIGHT:
             self._draw_graph(self._result())
 
@@ -113,10 +114,10 @@ class ModelPanel:
         """The settings the shown model was made with (adopted from an opened session, or the
         robot's defaults) and, in the "States" slider, the K in use."""
         m = self.modeling
-        self.by_bic.value = m.by_bic
-        self.states.value = m.n_states
+        for widget, value in ((self.by_bic, m.by_bic), (self.states, m.n_states), (self.orientation, m.orientation)):
+            if widget.value != value:
+                widget.value = value
         self.states.disabled = m.by_bic
-        self.orientation.value = m.orientation
 
     def _draw_progress(self) -> None:
         info = self.modeling.progress
