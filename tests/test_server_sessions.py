@@ -26,6 +26,12 @@ def _modal(client: HeadlessClient, title: str) -> bool:
     return any(g["type"] == "GuiModalMessage" and g["label"] == title for g in client.gui.values())
 
 
+def _click(client: HeadlessClient, label: str) -> None:
+    """Click ``label`` once it has arrived (a modal's buttons follow its title)."""
+    client.wait_for(lambda c: c.find_gui(label) is not None, 5.0)
+    client.click(label)
+
+
 def _state(client: HeadlessClient) -> str:
     """The Session panel's line (robot, name, file, unsaved state)."""
     return next(str(g["_markdown"]) for g in client.gui.values() if " session **" in str(g.get("_markdown", "")))
@@ -51,7 +57,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         question = next(str(g["_markdown"]) for g in c.gui.values() if "holds another session" in str(g.get("_markdown", "")))
         assert "a wam session with 1 demonstration" in question
         assert load_session(mine).robot == "wam"
-        c.click("Cancel")
+        _click(c, "Cancel")
         c.wait_for(lambda c: not _modal(c, "Replace mine.h5?"), 5.0)
         assert load_session(mine).robot == "wam"
         c.set("Session name", "spoon")
@@ -70,7 +76,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         c.set("Session name", "mine")
         c.click("Save session")
         c.wait_for(lambda c: _modal(c, "Replace mine.h5?"), 10.0)
-        c.click("Replace mine.h5")
+        _click(c, "Replace mine.h5")
         c.wait_for(lambda c: _notified(c, "Saved mine.h5") and app.store.file_of(app.session) == mine, 10.0)
         assert load_session(mine).robot == "hoap3"
         assert load_session(tmp_path / "mine.h5.bak").robot == "wam"
@@ -114,7 +120,7 @@ def test_the_unsaved_state_is_one_truth(tmp_path):
         question = next(str(g["_markdown"]) for g in c.gui.values()
                         if "has **unsaved changes**" in str(g.get("_markdown", "")))
         assert "wam session" in question and app.robot == "wam" and app.unsaved
-        c.click("Cancel")
+        _click(c, "Cancel")
         c.click("Save session")
         c.wait_for(lambda c: "nothing unsaved" in _state(c), 10.0)
         c.set("Robot", "hoap3")  # nothing unsaved: no question
