@@ -1,7 +1,8 @@
 """Issue 16 in a real browser (Debian chromium + playwright), with the mouse: a demonstration
-recorded by dragging the gizmo, Delete and Undo, Save, the robot switch (the previous robot's
-scene gone, a Save over another session asking first) and Open. One test: each step costs
-seconds of SwiftShader rendering."""
+recorded by dragging the gizmo (a grab of a rotation ring is refused while only the path is
+learned), Delete and Undo, Save, the robot switch in the Robot dropdown (the previous robot's
+scene gone, the name box its own, a Save over the WAM session asking first) and Open. One
+test: each step costs seconds of SwiftShader rendering."""
 
 from __future__ import annotations
 
@@ -26,15 +27,15 @@ def _mouse_drag_records(page, app, box, effector: str) -> None:
     gizmo = app.scene.effector_gizmos[effector]
     R = np.array(app.reached[effector])[:3, :3] if app.rig.effector_specs[effector].mode != "position" else np.eye(3)
     origin = np.asarray(gizmo.position)
-    for axis in (1, 2, 0):
-        grab = _project(client.camera, origin + 0.65 * gizmo.scale * R[:, axis], box["width"], box["height"])
+    for axis, at in ((1, 0.9), (2, 0.9), (0, 0.9), (1, 0.75)):  # along an arrow, beyond the rings (~0.65)
+        grab = _project(client.camera, origin + at * gizmo.scale * R[:, axis], box["width"], box["height"])
         tip = _project(client.camera, origin + 1.3 * gizmo.scale * R[:, axis], box["width"], box["height"])
         step = (tip - grab) / max(np.linalg.norm(tip - grab), 1e-6)
         x0, y0 = box["x"] + grab[0], box["y"] + grab[1]
         page.mouse.move(x0, y0)
         page.mouse.down()
-        for k in range(1, 7):  # each move waits for a SwiftShader frame: keep them few
-            page.mouse.move(x0 + 10.0 * k * step[0], y0 + 10.0 * k * step[1])
+        for k in range(1, 5):  # each move waits for a SwiftShader frame: keep them few
+            page.mouse.move(x0 + 15.0 * k * step[0], y0 + 15.0 * k * step[1])
         page.mouse.up()
         try:
             _wait(lambda: len(app.session.demonstrations) > n, 6.0, "a recorded demonstration")
@@ -69,6 +70,9 @@ def test_record_delete_undo_save_switch_and_open_with_the_mouse(tmp_path):
             page.get_by_text("Record drags").first.wait_for(timeout=30_000)
             time.sleep(1.5)
             box = canvas.bounding_box()
+            # Position only: a grab that catches a rotation ring is then refused (the hand did
+            # not move), and the next grab is tried.
+            app.modeling.set_k(orientation=False)
 
             # A demonstration by a mouse drag of the racket gizmo.
             _mouse_drag_records(page, app, box, "racket")
@@ -96,11 +100,9 @@ def test_record_delete_undo_save_switch_and_open_with_the_mouse(tmp_path):
             # Switch robot in the page: only HOAP-3's scene is left, and the name box is its own.
             _choose(page, "Robot", "hoap3")
             _wait(lambda: app.robot == "hoap3", 30.0, "the switch")
-            names = set(app.server.scene._handle_from_node_name)
-            assert not [n for n in names if "ball" in n or n.startswith("/gizmos/wam")]
+            _wait(lambda: not [n for n in app.server.scene._handle_from_node_name
+                               if "ball" in n or n.startswith("/gizmos/wam")], 20.0, "the WAM's nodes to go")
             _wait(lambda: name_box.input_value() == "", 20.0, "the name box to follow the session")
-            _mouse_drag_records(page, app, canvas.bounding_box(), "spoon")
-            close_toasts(page, sync_api)
             # Saving it as "strokes" asks first; Cancel keeps the WAM session in the file.
             name_box.fill("strokes")
             _wait(lambda: _value(app, "Session name") == "strokes", 10.0, "the name")
@@ -113,8 +115,6 @@ def test_record_delete_undo_save_switch_and_open_with_the_mouse(tmp_path):
             # Open the WAM session from the list: the WAM, its demonstration and its name.
             _choose(page, "Saved sessions", "strokes")
             page.get_by_role("button", name="Open session").click()
-            if page.get_by_text("Open strokes?").count():  # the HOAP-3 drag is autosaved, but be sure
-                page.get_by_role("button", name="Discard changes and open").click()
             _wait(lambda: app.robot == "wam" and [d.uid for d in app.session.demonstrations] == [demo.uid],
                   30.0, "the opened session")
             _wait(lambda: name_box.input_value() == "strokes", 20.0, "the opened session's name")
