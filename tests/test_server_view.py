@@ -12,9 +12,8 @@ import pytest
 
 from teach_app.poses import matrix_to_quat, quat_multiply
 from teach_app.server.gizmo_layout import SMALLEST, apart, fit_sizes
-from teach_app.server.graph import state_graph_svg
-from teach_app.server.plots import line_chart_svg
-from teach_app.server.scene import RED_MARGIN, demo_color
+from teach_app.charts import line_chart_svg, state_graph_svg
+from teach_app.server.scene.lines import RED_MARGIN, demo_color
 from teach_app.testing import HeadlessClient, running_app
 
 
@@ -128,18 +127,20 @@ def test_the_state_graph_keeps_its_labels_inside():
         priors = rng.dirichlet(np.ones(k)) * 0.7 + 0.02  # every prior drawn (>= 0.01)
         trans = rng.dirichlet(np.ones(k), size=k)
         svg = state_graph_svg(priors, trans, title="states in frame ball")
-        labels = [(x, y, t) for x, y, t in _texts(svg) if re.fullmatch(r"\d\.\d\d", t)]
+        labels = [(x, y, t) for x, y, t in _texts(svg) if re.fullmatch(r"π=\d\.\d\d", t)]
         assert len(labels) == k
-        for x, y, t in labels:  # a label of 4 characters at 9 px: about 11 px either side
+        for x, y, t in labels:  # a label of 6 characters at 10 px: about 17 px either side
+            assert 17.0 <= x <= 243.0, (k, x, y, t)
             assert 11.0 <= x <= 249.0 and 9.0 <= y <= 258.0, (k, x, y, t)
 
 
 def test_the_bic_chart_marks_every_missing_candidate():
-    svg = line_chart_svg([1, 2, 3], [3.0, 1.0, 2.0], title="BIC", xlabel="K", mark=2, integer_x=True,
+    svg = line_chart_svg([1, 2, 3], [3.0, 1.0, 2.0], title="BIC", xlabel="K", mark=2,
                          missing={4: "the fit failed: degenerate", 5: "not fitted"})
     assert 'data-missing="2"' in svg and svg.count('class="missing"') == 2 and "degenerate" in svg
-    ticks = [t for _, _, t in _texts(svg) if t.isdigit()]
-    assert ticks[-5:] == ["1", "2", "3", "4", "5"]  # the axis has room for them
+    digits = [(y, t) for _, y, t in _texts(svg) if t.isdigit()]
+    axis = max(y for y, _ in digits)  # the x axis's ticks are the lowest texts
+    assert [t for y, t in digits if y == axis] == ["1", "2", "3", "4", "5"]  # the axis has room for them
 
 
 def _html(client: HeadlessClient, css_class: str) -> str:
@@ -152,6 +153,7 @@ def _html(client: HeadlessClient, css_class: str) -> str:
 def test_the_model_panel_says_why_a_candidate_is_missing_and_shows_the_k_in_use(tmp_path):
     with running_app(robot="wam", new=True, sessions_dir=tmp_path) as app, HeadlessClient(app.url) as client:
         m = app.modeling
+        m.criterion = "bic"  # every candidate searched (the default criterion stops at the first that reproduces)
         m.set_k(orientation=False)
         m.hmm_options = {"reg": 0.0}  # no regularisation: large K degenerate on one short reach
         start = app.reached["racket"][:3, 3]

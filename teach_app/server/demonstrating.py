@@ -188,10 +188,10 @@ class Demonstrating:
             app.notify(str(exc), client_id=client_id)
             return None
         moved = hand_travel(recording.poses)
-        if moved < recorder.min_travel and not self.modeling.orientation:
+        if moved < recorder.min_travel and not app.modeling.orientation:
             # A grab of a rotation ring: the hand turned in place. Without the orientation
             # learned it would be a demonstration of standing still.
-            self.notify(f"Drag not recorded: the hand turned but did not move ({moved * 1000:.1f} mm). Only the "
+            app.notify(f"Drag not recorded: the hand turned but did not move ({moved * 1000:.1f} mm). Only the "
                         "hand's path is learned now: drag the gizmo's arrows or centre, not its rings (or turn "
                         "on 'Learn orientation' in the Model panel).", client_id=client_id, error=True)
             return None

@@ -146,7 +146,7 @@ class ModelPanel:
         label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
         missing = missing_candidates(r)
         chosen = r.settings.get("chosen_by") not in (None, "fixed")
-        how = f"chosen by {label}" if chosen else "fixed"
+        how = f"by {label}" if chosen else "fixed"
         self.bic.content = line_chart_svg(ks, [r.bic[k] for k in ks],
                                           title=f"{label} over K (K = {r.n_states} in use, {how})",
                                           xlabel="K", mark=r.n_states, missing=missing) + (

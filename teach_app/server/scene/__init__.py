@@ -16,8 +16,8 @@ from __future__ import annotations
 from teach_app.server.scene.lines import ReproductionLines, demo_color, draw_demonstrations
 from teach_app.server.scene.model import ModelView, ellipsoids, state_color
 from teach_app.server.scene.nodes import set_pose
-from teach_app.server.scene.rig import START, RigScene, add_start_gizmo, build_scene, frame_camera
+from teach_app.server.scene.rig import START, RigScene, add_start_gizmo, build_scene, frame_camera, scene_extent
 from teach_app.server.scene.robot import RobotView
 
 __all__ = ["START", "ModelView", "ReproductionLines", "RigScene", "RobotView", "add_start_gizmo", "build_scene",
-           "demo_color", "draw_demonstrations", "ellipsoids", "frame_camera", "set_pose", "state_color"]
+           "demo_color", "draw_demonstrations", "ellipsoids", "frame_camera", "scene_extent", "set_pose", "state_color"]
