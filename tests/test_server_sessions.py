@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from teach_app.cli import main
+from teach_app.model.selection import DEFAULT_CRITERION
 from teach_app.robot.config import RigConfigError, _learning, load_rig_config
 from teach_app.session import load_session
 from teach_app.testing import HeadlessClient, running_app
@@ -54,7 +55,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         c.set("Session name", "mine")
         c.click("Save session")
         c.wait_for(lambda c: _modal(c, "Replace mine.h5?"), 10.0)
-        question = next(str(g["_markdown"]) for g in c.gui.values() if "holds another session" in str(g.get("_markdown", "")))
+        question = next(str(g["_markdown"]) for g in c.gui.values() if "holds another session:" in str(g.get("_markdown", "")))
         assert "a wam session with 1 demonstration" in question
         assert load_session(mine).robot == "wam"
         _click(c, "Cancel")
@@ -170,7 +171,7 @@ def test_opening_a_session_shows_what_was_saved(tmp_path):
         # Another session with other settings in the panel.
         app.new_session()
         assert m.wait(10.0)
-        c.set("Choose states by BIC", False)
+        c.set("Choose states automatically", False)
         c.set("States", 5)
         c.wait_for(lambda c: not m.by_bic and m.n_states == 5, 5.0)
         for name, k, bic in (("three", 3, False), ("bic", by_bic, True)):
@@ -179,12 +180,12 @@ def test_opening_a_session_shows_what_was_saved(tmp_path):
             assert m.wait(30.0)
             # The stored model, its K and how it was chosen; nothing fitted again.
             assert m._job == job and m.results["ball"].n_states == k and m.by_bic is bic and not m.orientation
-            c.wait_for(lambda c: c.gui_value("States") == k and c.gui_value("Choose states by BIC") is bic
+            c.wait_for(lambda c: c.gui_value("States") == k and c.gui_value("Choose states automatically") is bic
                        and c.gui_value("Learn orientation") is False, 5.0)
             c.wait_for(lambda c: "nothing unsaved" in _state(c) and c.gui_value("Session name") == name, 5.0)
             assert not app.unsaved
         # A change of a setting refits.
-        c.set("Choose states by BIC", False)
+        c.set("Choose states automatically", False)
         c.set("States", 2)
         c.wait_for(lambda c: m._job > job and m.final and m.results["ball"].n_states == 2, 60.0)
 
@@ -203,7 +204,7 @@ def test_teach_app_fit_without_flags_gives_the_pages_model(tmp_path, robot, effe
     assert main(["fit", str(path), "--out", str(tmp_path / "cli.h5")]) == 0
     cli = load_session(tmp_path / "cli.h5").models[frame]
     assert len(page.settings["pos_dims"]) == p and cli.settings["pos_dims"] == page.settings["pos_dims"]
-    assert cli.settings["chosen_by"] == page.settings["chosen_by"] == "bic"
+    assert cli.settings["chosen_by"] == page.settings["chosen_by"] == DEFAULT_CRITERION
     assert cli.means.shape == page.means.shape
     np.testing.assert_allclose(cli.means, page.means, atol=1e-6)
     np.testing.assert_allclose(cli.covs, page.covs, atol=1e-6)

@@ -348,7 +348,7 @@ class TeachingServer:
         with self._lock:
             if self.session is not None and self.session.dirty and self.store.file_of(self.session) is not None:
                 self.autosave()
-        self._changed()
+        self.changed()
 
     def new_session(self, *, discard: bool = False) -> bool:
         """Start an empty session for the current robot (False if unsaved changes, unless ``discard``)."""
