@@ -171,7 +171,7 @@ def test_opening_a_session_shows_what_was_saved(tmp_path):
         # Another session with other settings in the panel.
         app.new_session()
         assert m.wait(10.0)
-        c.set("Choose states automatically", False)
+        c.set("Choose states by BIC", False)
         c.set("States", 5)
         c.wait_for(lambda c: not m.by_bic and m.n_states == 5, 5.0)
         for name, k, bic in (("three", 3, False), ("bic", by_bic, True)):
@@ -180,12 +180,12 @@ def test_opening_a_session_shows_what_was_saved(tmp_path):
             assert m.wait(30.0)
             # The stored model, its K and how it was chosen; nothing fitted again.
             assert m._job == job and m.results["ball"].n_states == k and m.by_bic is bic and not m.orientation
-            c.wait_for(lambda c: c.gui_value("States") == k and c.gui_value("Choose states automatically") is bic
+            c.wait_for(lambda c: c.gui_value("States") == k and c.gui_value("Choose states by BIC") is bic
                        and c.gui_value("Learn orientation") is False, 5.0)
             c.wait_for(lambda c: "nothing unsaved" in _state(c) and c.gui_value("Session name") == name, 5.0)
             assert not app.unsaved
         # A change of a setting refits.
-        c.set("Choose states automatically", False)
+        c.set("Choose states by BIC", False)
         c.set("States", 2)
         c.wait_for(lambda c: m._job > job and m.final and m.results["ball"].n_states == 2, 60.0)
 

@@ -153,7 +153,7 @@ class ModelPanel:
             "".join(f'<div class="missing-k" style="font-size:0.75em;color:#c92a2a">K = {k}: {_escape(why)}</div>'
                     for k, why in sorted(missing.items())) or (
                 '<div class="missing-k" style="font-size:0.75em;color:#666">K fixed: no other K was fitted (turn on '
-                "'Choose states automatically' to compare them).</div>" if not chosen else ""))
+                "'Choose states by BIC' to compare them).</div>" if not chosen else ""))
         ll = r.log_likelihoods
         self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
                                              xlabel="iteration")
