@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numbers
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.cluster.vq import kmeans2
@@ -182,17 +183,7 @@ class HMM:
         reg_diag = self.reg * floor_variances(data.var)
         if self.init != "params":
             self._initialise(data, reg_diag)
-        self.log_likelihoods_, self.converged_ = [], False
-        for self.n_iter_ in range(1, self.max_iter + 1):
-            ll = self._em_step(data, reg_diag)
-            self.log_likelihoods_.append(ll)
-            if callback is not None:
-                callback(self.n_iter_, ll)
-            if len(self.log_likelihoods_) > 1 and (ll - self.log_likelihoods_[-2]) / data.n_samples < self.tol:
-                self.converged_ = True
-                break
-        if not all(np.all(np.isfinite(getattr(self, a))) for a in ("priors", "trans", "means", "covs")):
-            raise ValueError("Baum-Welch diverged to non-finite parameters: increase `reg` or use fewer states")
+        run_em(self, data, reg_diag, callback, "Baum-Welch")
         return self
 
     def _initialise(self, data: DemoSet, reg_diag: np.ndarray) -> None:
@@ -329,3 +320,22 @@ def _distinct_at_least(x: np.ndarray, wanted: int) -> int:
     projected = x @ np.linspace(1.0, 2.0, x.shape[1])
     bound = len(np.unique(projected))
     return bound if bound >= wanted else len(np.unique(x, axis=0))
+
+
+def run_em(model: Any, data: Any, reg_diag: np.ndarray, callback: Callable[[int, float], None] | None,
+           name: str) -> None:
+    """EM iterations of ``model`` (an HMM or a TP-HMM: ``_em_step``, ``max_iter``, ``tol``) on
+    ``data`` until the gain in log-likelihood per sample is below ``tol``; sets
+    ``log_likelihoods_``, ``n_iter_`` and ``converged_``. A ``ValueError`` (named ``name``) when
+    the parameters diverged to non-finite values."""
+    model.log_likelihoods_, model.converged_ = [], False
+    for model.n_iter_ in range(1, model.max_iter + 1):
+        ll = model._em_step(data, reg_diag)
+        model.log_likelihoods_.append(ll)
+        if callback is not None:
+            callback(model.n_iter_, ll)
+        if len(model.log_likelihoods_) > 1 and (ll - model.log_likelihoods_[-2]) / data.n_samples < model.tol:
+            model.converged_ = True
+            break
+    if not all(np.all(np.isfinite(getattr(model, a))) for a in ("priors", "trans", "means", "covs")):
+        raise ValueError(f"{name} diverged to non-finite parameters: increase `reg` or use fewer states")

@@ -32,7 +32,7 @@ from teach_app.model._forward_backward import Posteriors, forward, forward_backw
 from teach_app.model._framed import FramedDemos, FramedSet, demos_in_frames, product_of_gaussians
 from teach_app.model.frames import TaskFrame
 from teach_app.model.gaussian import log_density_prec, precision_cholesky
-from teach_app.model.hmm import HMM, _distinct_at_least, chain_update, check_params, initial_chain
+from teach_app.model.hmm import HMM, _distinct_at_least, chain_update, check_params, initial_chain, run_em
 
 #: Default ``reg`` of a TP-HMM, chosen by measurement (``teach-app bench landmarks``): lower
 #: than the HMM's 1e-3, because a frame's variance includes how much the landmarks moved, so
@@ -260,17 +260,7 @@ class TPHMM:
         if self.init != "params":
             self.frame_names = data.names
             self._initialise(data, reg_diag)
-        self.log_likelihoods_, self.converged_ = [], False
-        for self.n_iter_ in range(1, self.max_iter + 1):
-            ll = self._em_step(data, reg_diag)
-            self.log_likelihoods_.append(ll)
-            if callback is not None:
-                callback(self.n_iter_, ll)
-            if len(self.log_likelihoods_) > 1 and (ll - self.log_likelihoods_[-2]) / data.n_samples < self.tol:
-                self.converged_ = True
-                break
-        if not all(np.all(np.isfinite(getattr(self, a))) for a in ("priors", "trans", "means", "covs")):
-            raise ValueError("EM diverged to non-finite parameters: increase `reg` or use fewer states")
+        run_em(self, data, reg_diag, callback, "EM")
         self.goal_means, self.goal_covs = _goal(data, reg_diag)
         return self
 
