@@ -70,7 +70,8 @@ def test_sigkill_during_full_saves_leaves_old_or_new(tmp_path):
     folder = tmp_path / "target"
     folder.mkdir()
     target = folder / "target.h5"
-    save_session(a, target)
+    save_session(b, target)
+    save_session(a, target)  # the second save leaves B as the .bak, even if the first child dies at once
     last = "A"
     for kill in range(30):
         def saver(ack):
