@@ -40,7 +40,8 @@ TARGET, FAR = 0.02, 0.05
 #: TP-HMM is reproduced by LQR tracking unless the options say otherwise (the Reproducer's
 #: default for it); its reg defaults to teach_app.model.tp_hmm.REG.
 OPTIONS: dict[str, tuple[str, int | str, dict, dict]] = {
-    "per-frame HMMs, K by BIC (today's default)": ("frames", "bic", {}, {}),
+    "per-frame HMMs, K by the default criterion (today's default)": ("frames", "default", {}, {}),
+    "per-frame HMMs, K by BIC (the paper's)": ("frames", "bic", {}, {}),
     "per-frame HMMs, K=4": ("frames", 4, {}, {}),
     "TP-HMM K=10, paper's controller": ("tp", 10, {"controller": "extended", "start_offset": False}, {}),
     "TP-HMM K=6, LQR": ("tp", 6, {}, {}),
@@ -133,9 +134,12 @@ def fit(option: tuple, case: Case):
     """The option's model for ``case`` and the CPU seconds its fit (selection included) took."""
     kind, k, _, options = option
     start = time.process_time()
-    if kind == "frames":
-        model = {n: (select_n_states(d, FRAME_CANDIDATES, **options)[0] if k == "bic" else HMM(k, **options).fit(d))
+    if kind == "frames" and k in ("default", "bic"):  # as the app chooses K per frame, or the paper
+        criterion = {} if k == "default" else {"criterion": "bic"}
+        model = {n: select_n_states(d, FRAME_CANDIDATES, dt=case.dt, **criterion, **options)[0]
                  for n, d in case.framed.items()}
+    elif kind == "frames":
+        model = {n: HMM(k, **options).fit(d) for n, d in case.framed.items()}
     elif k == "bic":  # the lowest BIC over the candidates, as select_n_states does for an HMM
         model = min((TPHMM(c, **options).fit(case.framed) for c in TP_CANDIDATES), key=lambda m: m.bic(case.framed))
     else:
