@@ -87,6 +87,11 @@ def test_view_panel_resets_the_camera_hides_and_sizes_the_gizmos(tmp_path):
         client.click("Reset view")
         client.wait_for(lambda c: bool(looked), 5.0)
         assert np.allclose(looked[-1], scene_extent(app.rig)[0])
+        # Shadows off: the lights are sent again, casting none.
+        lights: list[dict] = []
+        client._apply = lambda m: (lights.append(m) if m.get("type") == "EnableLightsMessage" else None, spy(m))
+        client.set("Shadows", False)
+        client.wait_for(lambda c: bool(lights) and lights[-1]["cast_shadow"] is False and lights[-1]["enabled"], 5.0)
         camera = next(iter(app.server.get_clients().values())).camera
         assert np.allclose(camera.look_at, scene_extent(app.rig)[0])
 

@@ -13,10 +13,11 @@ chromium (SwiftShader) with the WAM, ``requestAnimationFrame`` callbacks and Web
 (``clear`` calls of the scene's canvas, a few per render) counted per second, in turns over ``--rounds`` rounds:
 idle; a mouse drag of the racket gizmo (IK, the robot moves, joint frames come back); a mouse
 drag of the start gizmo (the same pointer work, nothing comes back); the robot moved by the
-server at 20 Hz without the mouse (the traffic alone). Target: a racket drag at least 80% of
-idle's frames per second, or -- when the page renders on demand (viser renders only when
-something changed) and a start-gizmo drag, with no traffic at all, is no faster than a racket
-drag -- the renderer alone is the limit.
+server at 20 Hz without the mouse (the traffic alone); then, shadows off (the View panel's
+"Shadows"), idle and the robot moved by the server again. Target: a racket drag at least 80% of idle's
+frames per second, or -- the page renders on demand (viser draws only when something changed,
+so idle is the browser's own rate) and a start-gizmo drag, with no traffic at all, is no
+faster than a racket drag -- the renderer alone is the limit.
 """
 
 from __future__ import annotations
@@ -157,7 +158,7 @@ def browser_rows(seconds: float, rounds: int) -> tuple[list[dict[str, Any]], dic
 
             def mouse_drag(handle: Any, axis: np.ndarray) -> None:
                 origin = np.asarray(handle.position, dtype=float)
-                grab = _project(client.camera, origin + 0.65 * float(handle.scale) * axis, box["width"], box["height"])
+                grab = _project(client.camera, origin + 0.9 * float(handle.scale) * axis, box["width"], box["height"])
                 x0, y0 = box["x"] + grab[0], box["y"] + grab[1]
                 page.mouse.move(x0, y0)
                 page.mouse.down()
@@ -185,40 +186,55 @@ def browser_rows(seconds: float, rounds: int) -> tuple[list[dict[str, Any]], dic
                           "robot moved by the server, 20 Hz": server_motion}
             samples: dict[str, list[tuple[float, float]]] = {c: [] for c in conditions}
             updates = {c: 0 for c in conditions}
-            for _ in range(rounds):
-                for label, action in conditions.items():
-                    stop.clear()
-                    handled = app._worker.handled
-                    f0, r0 = page.evaluate("[window.__raf, window.__renders]")
-                    t0 = time.perf_counter()
-                    if action is None:
-                        time.sleep(seconds)
-                    else:
-                        timer = threading.Timer(seconds, stop.set)
-                        timer.start()
-                        action()
-                        timer.join()
-                    f1, r1 = page.evaluate("[window.__raf, window.__renders]")
-                    dt = time.perf_counter() - t0
-                    samples[label].append(((f1 - f0) / dt, (r1 - r0) / dt))
-                    updates[label] += app._worker.handled - handled
-                    time.sleep(1.0)
+            plan = [(label, action) for _ in range(rounds) for label, action in conditions.items()]
+            # Then without shadows (the View panel's "Shadows" off), once switched: switching
+            # back and forth recompiles the page's shaders, which in SwiftShader costs seconds.
+            off = {"idle, no shadows": None, "robot moved by the server, 20 Hz, no shadows": server_motion}
+            samples.update({c: [] for c in off})
+            updates.update({c: 0 for c in off})
+            plan += [("switch shadows off", None)] + [(label, action) for _ in range(rounds) for label, action in off.items()]
+            for label, action in plan:
+                if label == "switch shadows off":
+                    app.server.scene.configure_default_lights(True, cast_shadow=False)
+                    time.sleep(8.0)
+                    continue
+                if "mouse" in label:  # a grab that missed orbited the camera: aim from the start view
+                    app.reset_view(client)
+                    time.sleep(1.5)
+                stop.clear()
+                handled = app._worker.handled
+                f0, r0 = page.evaluate("[window.__raf, window.__renders]")
+                t0 = time.perf_counter()
+                if action is None:
+                    time.sleep(seconds)
+                else:
+                    timer = threading.Timer(seconds, stop.set)
+                    timer.start()
+                    action()
+                    timer.join()
+                f1, r1 = page.evaluate("[window.__raf, window.__renders]")
+                dt = time.perf_counter() - t0
+                samples[label].append(((f1 - f0) / dt, (r1 - r0) / dt))
+                updates[label] += app._worker.handled - handled
+                time.sleep(1.0)
         finally:
             browser.close()
-    rows = []
+    rows = {}
     for label, values in samples.items():
         fps, renders = np.array(values).T
-        rows.append({"measure": f"page: {label}", "frames per s": float(np.median(fps)),
-                     "canvas clears per s": float(np.median(renders)), "gizmo updates": updates[label]})
-    idle = rows[0]["frames per s"]
-    drag, free = rows[1], rows[2]
+        rows[label] = {"measure": f"page: {label}", "frames per s": float(np.median(fps)),
+                       "canvas clears per s": float(np.median(renders)), "gizmo updates": updates[label]}
+    drag, idle = rows["racket drag (mouse, IK)"], rows["idle"]["frames per s"]
     drag["share of idle"] = drag["frames per s"] / idle if idle > 0 else float("nan")
     drag["target share"] = TARGET_DRAG_SHARE
     drag["met"] = drag["share of idle"] >= TARGET_DRAG_SHARE
-    renderer_bound = free["frames per s"] <= 1.2 * drag["frames per s"]
-    extra = {"renderer is the limit": bool(renderer_bound),
-             "ms per frame (racket drag)": 1e3 / max(drag["frames per s"], 1e-9)}
-    return rows, extra
+    free = rows["start-gizmo drag (mouse, no traffic)"]
+    moved, moved_off = rows["robot moved by the server, 20 Hz"], rows["robot moved by the server, 20 Hz, no shadows"]
+    extra = {"renderer is the limit": bool(free["frames per s"] <= 1.2 * drag["frames per s"]),
+             "ms per frame (racket drag)": 1e3 / max(drag["frames per s"], 1e-9),
+             "ms per frame (robot moved)": 1e3 / max(moved["frames per s"], 1e-9),
+             "ms per frame (robot moved, no shadows)": 1e3 / max(moved_off["frames per s"], 1e-9)}
+    return list(rows.values()), extra
 
 
 def main(argv: list[str]) -> int:
