@@ -18,28 +18,14 @@ import pytest
 
 from teach_app.resources import STATIC_DIR
 from teach_app.testing import running_app
+from teach_app.testing.browser import CHROMIUM, FLAGS
+from teach_app.testing.browser import project as _project
 
-CHROMIUM = shutil.which("chromium")
 SCREENSHOT = STATIC_DIR / "screenshot_teaching.png"
 UPDATE_SCREENSHOT = os.environ.get("TEACH_APP_UPDATE_SCREENSHOT") == "1"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt-get install -y chromium)")]
-
-
-def _project(camera, point: np.ndarray, width: float, height: float) -> np.ndarray:
-    """Pixel (x, y) of world ``point`` seen by a viser client camera (vertical ``fov``)."""
-    forward = camera.look_at - camera.position
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, camera.up_direction)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rel = point - camera.position
-    f = 0.5 * height / np.tan(0.5 * camera.fov)
-    z = rel @ forward
-    return np.array([0.5 * width + f * (rel @ right) / z, 0.5 * height + f * (rel @ down) / z])
 
 
 def close_toasts(page, sync_api) -> None:

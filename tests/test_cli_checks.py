@@ -12,7 +12,7 @@ import pytest
 
 from teach_app.bench.session import synthetic_session
 from teach_app.session import save_session
-from teach_app.testing import HeadlessClient
+from teach_app.testing import HeadlessClient, served_url
 
 
 def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
@@ -85,12 +85,7 @@ def test_serve_opens_a_session_path_typed_on_the_command_line(session_file, tmp_
                              str(session_file.resolve()), "--sessions-dir", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        lines = []
-        while not any("open http://" in line for line in lines):
-            line = proc.stdout.readline()
-            assert line, f"teach-app exited early: {lines} {proc.stderr.read()}"
-            lines.append(line)
-        url = lines[-1].split("open ")[-1].split()[0]
+        url, _ = served_url(proc)
         with HeadlessClient(url) as client:
             client.wait_for(lambda c: "/demos/1" in c.nodes, 10.0)
     finally:

@@ -11,7 +11,7 @@ from teach_app.resources import SHIPPED_SESSIONS_DIR
 from teach_app.kinematics import load_rig
 from teach_app.poses import matrix_to_pose
 from teach_app.session import load_session, session_to_bytes
-from teach_app.testing import HeadlessClient, running_app
+from teach_app.testing import HeadlessClient, running_app, served_url
 
 GIZMO = "/gizmos/wam/racket"
 
@@ -258,14 +258,8 @@ def test_cli_reports_a_busy_port_and_stops_cleanly_on_ctrl_c(tmp_path):
         proc = subprocess.Popen([sys.executable, "-m", "teach_app", "--port", str(port), "--new",
                                  "--sessions-dir", str(tmp_path)], stdout=subprocess.PIPE, text=True)
         try:
-            lines = []
-            while not any("open http://" in line for line in lines):
-                line = proc.stdout.readline()
-                assert line, f"teach-app exited early: {lines}"
-                lines.append(line)
-            text = "".join(lines)
-            assert f"port {port} is busy" in text
-            url = text.split("open ")[-1].split()[0]
+            url, lines = served_url(proc)
+            assert f"port {port} is busy" in "".join(lines)
             assert url.startswith("http://127.0.0.1:") and url != f"http://127.0.0.1:{port}"
             with HeadlessClient(url) as client:
                 assert "/gizmos/wam/racket" in client.nodes

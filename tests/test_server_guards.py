@@ -23,7 +23,7 @@ import websockets.sync.client
 from teach_app.bench.session import synthetic_session
 from teach_app.server.drags import EventWorker, GizmoEvent
 from teach_app.session import save_session, session_to_bytes
-from teach_app.testing import HeadlessClient, running_app
+from teach_app.testing import HeadlessClient, running_app, served_url
 
 GIZMO = "/gizmos/wam/racket"
 BALL = "/landmarks/ball"
@@ -307,11 +307,7 @@ def test_the_learner_process_ends_when_the_server_is_killed(tmp_path):
                              "--sessions-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True)
     try:
-        lines = []
-        while not any("open http://" in line for line in lines):
-            line = proc.stdout.readline()
-            assert line, f"teach-app exited early: {lines}"
-            lines.append(line)
+        served_url(proc)
         deadline = time.monotonic() + 30
         learners: list[int] = []
         while not learners and time.monotonic() < deadline:

@@ -27,21 +27,8 @@ MEGABYTES = 300.0
 
 WORKER = r"""
 import sys, time, tracemalloc
+from teach_app.bench._hostile import reset_peak, status_kb as kb
 from teach_app.session import load_session, SessionError
-
-def kb(field):
-    for line in open("/proc/self/status"):
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    return 0
-
-def reset_peak():
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
 
 print("ready", flush=True)
 for line in sys.stdin:

@@ -298,7 +298,8 @@ def craft(folder: Path, names: list[str] | None = None) -> list[Case]:
     return cases
 
 
-def _status_kb(field: str) -> int:
+def status_kb(field: str) -> int:
+    """A field of /proc/self/status in kB (``VmRSS``, ``VmHWM``), 0 where there is none."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
@@ -309,7 +310,7 @@ def _status_kb(field: str) -> int:
     return 0
 
 
-def _reset_peak() -> bool:
+def reset_peak() -> bool:
     """Reset this process's peak resident size (Linux ``clear_refs``); False where it cannot."""
     try:
         with open("/proc/self/clear_refs", "w") as fh:
@@ -332,8 +333,8 @@ def measure_refusals(cases: list[Case], repeat: int = 3) -> list[dict]:
     for case in cases:
         times, grown, message = [], 0.0, ""
         for _ in range(repeat):
-            exact = _reset_peak()
-            before = _status_kb("VmRSS")
+            exact = reset_peak()
+            before = status_kb("VmRSS")
             start = time.perf_counter()
             try:
                 load_session(case.path)
@@ -343,7 +344,7 @@ def measure_refusals(cases: list[Case], repeat: int = 3) -> list[dict]:
             except Exception as exc:  # a refusal that is not a SessionError is a failure to report
                 message = f"{type(exc).__name__}: {exc}"
             times.append(time.perf_counter() - start)
-            grown = max(grown, (_status_kb("VmHWM") - before) / 1024 if exact else float("nan"))
+            grown = max(grown, (status_kb("VmHWM") - before) / 1024 if exact else float("nan"))
         rows.append({"case": case.name, "best_s": min(times), "median_s": statistics.median(times),
                      "peak_mb": grown, "refused": case.expect.lower() in message.lower() and message != "LOADED"})
     return rows

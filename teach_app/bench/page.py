@@ -24,23 +24,21 @@ from __future__ import annotations
 
 import argparse
 import collections
-import shutil
 import tempfile
 import threading
 import time
 from typing import Any
 
 import numpy as np
-import websockets.exceptions
 
 from teach_app.bench import report
-from teach_app.testing import HeadlessClient, decode_frame, running_app
+from teach_app.testing import HeadlessClient, running_app
+from teach_app.testing.browser import CHROMIUM, FLAGS
+from teach_app.testing.browser import project as _project
 
 EFFECTORS = {"wam": "racket", "hoap3": "spoon"}
 N_UPDATES = 41
 TARGET_DRAG_SHARE = 0.8
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
 
 #: Counts renders (``clear`` calls of a drawn canvas) from page load on.
 _RENDERS = """
@@ -64,26 +62,10 @@ class CountingClient(HeadlessClient):
         self.counting = False
         super().__init__(url)
 
-    def _receive_loop(self) -> None:
-        try:
-            for frame in self._ws:
-                if isinstance(frame, str):
-                    continue
-                messages = decode_frame(frame, self._decompressor)
-                if self.counting:
-                    self.log.append((len(frame), int.from_bytes(frame[0:8], "little"),
-                                     [(m.get("type", ""), str(m.get("name", ""))) for m in messages]))
-                with self._cond:
-                    for message in messages:
-                        self._apply(message)
-                    self.messages_received += len(messages)
-                    self._cond.notify_all()
-        except websockets.exceptions.ConnectionClosed:
-            pass
-        finally:
-            with self._cond:
-                self._closed = True
-                self._cond.notify_all()
+    def _received(self, frame: bytes, messages: list[dict[str, Any]]) -> None:
+        if self.counting:
+            self.log.append((len(frame), int.from_bytes(frame[0:8], "little"),
+                             [(m.get("type", ""), str(m.get("name", ""))) for m in messages]))
 
 
 def traffic_rows(robot: str) -> list[dict[str, Any]]:
@@ -115,28 +97,14 @@ def traffic_rows(robot: str) -> list[dict[str, Any]]:
     return rows
 
 
-def _project(camera: Any, point: np.ndarray, width: float, height: float) -> np.ndarray:
-    """Pixel (x, y) of world ``point`` seen by a viser client camera (vertical ``fov``)."""
-    forward = camera.look_at - camera.position
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, camera.up_direction)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rel = point - camera.position
-    f = 0.5 * height / np.tan(0.5 * camera.fov)
-    z = rel @ forward
-    return np.array([0.5 * width + f * (rel @ right) / z, 0.5 * height + f * (rel @ down) / z])
-
-
 def browser_rows(seconds: float, rounds: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Frames and renders per second of the page in each condition (see the module docstring)."""
     from playwright import sync_api
 
-    chromium = shutil.which("chromium")
-    if chromium is None:
+    if CHROMIUM is None:
         raise SystemExit("bench page --browser needs Debian's chromium (apt-get install -y chromium)")
     with running_app(robot="wam", new=True, sessions_dir=tempfile.mkdtemp()) as app, sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=chromium, args=FLAGS)
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.add_init_script(_RENDERS)

@@ -28,7 +28,8 @@ from typing import Any
 from teach_app.testing.client import DRAG_INTERVAL_S, UPLOAD_CHUNK_BYTES, HeadlessClient, page_origin
 from teach_app.testing.wire import decode_frame
 
-__all__ = ["DRAG_INTERVAL_S", "UPLOAD_CHUNK_BYTES", "HeadlessClient", "decode_frame", "page_origin", "running_app"]
+__all__ = ["DRAG_INTERVAL_S", "UPLOAD_CHUNK_BYTES", "HeadlessClient", "decode_frame", "page_origin", "running_app",
+           "served_url"]
 
 
 @contextlib.contextmanager
@@ -43,3 +44,17 @@ def running_app(**options: Any) -> Iterator[Any]:
         yield app
     finally:
         app.close()
+
+
+def served_url(proc: Any) -> tuple[str, list[str]]:
+    """The page's address a ``teach-app`` started with ``subprocess.Popen(..., stdout=PIPE,
+    text=True)`` prints (its line ``open http://...``), and the lines read up to it; raises
+    ``RuntimeError`` with them when the process exits first."""
+    lines: list[str] = []
+    while not any("open http://" in line for line in lines):
+        line = proc.stdout.readline()
+        if not line:
+            stderr = proc.stderr.read() if proc.stderr is not None else ""
+            raise RuntimeError(f"teach-app exited early: {lines} {stderr}")
+        lines.append(line)
+    return lines[-1].split("open ")[-1].split()[0], lines

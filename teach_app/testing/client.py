@@ -282,6 +282,7 @@ class HeadlessClient:
                 if isinstance(frame, str):
                     continue
                 messages = decode_frame(frame, self._decompressor)
+                self._received(frame, messages)
                 with self._cond:
                     for message in messages:
                         self._apply(message)
@@ -293,6 +294,10 @@ class HeadlessClient:
             with self._cond:
                 self._closed = True
                 self._cond.notify_all()
+
+    def _received(self, frame: bytes, messages: list[dict[str, Any]]) -> None:
+        """Called with every websocket frame and its decoded messages, before they are applied
+        (a subclass may log them: ``teach-app bench page`` counts the bytes per drag update)."""
 
     def _apply(self, m: dict[str, Any]) -> None:
         kind = m.get("type", "")
