@@ -79,11 +79,10 @@ def test_record_delete_undo_save_switch_and_open_with_the_mouse(tmp_path):
             demo = app.session.demonstrations[0]
             assert demo.source == "drag" and np.ptp(demo.poses["racket"][:, :3], axis=0).max() > 0.01
             close_toasts(page, sync_api)
-            # Its entry says what it is while collapsed; Delete, then Undo.
-            entry = page.get_by_text(f"1. {demo.name} · ", exact=False).first
+            # The list says what it is on one line; it is the chosen one: Delete, then Undo.
+            entry = page.locator(".demo-entry").first
             entry.wait_for(timeout=20_000)
-            assert f"{demo.n_samples} samples" in entry.inner_text()
-            entry.click()
+            assert f"1. {demo.name} · " in entry.inner_text() and f"{demo.n_samples} samples" in entry.inner_text()
             page.get_by_role("button", name="Delete").first.click()
             _wait(lambda: not app.session.demonstrations, 20.0, "the delete")
             page.get_by_role("button", name=f"Undo delete ({demo.name})").click()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -146,34 +147,47 @@ def test_two_tabs_one_recording_at_a_time(app):
     assert np.all(np.diff(y) > -1e-3)  # only tab A's monotone path, none of B's moves
 
 
+def _demo_list(client: HeadlessClient) -> str:
+    """The Demonstrations panel's list (its html element)."""
+    return next(g["content"] for g in client.gui.values() if 'class="demo-entry"' in str(g.get("content", "")))
+
+
 def test_demonstrations_panel_rename_disable_delete_replay(app):
-    from teach_app.server.panels.demonstrations import entry_label
+    from teach_app.server.panels.demonstrations import entry_label, option_label
 
     with HeadlessClient(app.url) as client:
         for offset in ([0.0, 0.12, 0.0], [0.0, -0.12, 0.05]):
             client.drag(GIZMO, _path(client, GIZMO, offset, n=11))
         client.wait_for(lambda c: "/demos/1" in c.nodes, 10.0)
         first, second = app.session.demonstrations
-        # The collapsed entry says what it is: name, duration and samples.
+        # The list says what each one is: name, duration and samples, on one line each.
         label = entry_label(1, second)
         assert label.startswith("2. demo 2 · ") and f"{second.t[-1]:.2f} s" in label \
             and f"{second.n_samples} samples" in label
-        client.wait_for(lambda c: c.find_gui("Name", within=label) is not None, 5.0)
-        client.set("Name", "backhand", within=label)
-        client.wait_for(lambda c: c.find_gui("Enabled", within="2. backhand · " + label.split(" · ", 1)[1])
-                        is not None, 5.0)
-        assert second.name == "backhand"  # and the panel shows the new name
-        client.set("Enabled", False, within=entry_label(0, first))
+        client.wait_for(lambda c: label in _demo_list(c) and entry_label(0, first) in _demo_list(c), 5.0)
+        # The newest recording is the chosen one; the controls act on it.
+        client.wait_for(lambda c: c.gui_value("Demonstration") == option_label(1, second), 5.0)
+        assert list(client.find_gui("Demonstration")["options"]) == [option_label(0, first), option_label(1, second)]
+        client.set("Name", "backhand")
+        client.wait_for(lambda c: "2. backhand · " in _demo_list(c), 5.0)
+        assert second.name == "backhand" and client.gui_value("Demonstration") == "2. backhand"
+        client.set("Demonstration", option_label(0, first))
+        client.wait_for(lambda c: c.gui_value("Name") == first.name, 5.0)
+        client.set("Enabled", False)
         client.wait_for(lambda c: not app.session.demonstrations[0].enabled, 5.0)
         assert not app.session.demonstrations[0].enabled and app.session.dirty
+        client.wait_for(lambda c: "not used" in _demo_list(c), 5.0)
         app.replay_demonstration(0, wait=True, speed=4.0)
         assert np.allclose([app.q[j] for j in app.rig.joint_names],
                            [first.joints[j][-1] for j in app.rig.joint_names])
         # Replay never looks like Delete: Delete is red, Replay never is.
-        replay = client.find_gui("Replay", within=entry_label(0, first))
-        delete = client.find_gui("Delete", within=entry_label(0, first))
+        replay, delete = client.find_gui("Replay"), client.find_gui("Delete")
         assert delete["color"] == "red" and replay["color"] != "red" and delete["_icon_html"] != replay["_icon_html"]
-        client.click("Delete", within=entry_label(0, first))
+        # A value the dropdown never offered is refused; nothing is deleted by it.
+        client.set("Demonstration", "9. not there")
+        time.sleep(0.3)
+        assert client.gui_value("Demonstration") == option_label(0, first)
+        client.click("Delete")
         client.wait_for(lambda c: "/demos/1" not in c.nodes, 5.0)
         assert [d.name for d in app.session.demonstrations] == ["backhand"]
         # Undo puts the same demonstration back where it was.
@@ -183,6 +197,7 @@ def test_demonstrations_panel_rename_disable_delete_replay(app):
         assert app.session.demonstrations == [first, second] and app.undoable is None
         client.wait_for(lambda c: not c.find_gui("Undo delete (demo 1)")["visible"], 5.0)
         assert not app.session.dirty  # the undo is autosaved like the delete
+        client.wait_for(lambda c: c.gui_value("Demonstration") == option_label(0, first), 5.0)  # the one back
     assert load_session(app.store.file_of(app.session)).demonstrations[0].uid == first.uid
 
 
