@@ -23,9 +23,8 @@ GIZMO = "/gizmos/wam/racket"
 @pytest.fixture(scope="module")
 def taught(tmp_path_factory):
     with running_app(robot="wam", new=True, sessions_dir=tmp_path_factory.mktemp("playback")) as app:
-        # Position only at first (the WAM's default learns the orientation too): the tests below
-        # check the hand's path; test_an_orientation_model_reproduces_poses turns it on.
-        app.modeling.set_k(orientation=False)
+        # The rig's defaults: the WAM learns the racket's orientation too (P = 6).
+        assert app.modeling.orientation
         teach(app, turn=0.5)  # the racket turns as it reaches (used once the orientation is learned)
         assert app.modeling.wait(30.0) and app.modeling.results["ball"].ok
         yield app
@@ -81,7 +80,7 @@ def test_reproduce_draws_plays_and_the_joint_motion_matches(taught):
         assert shown[-1] is None and app.modeling.active_state is None
         # Kept in the session, with its joint trajectory.
         stored = app.session.reproductions[i]
-        assert np.allclose(stored.x, item.positions) and set(stored.joints) == set(rig.joint_names)
+        assert np.allclose(stored.x[:, :3], item.positions) and set(stored.joints) == set(rig.joint_names)
 
 
 def _reached_end_error(app, i: int) -> float:
@@ -114,15 +113,15 @@ def test_a_push_during_playback_moves_the_robot_and_the_reproduction_still_ends(
         pushed = np.array([x for _, _, x in rep.played])
         steps = np.array([k for k, _, _ in rep.played])
         # While pushed, the robot was well away from where the free reproduction would have been
-        # (which rests at its end once it has arrived; the pushed one arrives later).
-        assert len(item.positions) > len(free) - 1 and item.settings["at_rest"]
+        # (which rests at its end once it has arrived); the pushed one came to rest too.
+        assert item.settings["at_rest"]
         assert np.max(np.linalg.norm(pushed - free[np.minimum(steps, len(free) - 1)], axis=1)) > 0.03
         # The controller continued from the pushed state and came back to the same end.
         assert np.linalg.norm(item.positions[-1] - free[-1]) < 0.01
         assert np.linalg.norm(app.reached["racket"][:3, 3] - item.positions[-1]) < 2e-3
         # The played joint motion is what the session keeps for it.
         stored = app.session.reproductions[i]
-        assert np.allclose(stored.x, item.positions) and stored.settings.get("pushes") == len(item.perturb)
+        assert np.allclose(stored.x[:, :3], item.positions) and stored.settings.get("pushes") == len(item.perturb)
         # After playback the hand's gizmo belongs to the app again: a drag records.
         assert GIZMO not in app._extra_gizmos
 
@@ -271,24 +270,27 @@ def test_the_reproduction_follows_the_moved_landmarks(fed):
     assert np.linalg.norm(item.positions[-1] - _moved_mouth_target(app)) < 0.02
 
 
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """rad between unit quaternions ``a`` and ``b``."""
+    return float(2 * np.arccos(min(1.0, abs(float(a @ b)))))
+
+
 def test_an_orientation_model_reproduces_poses(taught):
-    """With "Learn orientation" the WAM's model has the racket's orientation (P = 6): the
-    reproduction is a pose trajectory with unit quaternions and the IK follows position and
-    face normal."""
+    """The WAM's rig learns the racket's orientation (P = 6): the reproduction is a pose
+    trajectory with unit quaternions, it starts with the orientation the demonstrations had at
+    the start (not the hand's as it stands: here the end of a turned stroke), arrives where the
+    demonstration ended, and the IK follows position and face normal."""
     rig = load_rig("wam")
     app = taught
-    with HeadlessClient(app.url) as client:
-        client.set("Learn orientation", True)
-        client.wait_for(lambda c: app.modeling.orientation and app.modeling.final
-                        and len(app.modeling.results["ball"].settings["pos_dims"]) == 6, 30.0)
     result = app.modeling.results["ball"]
     assert len(result.settings["pos_dims"]) == 6 and result.settings["reference"] is not None
-    # Bring the hand back to where the first demonstration started (recording off).
-    first = app.session.demonstrations[0].poses["racket"][0]
+    # The hand stands where the first demonstration ended, turned by the stroke (recording off).
+    first = app.session.demonstrations[0].poses["racket"]
     app.set_record_drags(False)
-    app.drag_effector("racket", first[None, :3], first[3:], realtime=True)
-    hand = app.reached["racket"].copy()
-    app.reproducing.set_start(first[:3])
+    app.drag_effector("racket", first[-1:, :3], first[-1, 3:], realtime=True)
+    hand = matrix_to_pose(app.reached["racket"])[3:]
+    assert _angle(hand, first[0, 3:]) > 0.3
+    app.reproducing.set_start(first[0, :3])
     i = app.reproducing.reproduce(controller="extended", play=False)
     item = app.reproducing.items[i]
     assert item.x.shape[1] == 6 and item.base is not None
@@ -297,15 +299,14 @@ def test_an_orientation_model_reproduces_poses(taught):
     stored = app.session.reproductions[i]
     assert stored.x.shape == (item.n, 7)
     assert np.allclose(np.linalg.norm(stored.x[:, 3:], axis=1), 1.0)
-    # It starts at the start point with the hand's orientation now, and turns as taught.
+    # It starts at the start point with the demonstration's start orientation, turns as taught
+    # and comes to rest where the demonstration ended.
     assert np.allclose(stored.x[0, :3], app.reproducing.start)
-    assert abs(abs(stored.x[0, 3:] @ matrix_to_pose(hand)[3:]) - 1.0) < 1e-9
-
-    def turn(q: np.ndarray) -> float:  # rad between the first and last orientation
-        return 2 * np.arccos(min(1.0, abs(q[0] @ q[-1])))
-
-    demonstrated = np.mean([turn(d.poses["racket"][:, 3:]) for d in app.session.demonstrations])
-    assert demonstrated > 0.1 and abs(turn(stored.x[:, 3:]) - demonstrated) < 0.5 * demonstrated
+    assert _angle(stored.x[0, 3:], first[0, 3:]) < 0.1 < _angle(stored.x[0, 3:], hand)
+    demonstrated = np.mean([_angle(d.poses["racket"][0, 3:], d.poses["racket"][-1, 3:])
+                            for d in app.session.demonstrations])
+    assert demonstrated > 0.1 and abs(_angle(stored.x[0, 3:], stored.x[-1, 3:]) - demonstrated) < 0.5 * demonstrated
+    assert item.settings["at_rest"] and np.linalg.norm(item.positions[-1] - first[-1, :3]) < 0.02
     reachable = item.ik_error < 1e-4
     assert reachable.mean() > 0.9
     assert np.median(item.ik_angle_error[reachable]) < 0.02

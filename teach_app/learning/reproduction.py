@@ -11,9 +11,10 @@ The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduc
    command line's robot stands at its ready pose, as the page's does when a session opens).
 2. :func:`roll_out` (slow; no session access): the :class:`~teach_app.model.Reproducer` of
    those frames (:func:`reproducer`), its rollout until the motion comes to rest at the learned
-   end, at most :func:`default_steps` steps (or over a given number of steps;
-   :meth:`Played.roll_out`, the one call of the rollout) and the IK joint motion
-   (:meth:`Played.solve`).
+   end (an orientation model from the orientation it expects at the start:
+   :func:`~teach_app.model.start_state.expected_start`), at most :func:`default_steps`
+   steps (or over a given number of steps; :meth:`Played.roll_out`, the one call of the
+   rollout) and the IK joint motion (:meth:`Played.solve`).
 3. :func:`keep` names it ("Reproduction <n> (<controller>)", never a name already used) and
    stores it in the session (:func:`update_stored` once it was pushed while played).
 
@@ -36,6 +37,7 @@ from teach_app.learning.training_data import (
 )
 from teach_app.model import DMP, Reproducer, TaskFrame
 from teach_app.model.arrival import reproduce_until_rest
+from teach_app.model.start_state import expected_start
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.robot import Rig
 from teach_app.session import Reproduction, Session
@@ -102,8 +104,9 @@ class Request:
 
     ``models``: frame -> fitted model (checked); ``poses``: frame -> ``(4, 4)`` world pose of its
     landmark now; ``start (3,)`` world, m; ``hand (4,)``: the effector's orientation (w, x, y, z)
-    at the start, which orientation models start from; ``q0``: joint name -> rad, where the IK
-    starts; ``n_steps`` None: :func:`default_steps`.
+    as the robot stands (an orientation model starts from the orientation it expects at
+    ``start`` instead: :func:`~teach_app.model.start_state.expected_start`); ``q0``: joint
+    name -> rad, where the IK starts; ``n_steps`` None: :func:`default_steps`.
     """
 
     models: dict[str, FitResult]
@@ -206,9 +209,10 @@ def roll_out(request: Request, rig: Rig) -> Played:
     ``request.q0``; the rig's warm start moves). Raises ``ValueError`` saying what is wrong."""
     models = request.models
     frames, base = task_frames(models, request.poses)
-    x0 = request.start
-    if base is not None:  # the hand's orientation, in the model's coordinates
-        x0 = np.concatenate([x0, rotation_vectors(np.asarray(request.hand, dtype=np.float64)[None], base)[0]])
+    rep = reproducer(models, frames, request.controller)
+    # An orientation model starts with the orientation it expects at the start, not the hand's
+    # (after a stroke that turned, the hand holds its end orientation: model/start_state.py).
+    x0 = request.start if base is None else expected_start(rep, request.start)
     n_steps = check_steps(default_steps(models) if request.n_steps is None else request.n_steps)
     dt = float(next(iter(models.values())).settings["dt"])
     n = n_steps + 1
@@ -219,8 +223,7 @@ def roll_out(request: Request, rig: Rig) -> Played:
     if request.n_steps is None:  # until it rests, at most n_steps
         settings["max_steps"] = n_steps
     item = Played("", np.arange(n) * dt, np.zeros((n, len(x0))), None, np.zeros((n, len(joint_names))),
-                  np.zeros(n, bool), np.zeros(n), np.zeros(n), joint_names, x0,
-                  reproducer(models, frames, request.controller), settings=settings, base=base)
+                  np.zeros(n, bool), np.zeros(n), np.zeros(n), joint_names, x0, rep, settings=settings, base=base)
     item.roll_out()
     item.solve(rig, 0, item.n, request.q0)
     return item
