@@ -99,7 +99,8 @@ def add_arguments(sub) -> None:
                      help=f"number of states K (1 to {MAX_STATES}), or bic to choose K over 1..12 by --criterion "
                           "(default: the robot's [learning] in its rig.toml, as the page: chosen)")
     fit.add_argument("--criterion", default=None, choices=FIT_CRITERIA,
-                     help="how K is chosen: reproduction (default: the smallest K that reproduces every "
+                     help="how K is chosen (default: the robot's [learning] states in its rig.toml, \"auto\" "
+                          "being reproduction): reproduction (the smallest K that reproduces every "
                           "demonstration), bic (the paper's), bic-effective, bic-resampled, heldout, "
                           "heldout-reproduction")
     fit.add_argument("--orientation", action=argparse.BooleanOptionalAction, default=None,
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             defaults = load_rig_config(session.robot).learning
             states = defaults.n_states if args.states is None else None if args.states == "bic" else args.states
             results = fit_session(session, n_states=states, orientation=args.orientation,
-                                  **({} if args.criterion is None else {"criterion": args.criterion}))
+                                  criterion=args.criterion or defaults.criterion)
             for frame, r in results.items():
                 if r.ok:
                     from teach_app.model.selection import LABELS

@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
 from teach_app.resources import ROBOTS_DIR, require
 
 EffectorMode = Literal["position", "normal", "pose"]
@@ -99,6 +100,12 @@ class Landmark:
     offset: np.ndarray | None = None
 
 
+#: ``[learning] states`` words: "auto" is the app's default criterion
+#: (:data:`teach_app.model.selection.DEFAULT_CRITERION`), the others are criteria by name ("bic"
+#: is the paper's plain BIC).
+AUTO_STATES = "auto"
+
+
 @dataclass(frozen=True)
 class LearningDefaults:
     """How a robot's demonstrations are learned unless the person says otherwise (the page's
@@ -106,27 +113,40 @@ class LearningDefaults:
     ``[learning]`` table of rig.toml.
 
     ``orientation``: also learn the effector's orientation (the WAM's racket face);
-    ``n_states``: a fixed number of states K, or None to choose K by BIC.
+    ``n_states``: a fixed number of states K, or None to choose K by ``criterion`` (a name of
+    :data:`teach_app.model.selection.CRITERIA`; rig.toml's ``states = "auto"`` is the default
+    criterion, ``states = "bic"`` the paper's BIC).
     """
 
     orientation: bool = False
     n_states: int | None = None
+    criterion: str = DEFAULT_CRITERION
 
     @property
     def by_bic(self) -> bool:
+        """K is chosen automatically (by ``criterion``, BIC or another), not fixed."""
         return self.n_states is None
 
 
 def _learning(table: Any, where: str) -> LearningDefaults:
+    words = ", ".join(f'"{w}"' for w in (AUTO_STATES, *CRITERIA))
     if not isinstance(table, dict) or set(table) - {"orientation", "states"}:
-        raise RigConfigError(f"{where}: [learning] takes orientation = true/false and states = \"bic\" or a number")
+        raise RigConfigError(f"{where}: [learning] takes orientation = true/false and states = {words} "
+                             "or a number of states")
     orientation = table.get("orientation", False)
-    states = table.get("states", "bic")
+    states = table.get("states", AUTO_STATES)
     if not isinstance(orientation, bool):
         raise RigConfigError(f"{where}: learning.orientation must be true or false, not {orientation!r}")
-    if states != "bic" and (isinstance(states, bool) or not isinstance(states, int) or states < 1):
-        raise RigConfigError(f"{where}: learning.states must be \"bic\" or a number of states >= 1, not {states!r}")
-    return LearningDefaults(orientation, None if states == "bic" else int(states))
+    if isinstance(states, str):
+        if states != AUTO_STATES and states not in CRITERIA:
+            raise RigConfigError(f"{where}: learning.states must be {words} (K chosen: \"auto\" by the app's "
+                                 f"default criterion {DEFAULT_CRITERION!r}, \"bic\" by the paper's BIC) or a number "
+                                 f"of states >= 1, not {states!r}")
+        return LearningDefaults(orientation, None, DEFAULT_CRITERION if states == AUTO_STATES else states)
+    if isinstance(states, bool) or not isinstance(states, int) or states < 1:
+        raise RigConfigError(f"{where}: learning.states must be {words} or a whole number of states >= 1, "
+                             f"not {states!r}")
+    return LearningDefaults(orientation, int(states))
 
 
 @dataclass(frozen=True)

@@ -190,7 +190,7 @@ class Modeling:
         chosen = first.settings.get("chosen_by") if first is not None else None
         if first is not None and (chosen == "fixed" or chosen in CRITERIA):
             self.by_bic = chosen != "fixed"  # K chosen (by the stored criterion) or fixed
-            self.criterion = chosen if self.by_bic else DEFAULT_CRITERION
+            self.criterion = chosen if self.by_bic else load_rig_config(session.robot).learning.criterion
             self.n_states = int(first.n_states)
             self.orientation = bool(first.settings.get("orientation"))
             ks = first.settings.get("candidates")
@@ -202,7 +202,7 @@ class Modeling:
         else:
             defaults = load_rig_config(session.robot).learning
             self.by_bic, self.orientation, self.candidates = defaults.by_bic, defaults.orientation, CANDIDATES
-            self.criterion = DEFAULT_CRITERION
+            self.criterion = defaults.criterion  # rig.toml's states: "auto" is DEFAULT_CRITERION
             if defaults.n_states is not None:
                 self.n_states = min(defaults.n_states, max(CANDIDATES))
         names = [d.name for d in session.enabled_demonstrations()]

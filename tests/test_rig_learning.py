@@ -1,0 +1,69 @@
+"""rig.toml ``[learning] states``: "auto" (the app's default criterion), a criterion by name
+("bic" is the paper's plain BIC) or a number; the page and ``teach-app fit`` read the same."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import pytest
+
+from teach_app.cli import main
+from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
+from teach_app.resources import SHIPPED_SESSIONS_DIR
+from teach_app.robot import config
+from teach_app.robot.config import LearningDefaults, RigConfigError, _learning, load_rig_config
+from teach_app.session import load_session
+from teach_app.testing import running_app
+
+
+def test_the_states_words():
+    assert _learning({}, "x") == LearningDefaults(False, None, DEFAULT_CRITERION)
+    assert _learning({"states": "auto"}, "x").criterion == DEFAULT_CRITERION
+    paper = _learning({"orientation": True, "states": "bic"}, "x")
+    assert paper.criterion == "bic" and paper.n_states is None and paper.by_bic and paper.orientation
+    for name in CRITERIA:
+        assert _learning({"states": name}, "x").criterion == name
+    fixed = _learning({"states": 4}, "x")
+    assert fixed.n_states == 4 and not fixed.by_bic
+
+
+@pytest.mark.parametrize("bad", [{"states": "many"}, {"states": "BIC"}, {"states": 0}, {"states": 2.5},
+                                 {"states": True}, {"states": [3]}, {"orientation": "yes"}, {"k": 3}])
+def test_anything_else_is_refused_with_what_to_write(bad):
+    with pytest.raises(RigConfigError, match=r"rig\.toml: .*learning.*\"auto\"" if "states" in bad or "k" in bad
+                       else r"rig\.toml: learning\.orientation must be true or false"):
+        _learning(bad, "rig.toml")
+
+
+def test_the_shipped_rigs_choose_k_by_the_default_criterion():
+    for robot in ("wam", "hoap3"):
+        learning = load_rig_config(robot).learning
+        assert learning.n_states is None and learning.criterion == DEFAULT_CRITERION
+    assert load_rig_config("wam").learning.orientation and not load_rig_config("hoap3").learning.orientation
+
+
+@pytest.fixture
+def rig_says_bic(monkeypatch):
+    """Every robot's rig.toml says ``states = "bic"`` (its orientation as shipped)."""
+    real = config.load_rig_config
+
+    def patched(name, *args, **kwargs):
+        cfg = real(name, *args, **kwargs)
+        return dataclasses.replace(cfg, learning=LearningDefaults(cfg.learning.orientation, None, "bic"))
+
+    monkeypatch.setattr(config, "load_rig_config", patched)
+    monkeypatch.setattr("teach_app.server.modeling.load_rig_config", patched)
+
+
+def test_the_page_and_the_cli_read_the_rigs_criterion(rig_says_bic, tmp_path, capsys):
+    with running_app(robot="hoap3", new=True, sessions_dir=tmp_path) as app:
+        assert app.modeling.criterion == "bic" and app.modeling.by_bic
+    session = tmp_path / "feeding.h5"
+    shutil.copy(SHIPPED_SESSIONS_DIR / "hoap3_feeding.h5", session)
+    assert main(["fit", str(session), "--out", str(session)]) == 0
+    assert "(bic)" in capsys.readouterr().out
+    assert {m.settings["chosen_by"] for m in load_session(session).models.values()} == {"bic"}
+    # A flag still wins over the rig.
+    assert main(["fit", str(session), "--states", "3", "--out", str(session)]) == 0
+    assert {m.settings["chosen_by"] for m in load_session(session).models.values()} == {"fixed"}
