@@ -19,6 +19,7 @@ from teach_app.resources import (
     MissingDataError, ROBOTS_DIR, SHIPPED_SESSIONS_DIR, STATIC_DIR, check_sessions_dir, default_sessions_dir,
     require, user_data_dir,
 )
+from teach_app.server import store as store_module
 from teach_app.server.store import SHIPPED_EXAMPLES, SessionStore
 from teach_app.session import autosave, load_session
 
@@ -71,19 +72,50 @@ def test_the_store_defaults_to_the_user_folder_and_refuses_the_shipped_one(tmp_p
 def test_a_shipped_example_opens_by_name_as_a_template_and_is_never_written(tmp_path):
     store = SessionStore(tmp_path)
     name = SHIPPED_EXAMPLES["hoap3"][0]
+    stem, label = Path(name).stem, f"{Path(name).stem} (example)"
     before = (SHIPPED_SESSIONS_DIR / name).read_bytes()
-    assert Path(name).stem in store.list()                     # listed although not in the folder
-    session = store.load(Path(name).stem)
-    assert store.file_of(session) is None                      # a template: no file of its own
+    assert label in store.list() and stem not in store.list()  # listed as an example, not in the folder
+    for session in (store.load(stem), store.load_listed(label)):
+        assert store.file_of(session) is None                  # a template: no file of its own
     session.notes = "changed"
     own = store.autosave(session)
     assert own.parent == tmp_path.resolve() and own.name.startswith("hoap3-")
     assert load_session(own).notes == "changed"
     assert (SHIPPED_SESSIONS_DIR / name).read_bytes() == before
     assert not (SHIPPED_SESSIONS_DIR / (name + ".journal")).exists()
-    # A file of the user's own with an example's name hides the example in the list.
-    autosave(session, tmp_path / name)
-    assert store.list().count(Path(name).stem) == 1
+
+
+def test_a_users_file_named_like_an_example_is_the_users(tmp_path):
+    """Told apart by where the file is (the package's data), never by its name."""
+    store = SessionStore(tmp_path)
+    name = SHIPPED_EXAMPLES["hoap3"][0]
+    stem, label = Path(name).stem, f"{Path(name).stem} (example)"
+    session = store.load_listed(label)
+    session.notes = "mine"
+    path = store.save(session, stem)                           # saved as hoap3_feeding.h5
+    assert path == tmp_path.resolve() / name and store.file_of(session) == path
+    assert store.list()[0] == stem and label in store.list()    # both listed, apart
+    mine = store.load_listed(stem)
+    assert store.file_of(mine) == path and mine.notes == "mine" and mine.created == session.created
+    mine.notes = "mine, changed"
+    assert store.autosave(mine) == path and store.save(mine) == path  # written into the user's file
+    assert load_session(path).notes == "mine, changed"
+    assert store.initial("hoap3").notes != "mine, changed"    # the app still opens on the shipped one
+    example = store.load_listed(label)
+    assert store.file_of(example) is None and example.created != mine.created
+    # A user's example_<robot>.h5 is the user's too.
+    (tmp_path / "example_hoap3.h5").write_bytes(path.read_bytes())
+    assert store.file_of(store.load("example_hoap3")) == tmp_path.resolve() / "example_hoap3.h5"
+
+
+def test_a_generated_example_is_known_by_its_folder(tmp_path, monkeypatch):
+    monkeypatch.setitem(store_module.SHIPPED_EXAMPLES, "wam", ("not_shipped.h5",))
+    store = SessionStore(tmp_path)
+    session = store.initial("wam")  # the shipped one is missing: a generated example
+    generated = tmp_path.resolve() / ".examples" / "example_wam.h5"
+    assert generated.is_file() and store.file_of(session) is None and len(session.demonstrations) == 3
+    assert store.is_template(generated) and not any(name.startswith("example") for name in store.list())
+    assert store.file_of(store.load(str(generated))) is None
 
 
 def test_the_cli_refuses_the_shipped_folder_as_sessions_dir():

@@ -4,7 +4,8 @@ Until the experiments ship their recorded sessions, the app opens on these so th
 visitor sees demonstrations at once. Each is made exactly like a browser drag: gizmo targets
 every 50 ms (with a little timing jitter), IK from the last solution, the reached poses and
 joint angles fed to :class:`~teach_app.recording.DemonstrationRecorder`. Generated once and
-saved as ``example_<robot>.h5`` in the sessions folder.
+saved as ``example_<robot>.h5`` in the generated examples' folder (``<sessions folder>/.examples``,
+:class:`~teach_app.server.store.SessionStore`), where it is known as an example.
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ def build_example_session(robot: str, *, n_demonstrations: int = 3) -> Session:
 
 
 def example_session_path(robot: str, sessions_dir: Path) -> Path:
-    """``sessions_dir/example_<robot>.h5``, generated and saved on first use."""
+    """``sessions_dir/example_<robot>.h5`` (the store passes its generated examples' folder),
+    generated and saved on first use."""
     path = Path(sessions_dir) / f"example_{robot}.h5"
     if not path.is_file():
         save_session(build_example_session(robot), path)

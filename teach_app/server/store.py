@@ -2,9 +2,13 @@
 
 The sessions folder is the user's own: ``--sessions-dir``, else the per-user data folder
 (:func:`teach_app.resources.default_sessions_dir`); it is never the shipped examples' folder or
-inside the package. A session opened from a shipped example (or a generated ``example_*.h5``) is
-a template: saving or autosaving never writes into it; the first autosave of a session without a
-file of its own creates ``<robot>-<date>-<time>.h5`` in the sessions folder.
+inside the package. Whether a file is an example is told by where it is, never by its name: a
+session opened from the package's example sessions (:data:`SHIPPED_SESSIONS_DIR`) or from the
+generated examples' folder (``<sessions folder>/.examples``) is a template: saving or autosaving
+never writes into it; the first autosave of a session without a file of its own creates
+``<robot>-<date>-<time>.h5`` in the sessions folder. A file of the user's own keeps its name
+whatever it is (``hoap3_feeding.h5`` saved in the sessions folder is the user's session), and
+the list shows the examples apart (``hoap3_feeding (example)``), so both can be opened.
 
 A session is never overwritten by surprise. It is known by its robot and its creation time
 (``created``, to the microsecond, stored in every session file: the session's id); a template
@@ -31,9 +35,14 @@ from teach_app.session import (
 from teach_app.session.checks import now_iso
 from teach_app.session.h5_read import open_image
 
-#: Example sessions shipped per robot (by the experiments), looked up in the sessions folders
-#: in this order; the first that loads is opened.
+#: Example sessions shipped per robot (by the experiments) in :data:`SHIPPED_SESSIONS_DIR`, in
+#: this order; the first that loads is opened.
 SHIPPED_EXAMPLES = {"wam": ("wam_strokes.h5",), "hoap3": ("hoap3_feeding.h5", "feeding.h5")}
+#: How the sessions list names a shipped example (``"<stem> (example)"``): parentheses are not
+#: allowed in a session name, so no file of the user's can be listed so.
+EXAMPLE_LABEL = "{} (example)"
+#: The generated examples' folder inside the sessions folder (hidden: not listed).
+GENERATED_EXAMPLES = ".examples"
 
 
 @dataclass(frozen=True)
@@ -92,6 +101,8 @@ class SessionStore:
     def __init__(self, sessions_dir: str | Path | None = None) -> None:
         self.sessions_dir = check_sessions_dir(default_sessions_dir() if sessions_dir is None else sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        #: Where the generated example sessions are kept (templates, as the shipped ones).
+        self.examples_dir = self.sessions_dir / GENERATED_EXAMPLES
         # session -> the file it saves/autosaves to; weak: a dropped session takes its entry along
         self._files: weakref.WeakKeyDictionary[Session, Path] = weakref.WeakKeyDictionary()
         self._names: weakref.WeakKeyDictionary[Session, str] = weakref.WeakKeyDictionary()
@@ -125,8 +136,7 @@ class SessionStore:
             return self.new(robot)
         from teach_app.server.example import example_session_path
 
-        for shipped in (folder / name for folder in (self.sessions_dir, SHIPPED_SESSIONS_DIR)
-                        for name in SHIPPED_EXAMPLES.get(robot, ())):
+        for shipped in (SHIPPED_SESSIONS_DIR / name for name in SHIPPED_EXAMPLES.get(robot, ())):
             if shipped.is_file():
                 try:
                     return self._adopt(load_session(shipped), shipped, template=True)
@@ -135,27 +145,35 @@ class SessionStore:
         if SHIPPED_EXAMPLES.get(robot):
             print(f"teach-app: the example session {SHIPPED_EXAMPLES[robot][0]} is missing from this installation "
                   f"(not in {SHIPPED_SESSIONS_DIR}); opening a generated example instead")
-        path = example_session_path(robot, self.sessions_dir)
+        self.examples_dir.mkdir(exist_ok=True)
+        path = example_session_path(robot, self.examples_dir)
         return self._adopt(load_session(path), path, template=True)
 
+    def is_template(self, path: Path) -> bool:
+        """Whether the session file ``path`` is an example (opened as a new session, never
+        written): it lies in the package's data or in the generated examples' folder."""
+        return is_shipped(path) or path.resolve().is_relative_to(self.examples_dir.resolve())
+
     def load(self, name_or_path: str | Path) -> Session:
-        """Load a session file: a path, or a name in the sessions folder or among the shipped
-        examples. Raises SessionError."""
+        """Load a session file: a path, a name in the sessions folder, or a shipped example by
+        its list label (``"hoap3_feeding (example)"``) or by its name when the sessions folder
+        has no file of that name. Raises SessionError."""
         text = str(name_or_path)
         path = Path(text).expanduser()
+        example = self._example_of(text)
         # A path (typed on the command line, given by a script: trusted) is loaded as it is, so a
         # missing file or a FIFO is reported as such; only a plain name is looked up here.
-        is_path = path.is_absolute() or "/" in text or path.exists()
-        if not is_path:
+        is_path = example is None and (path.is_absolute() or "/" in text or path.exists())
+        if example is not None:
+            path = example
+        elif not is_path:
             path = resolve_session_path(self.sessions_dir, text)
             if not path.is_file() and path.name in self._examples():
                 path = SHIPPED_SESSIONS_DIR / path.name
         if not is_path and not path.is_file():
             raise SessionError(f"there is no session file {path}; choose one of {self.list()}.")
         session = load_session(path)
-        shipped = {name for names in SHIPPED_EXAMPLES.values() for name in names}
-        template = path.name in shipped or path.name.startswith("example_") or is_shipped(path)
-        return self._adopt(session, path.resolve(), template=template)
+        return self._adopt(session, path.resolve(), template=self.is_template(path))
 
     def load_listed(self, name: str) -> Session:
         """Load the session ``name`` only if :meth:`list` lists it now (what a browser tab may
@@ -165,8 +183,7 @@ class SessionStore:
             shown = repr(name)[:80]
             raise SessionError(f"{shown} is not a session in the sessions folder; choose one listed "
                                "under Saved sessions.")
-        own = self.sessions_dir / f"{name}.h5"
-        return self.load(own if own.is_file() else SHIPPED_SESSIONS_DIR / f"{name}.h5")
+        return self.load(self._example_of(name) or self.sessions_dir / f"{name}.h5")
 
     def target(self, session: Session, name: str | None = None) -> Path:
         """The file :meth:`save` would write: ``sessions_dir/<name>.h5``, or the session's own."""
@@ -231,16 +248,24 @@ class SessionStore:
 
     def list(self) -> list[str]:
         """Names (without .h5) of the session files in the sessions folder, newest first
-        (regular files, or symlinks to files inside the folder), then the shipped examples that
-        no file of the folder hides."""
+        (regular files, or symlinks to files inside the folder), then the shipped examples as
+        ``"<name> (example)"`` (a file of the user's with an example's name is listed as the
+        user's, and the example beside it)."""
         files = [p for p in self.sessions_dir.glob("*.h5") if p.is_file() and not p.name.startswith(".")
                  and p.resolve().is_relative_to(self.sessions_dir)]  # no symlinks out of the folder
         files.sort(key=lambda p: p.stat().st_mtime, reverse=True)
-        own = [p.stem for p in files]
-        return own + [Path(name).stem for name in self._examples() if Path(name).stem not in own]
+        return [p.stem for p in files] + [EXAMPLE_LABEL.format(Path(name).stem) for name in self._examples()]
 
     @staticmethod
     def _examples() -> list[str]:
         """File names of the shipped examples present in this installation."""
         return [name for names in SHIPPED_EXAMPLES.values() for name in names
                 if (SHIPPED_SESSIONS_DIR / name).is_file()]
+
+    @classmethod
+    def _example_of(cls, label: str) -> Path | None:
+        """The shipped example a list label ``"<name> (example)"`` names, else None."""
+        for name in cls._examples():
+            if label == EXAMPLE_LABEL.format(Path(name).stem):
+                return SHIPPED_SESSIONS_DIR / name
+        return None
