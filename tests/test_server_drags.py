@@ -7,9 +7,11 @@ import time
 
 import numpy as np
 
+from teach_app.poses import matrix_to_quat, quat_multiply
 from teach_app.testing import HeadlessClient, running_app
 
 GIZMO = "/gizmos/wam/racket"
+TURN = 0.5  # rad the racket turns about the vertical during each drag
 
 
 def _min_jerk(u: np.ndarray) -> np.ndarray:
@@ -24,17 +26,20 @@ def _stroke(start: np.ndarray, s: np.ndarray, i: int) -> np.ndarray:
     return start + side * s[:, None] + lift * np.sin(np.pi * s)[:, None]
 
 
-def _drag(client: HeadlessClient, timed: list[tuple[float, np.ndarray]], release_after: float) -> None:
+def _drag(client: HeadlessClient, timed: list[tuple[float, np.ndarray]], release_after: float,
+          wxyz0: np.ndarray, turn: float) -> None:
     """Drag the racket's gizmo as a browser would, with updates at the given times (s from the
     drag start; none between them: a still pointer sends nothing) and the release
-    ``release_after`` s after the last update."""
+    ``release_after`` s after the last update; the racket turns from ``wxyz0`` by ``turn`` rad
+    about the vertical over the drag (the WAM learns its orientation)."""
     owner = client.nodes[GIZMO].get("owner", "")
-    wxyz = tuple(map(float, client.nodes[GIZMO]["wxyz"]))
     client.send({"type": "TransformControlsDragStartMessage", "name": GIZMO, "owner": owner})
-    t0 = time.perf_counter()
+    t0, t_last = time.perf_counter(), timed[-1][0]
     for t, p in timed:
+        a = turn * t / t_last
+        wxyz = quat_multiply(np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)]), wxyz0)
         time.sleep(max(0.0, t0 + t - time.perf_counter()))
-        client.send({"type": "TransformControlsUpdateMessage", "name": GIZMO, "wxyz": wxyz,
+        client.send({"type": "TransformControlsUpdateMessage", "name": GIZMO, "wxyz": tuple(map(float, wxyz)),
                      "position": tuple(map(float, p)), "owner": owner})
     time.sleep(release_after)
     client.send({"type": "TransformControlsDragEndMessage", "name": GIZMO, "owner": owner})
@@ -68,13 +73,15 @@ def _kinds(start: np.ndarray, rng: np.random.Generator) -> list[tuple[str, list,
 def test_five_hurried_drags_make_a_model_that_reproduces_each_to_rest_where_it_stopped(tmp_path):
     rng = np.random.default_rng(0)
     with running_app(robot="wam", new=True, sessions_dir=tmp_path) as app, HeadlessClient(app.url) as client:
+        assert app.modeling.orientation  # the rig's default: the racket's face is learned too
         home = app.reached["racket"][:3, 3].copy()
+        wxyz0 = matrix_to_quat(app.reached["racket"][:3, :3])
         for i, (kind, timed, release) in enumerate(_kinds(home, rng)):
             # Back to the start with recording off, as a person brings the hand there first.
             app.set_record_drags(False)
-            app.drag_effector("racket", np.linspace(app.reached["racket"][:3, 3], home, 5), realtime=True)
+            app.drag_effector("racket", np.linspace(app.reached["racket"][:3, 3], home, 5), wxyz0, realtime=True)
             app.set_record_drags(True)
-            _drag(client, timed, release)
+            _drag(client, timed, release, wxyz0, TURN)
             client.wait_for(lambda c, n=i: f"/demos/{n}" in c.nodes, 10.0)
         demos = app.session.demonstrations
         assert len(demos) == 5
@@ -82,9 +89,15 @@ def test_five_hurried_drags_make_a_model_that_reproduces_each_to_rest_where_it_s
         for d in demos:
             x = d.poses["racket"][:, :3]
             assert np.linalg.norm(x[-1] - x[-10]) < 1e-3, d.name
+        # The model of all five (the last demonstration's node may be drawn before its fit starts).
+        names = [d.name for d in demos]
         assert app.modeling.wait(60.0)
+        client.wait_for(lambda c: app.modeling.final and "ball" in app.modeling.results
+                        and app.modeling.results["ball"].settings.get("demonstrations") == names, 60.0)
         result = app.modeling.results["ball"]
         assert result.ok and result.settings["chosen_by"] != "fixed" and result.n_states < 12
+        # The hand stays where the last drag left it, turned: each reproduction starts with the
+        # orientation the demonstrations had at its start, not the hand's.
         for d in demos:
             app.reproducing.set_start(d.poses["racket"][0, :3])
             item = app.reproducing.items[app.reproducing.reproduce(play=False)]
