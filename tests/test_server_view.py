@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from teach_app.poses import matrix_to_quat, quat_multiply
-from teach_app.server.gizmo_layout import SMALLEST, apart, fit_sizes
+from teach_app.server.gizmo_layout import START_BUDGET, apart, fit_sizes, place_start
+from teach_app.server.scene.rig import scene_extent
 from teach_app.charts import line_chart_svg, state_graph_svg
 from teach_app.server.scene.lines import RED_MARGIN, demo_color
 from teach_app.testing import HeadlessClient, running_app
@@ -37,13 +38,16 @@ def test_the_shipped_scenes_gizmos_do_not_overlap(tmp_path, robot):
         for (a, pa), (b, pb) in itertools.combinations(gizmos.items(), 2):
             d = np.linalg.norm(np.asarray(pa["position"]) - np.asarray(pb["position"]))
             assert d > pa["scale"] + pb["scale"], f"{a} ({pa['scale']:.3f}) and {b} ({pb['scale']:.3f}) overlap: {d:.3f} m"
-        assert all(p["scale"] >= SMALLEST for p in gizmos.values())
-        # The start point is where the demonstrations start, moved only out of the landmarks' way.
+        # Large enough to grab on the screen, whose view frames the scene radius: HOAP-3's were 3 cm
+        # (a tenth of its 0.3 m scene) with the start between the plate and the spoon.
+        radius = scene_extent(app.rig)[1]
+        assert all(p["scale"] >= 0.18 * radius for p in gizmos.values()), {n: p["scale"] for n, p in gizmos.items()}
+        # The start point is where the demonstrations start, moved a little to make room.
         from teach_app.learning.training_data import frame_effector, mean_start, session_frames
 
         session = app.session
         mean = mean_start(session, frame_effector(session, session_frames(session)[0]))
-        assert np.linalg.norm(app.reproducing.start - mean) < 0.1
+        assert np.linalg.norm(app.reproducing.start - mean) <= START_BUDGET * radius + 1e-9
 
 
 def test_sizes_and_the_start_point_keep_gizmos_apart():
@@ -55,6 +59,14 @@ def test_sizes_and_the_start_point_keep_gizmos_apart():
     assert np.allclose(apart(np.zeros(3), [(np.zeros(3), 0.05)], 0.05), [0.0, 0.0, 0.1])  # on it: up
     far = np.array([1.0, 1.0, 1.0])
     assert np.array_equal(apart(far, [(np.zeros(3), 0.05)], 0.05), far)
+    # A start between two gizmos 0.2 m apart goes aside, as little as makes every size largest.
+    others, pref = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]), np.array([0.1, 0.1])
+    p = place_start(np.array([0.08, 0.0, 0.0]), others, pref, 0.06, 0.1)
+    d = np.linalg.norm(others - p, axis=1)
+    assert 0.045 * 2 < d.min() and np.linalg.norm(p - [0.08, 0.0, 0.0]) <= 0.1 + 1e-12
+    assert abs(p[0] - 0.1) < 0.02 and np.linalg.norm(p[1:]) > 0.05  # aside, near the middle
+    alone = np.array([0.5, 0.5, 0.5])  # far from both already: not moved
+    assert np.array_equal(place_start(alone, others, pref, 0.06, 0.1), alone)
 
 
 def test_view_panel_resets_the_camera_hides_and_sizes_the_gizmos(tmp_path):

@@ -1,16 +1,20 @@
-"""Gizmos easy to grab: sizes that keep them apart, a start point apart from the landmarks, the
-person's size factor, and hiding them.
+"""Gizmos easy to grab: sizes that keep them apart and scale with the robot, a start point placed
+where every gizmo can be large, the person's size factor, and hiding them.
 
 A gizmo of scale ``s`` (world metres: its arrows are ``s`` long) fills a ball of radius about
-``s`` around its centre. Each kind has a preferred size from the scene's radius
-(:data:`PREFERRED`); when a session is shown, every gizmo is shrunk to at most
-:data:`SHARE` times the distance to the nearest other gizmo, so no two overlap
-(``s_a + s_b <= 2 * SHARE * d < d``), and never below :data:`SMALLEST`. The default start point
-of a reproduction (the demonstrations' mean start) is moved out of the landmarks' gizmos
-(:func:`apart`) -- a start a few centimetres off is reproduced as well, and one that sits in a
-landmark's gizmo cannot be grabbed. The "Gizmo size" factor scales every size; "Show gizmos"
-off turns their handles off (the nodes stay, so what hangs on them -- the WAM's ball on its
-stick -- stays visible).
+``s`` around its centre. The camera frames the scene's radius ``R`` (``scene/rig.py``), so a
+gizmo's size on the screen is ``s / R``: every size here is a share of ``R`` (HOAP-3's scene is
+0.3 m, the WAM's 0.4 m: the same gizmos on the screen). Each kind has a preferred size
+(:data:`PREFERRED`); when a session is shown, every gizmo is shrunk to at most :data:`SHARE`
+times the distance to the nearest other gizmo, so no two overlap (``s_a + s_b <= 2 * SHARE * d
+< d``), and never below :data:`SMALLEST_SHARE` of ``R``. The default start point of a
+reproduction (the demonstrations' mean start) is moved, by at most :data:`START_BUDGET` of
+``R``, to where the smallest gizmo is largest (:func:`place_start`; the least move that does as
+well): the feeding scene's mean start lies between the plate and the spoon's rest pose, 8 and 11
+cm from them, where it left every gizmo 3 cm (a tenth of the scene) -- a start a few
+centimetres off is reproduced as well, and one that crowds a gizmo cannot be grabbed. The "Gizmo
+size" factor scales every size; "Show gizmos" off turns their handles off (the nodes stay, so
+what hangs on them -- the WAM's ball on its stick -- stays visible).
 """
 
 from __future__ import annotations
@@ -25,10 +29,12 @@ if TYPE_CHECKING:
 
 #: A gizmo is at most this share of the distance to its nearest neighbour.
 SHARE = 0.45
-#: Smallest automatic size, metres (a gizmo smaller than this is hard to grab at any zoom).
-SMALLEST = 0.025
+#: Smallest automatic size, as a share of the scene radius (smaller is hard to grab).
+SMALLEST_SHARE = 0.1
 #: Preferred size per kind of gizmo, as a share of the scene radius, and its bounds (m).
-PREFERRED = {"effector": (0.35, 0.06, 0.3), "landmark": (0.25, 0.04, 0.2), "start": (0.2, 0.04, 0.15)}
+PREFERRED = {"effector": (0.35, 0.02, 0.3), "landmark": (0.25, 0.02, 0.2), "start": (0.2, 0.02, 0.15)}
+#: The default start point moves at most this share of the scene radius (:func:`place_start`).
+START_BUDGET = 0.3
 #: The "Gizmo size" factor's range.
 FACTOR_RANGE = (0.25, 3.0)
 
@@ -39,8 +45,13 @@ def preferred_size(kind: str, scene_radius: float) -> float:
     return float(np.clip(share * scene_radius, lo, hi))
 
 
+def smallest_size(scene_radius: float) -> float:
+    """The smallest automatic size (m) in a scene of ``scene_radius`` (m)."""
+    return SMALLEST_SHARE * float(scene_radius)
+
+
 def fit_sizes(centres: Mapping[str, np.ndarray], preferred: Mapping[str, float], *, share: float = SHARE,
-              smallest: float = SMALLEST) -> dict[str, float]:
+              smallest: float = 0.0) -> dict[str, float]:
     """Each gizmo's size: its ``preferred`` size, at most ``share`` times the distance from its
     ``centre (3,)`` to the nearest other centre, at least ``smallest``."""
     names = list(centres)
@@ -51,6 +62,43 @@ def fit_sizes(centres: Mapping[str, np.ndarray], preferred: Mapping[str, float],
     np.fill_diagonal(d, np.inf)
     nearest = d.min(axis=1)
     return {n: float(max(min(preferred[n], share * nearest[i]), smallest)) for i, n in enumerate(names)}
+
+
+def _directions(n: int) -> np.ndarray:
+    """``(n, 3)`` unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = np.pi * (1.0 + 5.0 ** 0.5) * k
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+#: Candidate offsets of :func:`place_start`, as shares of its budget: the point itself, then 10
+#: shells of 200 directions.
+_OFFSETS = np.concatenate([np.zeros((1, 3)), (np.linspace(0.1, 1.0, 10)[:, None, None]
+                                              * _directions(200)[None]).reshape(-1, 3)])
+
+
+def place_start(point: np.ndarray, others: np.ndarray, preferred_others: np.ndarray, preferred: float,
+                budget: float, *, share: float = SHARE) -> np.ndarray:
+    """``point (3,)`` moved by at most ``budget`` (m) to where the smallest of the sizes
+    :func:`fit_sizes` would give -- the start's (``preferred``) and those of the gizmos at
+    ``others (G, 3)`` (``preferred_others (G,)``) -- is largest; of the places that do as well
+    (within 0.1 mm), the nearest to ``point``."""
+    point = np.asarray(point, dtype=float)
+    others = np.asarray(others, dtype=float).reshape(-1, 3)
+    pref = np.asarray(preferred_others, dtype=float).reshape(-1)
+    if not len(others) or budget <= 0:
+        return point.copy()
+    cand = point + budget * _OFFSETS  # (N, 3)
+    d = np.linalg.norm(cand[:, None] - others[None], axis=-1)  # (N, G)
+    between = np.linalg.norm(others[:, None] - others[None], axis=-1)
+    np.fill_diagonal(between, np.inf)
+    nearest = np.minimum(between.min(axis=1)[None], d)  # (N, G): each other gizmo's nearest
+    sizes = np.minimum(pref[None], share * nearest).min(axis=1)
+    smallest = np.minimum(sizes, np.minimum(preferred, share * d.min(axis=1)))  # (N,)
+    good = smallest >= smallest.max() - 1e-4
+    return cand[np.flatnonzero(good)[np.argmin(np.linalg.norm(cand[good] - point, axis=1))]].copy()
 
 
 def apart(point: np.ndarray, obstacles: Iterable[tuple[np.ndarray, float]], clearance: float) -> np.ndarray:
@@ -108,7 +156,7 @@ class GizmoLayout:
         return "landmark" if name.startswith("/landmarks/") else "start" if name == "/gizmos/start" else "effector"
 
     def landmark_obstacles(self) -> list[tuple[np.ndarray, float]]:
-        """``(centre, preferred size)`` of each landmark gizmo (what a default start keeps clear of)."""
+        """``(centre, preferred size)`` of each landmark gizmo."""
         app = self.app
         if app.scene is None or app.rig is None:
             return []
@@ -117,6 +165,17 @@ class GizmoLayout:
 
     def start_clearance(self) -> float:
         return preferred_size("start", self._radius())
+
+    def start_point(self, point: np.ndarray) -> np.ndarray:
+        """Where the start gizmo goes for a default start ``point (3,)``: :func:`place_start`
+        among the effectors' and landmarks' gizmos, within :data:`START_BUDGET` of the radius."""
+        handles = {n: h for n, h in self.handles().items() if self.kind(n) != "start"}
+        if not handles or self.app.rig is None:
+            return np.asarray(point, dtype=float).copy()
+        radius = self._radius()
+        centres = np.array([np.asarray(h.position, dtype=float) for h in handles.values()])
+        pref = np.array([preferred_size(self.kind(n), radius) for n in handles])
+        return place_start(point, centres, pref, preferred_size("start", radius), START_BUDGET * radius)
 
     def _radius(self) -> float:
         from teach_app.server.scene.rig import scene_extent
@@ -131,7 +190,8 @@ class GizmoLayout:
             return {}
         radius = self._radius()
         preferred = {n: preferred_size(self.kind(n), radius) for n in handles}
-        self.sizes = fit_sizes({n: np.asarray(h.position, dtype=float) for n, h in handles.items()}, preferred)
+        self.sizes = fit_sizes({n: np.asarray(h.position, dtype=float) for n, h in handles.items()}, preferred,
+                               smallest=smallest_size(radius))
         return self._apply(handles)
 
     def set_factor(self, factor: float) -> None:

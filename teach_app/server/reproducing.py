@@ -35,7 +35,6 @@ from teach_app.learning.reproduction import Played
 from teach_app.robot import Rig, load_rig
 from teach_app.server.drags import GizmoEvent, Phase
 from teach_app.server.events import Listeners, PlaybackEvent
-from teach_app.server.gizmo_layout import apart
 from teach_app.server.scene import ReproductionLines, add_start_gizmo
 from teach_app.session import SessionError
 
@@ -404,12 +403,12 @@ class Reproducing:
         return self._gizmo
 
     def _place_start(self) -> None:
-        """The start gizmo at the demonstrations' mean start point, moved out of the landmarks'
-        gizmos so that both can be grabbed (until the user moves it)."""
+        """The start gizmo at the demonstrations' mean start point, moved a little to where it and
+        the other gizmos can all be grabbed (until the user moves it; ``gizmo_layout.place_start``)."""
         start = reproduction.default_start(self.app.session)
         layout = getattr(self.app, "gizmos", None)
         if start is not None and layout is not None:
-            start = apart(start, layout.landmark_obstacles(), layout.start_clearance())
+            start = layout.start_point(start)
         if start is not None:
             self.start = start
         elif self.start is None and self.app.reached:
