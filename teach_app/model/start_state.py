@@ -11,12 +11,18 @@ carries the whole difference, and the reproduction ends centimetres away or neve
 rest (measured on scripted drags: up to 22 cm; docs/method.md 3).
 
 :func:`expected_start` completes the given coordinates with what the model expects there: the
-means of the other position coordinates over the states where demonstrations start (the HMM's
-initial probabilities, each weighted by the density of the given coordinates), so a
-reproduction from a demonstration's start position starts with (nearly) that demonstration's
-orientation, and one from a far start with the demonstrations' start orientation. Not the
-regression on the given coordinates: within a narrow state it extrapolates (measured: 2.4 rad
-of turn for a start 11 cm from the demonstrations' starts).
+Gaussian mixture regression of the other position coordinates on the given ones, over the
+states weighted by their initial probabilities times the density of the given coordinates (the
+states where demonstrations start; a state with no initial probability counts only where no
+start state is near, with a floor of :data:`_MIN_PRIOR`). Each state's regression is followed
+at most :data:`MAX_SIGMAS` standard deviations from its centre: beyond, it extrapolates
+(measured: 2.4 rad of turn for a start 11 cm from the demonstrations' starts; with the cap
+0.4 rad). The plain state means would not do: the start state spans the first part of a turn,
+and its mean orientation is 0.18 rad from the demonstrations' start orientation (measured),
+which brought some reproductions 1 cm farther from the demonstration's end. So a reproduction
+from a demonstration's start position starts with nearly that demonstration's orientation
+(within 0.02-0.12 rad, measured), and one from elsewhere with the orientation the
+demonstrations had nearby.
 """
 
 from __future__ import annotations
@@ -46,8 +52,8 @@ def expected_start(reproducer: Reproducer, given: np.ndarray) -> np.ndarray:
     """``(P,)`` or ``(B, P)`` start states whose first ``G`` position coordinates are ``given
     (G,)`` or ``(B, G)`` (world; e.g. the position, m) and whose other ``P - G`` are the
     regression on them of the reproducer's (first) model over its start states (e.g. rotation
-    vectors, rad, in the model's coordinates): the start states' means, weighted by the
-    initial probabilities times the density of the given coordinates."""
+    vectors, rad, in the model's coordinates; see the module docstring). ``ValueError`` unless
+    ``0 < G <= P``; ``G = P`` returns a copy of ``given``."""
     given = np.asarray(given, dtype=np.float64)
     single = given.ndim == 1
     x = np.atleast_2d(given)
