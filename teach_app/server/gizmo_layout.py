@@ -19,7 +19,7 @@ what hangs on them -- the WAM's ball on its stick -- stays visible).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -35,6 +35,8 @@ SMALLEST_SHARE = 0.1
 PREFERRED = {"effector": (0.35, 0.02, 0.3), "landmark": (0.25, 0.02, 0.2), "start": (0.2, 0.02, 0.15)}
 #: The default start point moves at most this share of the scene radius (:func:`place_start`).
 START_BUDGET = 0.3
+#: How many of the best places for the start gizmo are tried for the robot's reach.
+REACH_TRIES = 12
 #: The "Gizmo size" factor's range.
 FACTOR_RANGE = (0.25, 3.0)
 
@@ -79,17 +81,17 @@ _OFFSETS = np.concatenate([np.zeros((1, 3)), (np.linspace(0.1, 1.0, 10)[:, None,
                                               * _directions(200)[None]).reshape(-1, 3)])
 
 
-def place_start(point: np.ndarray, others: np.ndarray, preferred_others: np.ndarray, preferred: float,
-                budget: float, *, share: float = SHARE) -> np.ndarray:
-    """``point (3,)`` moved by at most ``budget`` (m) to where the smallest of the sizes
-    :func:`fit_sizes` would give -- the start's (``preferred``) and those of the gizmos at
-    ``others (G, 3)`` (``preferred_others (G,)``) -- is largest; of the places that do as well
-    (within 0.1 mm), the nearest to ``point``."""
+def start_candidates(point: np.ndarray, others: np.ndarray, preferred_others: np.ndarray, preferred: float,
+                     budget: float, *, share: float = SHARE) -> np.ndarray:
+    """``(N, 3)`` places for a start gizmo at most ``budget`` (m) from ``point (3,)``, best
+    first: by the smallest of the sizes :func:`fit_sizes` would give there -- the start's
+    (``preferred``) and those of the gizmos at ``others (G, 3)`` (``preferred_others (G,)``),
+    largest first (in steps of 0.1 mm) -- then by the distance from ``point``."""
     point = np.asarray(point, dtype=float)
     others = np.asarray(others, dtype=float).reshape(-1, 3)
     pref = np.asarray(preferred_others, dtype=float).reshape(-1)
     if not len(others) or budget <= 0:
-        return point.copy()
+        return point[None].copy()
     cand = point + budget * _OFFSETS  # (N, 3)
     d = np.linalg.norm(cand[:, None] - others[None], axis=-1)  # (N, G)
     between = np.linalg.norm(others[:, None] - others[None], axis=-1)
@@ -97,8 +99,15 @@ def place_start(point: np.ndarray, others: np.ndarray, preferred_others: np.ndar
     nearest = np.minimum(between.min(axis=1)[None], d)  # (N, G): each other gizmo's nearest
     sizes = np.minimum(pref[None], share * nearest).min(axis=1)
     smallest = np.minimum(sizes, np.minimum(preferred, share * d.min(axis=1)))  # (N,)
-    good = smallest >= smallest.max() - 1e-4
-    return cand[np.flatnonzero(good)[np.argmin(np.linalg.norm(cand[good] - point, axis=1))]].copy()
+    order = np.lexsort((np.linalg.norm(cand - point, axis=1), -np.floor(smallest / 1e-4)))
+    return cand[order]
+
+
+def place_start(point: np.ndarray, others: np.ndarray, preferred_others: np.ndarray, preferred: float,
+                budget: float, *, share: float = SHARE) -> np.ndarray:
+    """The best of :func:`start_candidates`: ``point (3,)`` moved by at most ``budget`` (m) to
+    where the smallest gizmo is largest; of the places that do as well, the nearest."""
+    return start_candidates(point, others, preferred_others, preferred, budget, share=share)[0].copy()
 
 
 def apart(point: np.ndarray, obstacles: Iterable[tuple[np.ndarray, float]], clearance: float) -> np.ndarray:
@@ -166,16 +175,23 @@ class GizmoLayout:
     def start_clearance(self) -> float:
         return preferred_size("start", self._radius())
 
-    def start_point(self, point: np.ndarray) -> np.ndarray:
-        """Where the start gizmo goes for a default start ``point (3,)``: :func:`place_start`
-        among the effectors' and landmarks' gizmos, within :data:`START_BUDGET` of the radius."""
+    def start_point(self, point: np.ndarray, reachable: Callable[[np.ndarray], bool] | None = None) -> np.ndarray:
+        """Where the start gizmo goes for a default start ``point (3,)``: the first of
+        :func:`start_candidates` (among the effectors' and landmarks' gizmos, within
+        :data:`START_BUDGET` of the radius) that is ``reachable`` (of the best
+        :data:`REACH_TRIES`; else ``point``, where the demonstrations started)."""
+        point = np.asarray(point, dtype=float)
         handles = {n: h for n, h in self.handles().items() if self.kind(n) != "start"}
         if not handles or self.app.rig is None:
-            return np.asarray(point, dtype=float).copy()
+            return point.copy()
         radius = self._radius()
         centres = np.array([np.asarray(h.position, dtype=float) for h in handles.values()])
         pref = np.array([preferred_size(self.kind(n), radius) for n in handles])
-        return place_start(point, centres, pref, preferred_size("start", radius), START_BUDGET * radius)
+        candidates = start_candidates(point, centres, pref, preferred_size("start", radius), START_BUDGET * radius)
+        for p in candidates[:REACH_TRIES]:
+            if reachable is None or reachable(p):
+                return p.copy()
+        return point.copy()
 
     def _radius(self) -> float:
         from teach_app.server.scene.rig import scene_extent

@@ -32,6 +32,7 @@ import numpy as np
 
 from teach_app.learning import reproduction
 from teach_app.learning.reproduction import Played
+from teach_app.learning.training_data import frame_effector, session_frames
 from teach_app.robot import Rig, load_rig
 from teach_app.server.drags import GizmoEvent, Phase
 from teach_app.server.events import Listeners, PlaybackEvent
@@ -83,6 +84,7 @@ class Reproducing:
         self._lines = ReproductionLines(app.server)
         self._listeners: Listeners[PlaybackEvent] = Listeners()
         self._gizmo: Any = None
+        self._placed: tuple[Any, np.ndarray] | None = None  # (what it was placed for, where)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teach-reproduce")
         self._player = threading.Thread(target=self._play_loop, name="teach-player", daemon=True)
         self._player.start()
@@ -408,13 +410,35 @@ class Reproducing:
         start = reproduction.default_start(self.app.session)
         layout = getattr(self.app, "gizmos", None)
         if start is not None and layout is not None:
-            start = layout.start_point(start)
+            # Placed again only when the mean start or a gizmo moved (it may solve a few IKs).
+            key = (self.app.robot, start.round(6).tobytes(),
+                   tuple(np.asarray(h.position).round(6).tobytes() for n, h in sorted(layout.handles().items())
+                         if n != "/gizmos/start"))
+            if self._placed is None or self._placed[0] != key:
+                self._placed = (key, layout.start_point(start, self._reachable))
+            start = self._placed[1].copy()
         if start is not None:
             self.start = start
         elif self.start is None and self.app.reached:
             self.start = next(iter(self.app.reached.values()))[:3, 3].copy()
         if self.start is not None:
             self._gizmo.position = self.start
+
+    def _reachable(self, point: np.ndarray) -> bool:
+        """Whether the session's effector reaches ``point (3,)`` within 1 mm from the ready pose
+        (this class's own rig: the drag worker's is never shared)."""
+        app = self.app
+        session = app.session
+        try:
+            effector = frame_effector(session, session_frames(session)[0])
+        except (ValueError, IndexError):
+            return True
+        rig = self._rig(session.robot)
+        if effector not in rig.effector_specs:
+            return True
+        with self._ik_lock:
+            result = rig.solve({effector: np.asarray(point, dtype=float)}, rig.ready_q, restarts=2)
+            return bool(result.errors[effector] < 1e-3)
 
     def _on_start_gizmo(self, ev: GizmoEvent) -> None:  # drag worker: store only
         if ev.phase is not Phase.START:
