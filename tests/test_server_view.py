@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from teach_app.poses import matrix_to_quat, quat_multiply
-from teach_app.server.gizmo_layout import START_BUDGET, apart, fit_sizes, place_start
+from teach_app.server.gizmo_layout import START_BUDGET, fit_sizes, place_start, start_candidates
 from teach_app.server.scene.rig import scene_extent
 from teach_app.charts import line_chart_svg, state_graph_svg
 from teach_app.server.scene.lines import RED_MARGIN, demo_color
@@ -54,11 +54,6 @@ def test_sizes_and_the_start_point_keep_gizmos_apart():
     centres = {"a": np.zeros(3), "b": np.array([0.1, 0.0, 0.0]), "c": np.array([1.0, 0.0, 0.0])}
     sizes = fit_sizes(centres, {"a": 0.2, "b": 0.03, "c": 0.2})
     assert sizes == pytest.approx({"a": 0.045, "b": 0.03, "c": 0.2})
-    p = apart(np.array([0.01, 0.0, 0.0]), [(np.zeros(3), 0.05)], 0.04)
-    assert np.allclose(p, [0.09, 0.0, 0.0])
-    assert np.allclose(apart(np.zeros(3), [(np.zeros(3), 0.05)], 0.05), [0.0, 0.0, 0.1])  # on it: up
-    far = np.array([1.0, 1.0, 1.0])
-    assert np.array_equal(apart(far, [(np.zeros(3), 0.05)], 0.05), far)
     # A start between two gizmos 0.2 m apart goes aside, as little as makes every size largest.
     others, pref = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]), np.array([0.1, 0.1])
     p = place_start(np.array([0.08, 0.0, 0.0]), others, pref, 0.06, 0.1)
@@ -67,6 +62,9 @@ def test_sizes_and_the_start_point_keep_gizmos_apart():
     assert abs(p[0] - 0.1) < 0.02 and np.linalg.norm(p[1:]) > 0.05  # aside, near the middle
     alone = np.array([0.5, 0.5, 0.5])  # far from both already: not moved
     assert np.array_equal(place_start(alone, others, pref, 0.06, 0.1), alone)
+    ranked = start_candidates(np.array([0.08, 0.0, 0.0]), others, pref, 0.06, 0.1)
+    assert np.array_equal(ranked[0], p) and len(ranked) == 2001  # the rest in order, for the reach test
+    assert np.all(np.linalg.norm(ranked - [0.08, 0.0, 0.0], axis=1) <= 0.1 + 1e-12)
 
 
 def test_view_panel_resets_the_camera_hides_and_sizes_the_gizmos(tmp_path):

@@ -19,7 +19,7 @@ what hangs on them -- the WAM's ball on its stick -- stays visible).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -110,27 +110,6 @@ def place_start(point: np.ndarray, others: np.ndarray, preferred_others: np.ndar
     return start_candidates(point, others, preferred_others, preferred, budget, share=share)[0].copy()
 
 
-def apart(point: np.ndarray, obstacles: Iterable[tuple[np.ndarray, float]], clearance: float) -> np.ndarray:
-    """``point (3,)`` moved the least so that it is at least ``radius + clearance`` from every
-    obstacle ``(centre (3,), radius)`` it was closer to (straight away from the centre; up when
-    it sits on it). A few passes, so that moving out of one does not leave it in another."""
-    p = np.asarray(point, dtype=float).copy()
-    obstacles = [(np.asarray(c, dtype=float), float(r)) for c, r in obstacles]
-    for _ in range(4):
-        moved = False
-        for centre, radius in obstacles:
-            need = radius + clearance
-            offset = p - centre
-            dist = float(np.linalg.norm(offset))
-            if dist < need - 1e-9:
-                direction = offset / dist if dist > 1e-9 else np.array([0.0, 0.0, 1.0])
-                p = centre + need * direction
-                moved = True
-        if not moved:
-            break
-    return p
-
-
 class GizmoLayout:
     """Sizes and visibility of the app's gizmos (effectors, landmarks, the start point).
 
@@ -163,17 +142,6 @@ class GizmoLayout:
 
     def kind(self, name: str) -> str:
         return "landmark" if name.startswith("/landmarks/") else "start" if name == "/gizmos/start" else "effector"
-
-    def landmark_obstacles(self) -> list[tuple[np.ndarray, float]]:
-        """``(centre, preferred size)`` of each landmark gizmo."""
-        app = self.app
-        if app.scene is None or app.rig is None:
-            return []
-        size = preferred_size("landmark", self._radius())
-        return [(np.asarray(h.position, dtype=float), size) for h in app.scene.landmark_gizmos.values()]
-
-    def start_clearance(self) -> float:
-        return preferred_size("start", self._radius())
 
     def start_point(self, point: np.ndarray, reachable: Callable[[np.ndarray], bool] | None = None) -> np.ndarray:
         """Where the start gizmo goes for a default start ``point (3,)``: the first of
