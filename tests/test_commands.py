@@ -27,7 +27,8 @@ def _digest(path) -> str:
 def test_fit_reproduce_export_round_trip(tmp_path, capsys):
     before = _digest(FEEDING)
     out = tmp_path / "fed.h5"
-    assert main(["fit", str(FEEDING), "--states", "4", "--out", str(out)]) == 0
+    # The paper's fusion (one HMM per frame) with its 4 states; the default TP-HMM below.
+    assert main(["fit", str(FEEDING), "--fusion", "per-frame", "--states", "4", "--out", str(out)]) == 0
     assert "plate: K = 4" in capsys.readouterr().out
     session = load_session(out)
     assert {f: m.priors.shape for f, m in session.models.items()} == {"plate": (4,), "mouth": (4,)}

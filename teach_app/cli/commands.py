@@ -1,7 +1,8 @@
 """Headless commands on session files: ``teach-app fit``, ``teach-app reproduce``, ``teach-app export``.
 
-The same steps as the teaching page, without a browser: ``fit`` learns one HMM per landmark
-frame (K chosen by a criterion, or fixed) and stores the models in the session
+The same steps as the teaching page, without a browser: ``fit`` learns one task-parameterized
+HMM over the landmark frames (``--fusion per-frame``: one HMM per landmark frame, K chosen by a
+criterion, or fixed) and stores the models in the session
 (:func:`teach_app.learning.fitting.fit_session`); :func:`reproduce_session` reproduces from a
 start point with the landmarks where the session has them, turns the motion into joint angles
 by IK and adds it to the session; :func:`export_session` writes the demonstrations (CSV or NPZ)
@@ -41,13 +42,18 @@ def __getattr__(name: str):
 #: ``teach-app fit --criterion`` choices: :data:`teach_app.model.selection.CRITERIA`, spelled out
 #: here so that building the command line imports no model (a test checks they agree).
 FIT_CRITERIA = ("reproduction", "bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction")
+#: ``teach-app fit --fusion`` choices (:data:`teach_app.session.fusion.FUSIONS`).
+FUSIONS = ("tp-hmm", "per-frame")
+#: ``teach-app reproduce --controller`` choices; "auto" is the model's default.
+CONTROLLERS = ("auto", "lqr", "extended", "basic")
 
 
 def reproduce_session(session: Session, start: np.ndarray | None = None, *, n_steps: int | None = None,
-                      controller: str = "extended") -> Played:
+                      controller: str | None = None) -> Played:
     """Reproduce from ``start (3,)`` (world, m; default the demonstrations' mean start) with the
     session's models and landmark poses, with joint angles by IK from the robot's ready pose, as
-    the page's Reproduce does (:mod:`teach_app.learning.reproduction`); the result is added to
+    the page's Reproduce does (:mod:`teach_app.learning.reproduction`; ``controller`` None: the
+    model's default, "lqr" for a TP-HMM, else "extended"); the result is added to
     ``session.reproductions``. Raises ``ValueError`` saying what to do (no model, bad start)."""
     from teach_app.learning import reproduction
     from teach_app.robot import load_rig
@@ -93,7 +99,7 @@ def _states(text: str) -> int | str:
 
 def add_arguments(sub) -> None:
     """The ``fit``, ``reproduce`` and ``export`` sub-commands of ``teach-app``."""
-    fit = sub.add_parser("fit", help="learn one HMM per landmark frame of a session file")
+    fit = sub.add_parser("fit", help="learn a session file's model (one TP-HMM over its landmark frames)")
     fit.add_argument("session", help="session file (.h5)")
     fit.add_argument("--states", type=_states, default=None, metavar="K|bic",
                      help=f"number of states K (1 to {MAX_STATES}), or bic to choose K over 1..12 by --criterion "
@@ -103,6 +109,10 @@ def add_arguments(sub) -> None:
                           "being reproduction): reproduction (the smallest K that reproduces every "
                           "demonstration), bic (the paper's), bic-effective, bic-resampled, heldout, "
                           "heldout-reproduction")
+    fit.add_argument("--fusion", default="tp-hmm", choices=FUSIONS,
+                     help="how landmark frames are learned: tp-hmm (default: one task-parameterized HMM over "
+                          "all frames, K = --states or 10; reproduced by LQR tracking inside the demonstrated "
+                          "region) or per-frame (the paper's one HMM per frame, K by --criterion)")
     fit.add_argument("--orientation", action=argparse.BooleanOptionalAction, default=None,
                      help="also learn the hand's orientation (default: the robot's [learning] in its rig.toml, "
                           "as the page: yes for the WAM's racket, no for HOAP-3)")
@@ -114,7 +124,8 @@ def add_arguments(sub) -> None:
     rep.add_argument("--steps", type=bounded_int(1, MAX_REPRODUCTION_STEPS, "the number of steps"), default=None,
                      help=f"control steps, 1 to {MAX_REPRODUCTION_STEPS} (default: until the motion rests at the "
                           "learned end, at most 3x the demonstrations' mean length)")
-    rep.add_argument("--controller", choices=("extended", "basic"), default="extended")
+    rep.add_argument("--controller", choices=CONTROLLERS, default="auto",
+                     help="auto (default): lqr for a task-parameterized model, else extended (the paper's)")
     rep.add_argument("--csv", default=None, help="write the joint trajectory (time,<joint>...) here")
     rep.add_argument("--out", default=None, help="save the session with the reproduction here")
     exp = sub.add_parser("export", help="write a session's demonstrations and reproductions as CSV/NPZ")
@@ -136,14 +147,17 @@ def run(args: argparse.Namespace) -> int:
             # Unless told, the robot's defaults: the page starts a session without models with them too.
             defaults = load_rig_config(session.robot).learning
             states = defaults.n_states if args.states is None else None if args.states == "bic" else args.states
-            results = fit_session(session, n_states=states, orientation=args.orientation,
+            results = fit_session(session, n_states=states, orientation=args.orientation, fusion=args.fusion,
                                   criterion=args.criterion or defaults.criterion)
             for frame, r in results.items():
                 if r.ok:
                     from teach_app.model.selection import LABELS
 
                     label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
-                    print(f"{frame}: K = {r.n_states} ({r.settings.get('chosen_by')}), {label} {r.bic[r.n_states]:.4g}, "
+                    tp = r.settings.get("fusion") == "tp-hmm"
+                    how = (f"{r.settings.get('chosen_by')}, task-parameterized over {' + '.join(r.settings['frames'])}"
+                           if tp else r.settings.get("chosen_by"))
+                    print(f"{frame}: K = {r.n_states} ({how}), {label} {r.bic[r.n_states]:.4g}, "
                           f"{r.settings.get('n_iter')} EM iterations, {len(r.settings.get('demonstrations', []))} "
                           "demonstrations")
                 else:
@@ -154,12 +168,17 @@ def run(args: argparse.Namespace) -> int:
                 print("nothing saved: add --out SESSION (may be the same file) to keep the models")
         elif args.command == "reproduce":
             item = reproduce_session(session, None if args.start is None else np.array(args.start),
-                                     n_steps=args.steps, controller=args.controller)
+                                     n_steps=args.steps, controller=None if args.controller == "auto" else args.controller)
             reached = float(np.mean(item.ik_error < 1e-3))
             print(f"{item.name}: {item.n} steps, {item.t[-1]:.2f} s, from {np.round(item.positions[0], 4).tolist()} "
                   f"to {np.round(item.positions[-1], 4).tolist()} m; IK within 1 mm at {100 * reached:.0f}% of steps")
             if "arrival" in item.settings:
                 print(f"{item.name} {item.settings['arrival']}")
+            if item.problem is not None:  # stopped, missed the end or beyond the reach: nothing is written
+                print(f"teach-app reproduce: {_sentence(item.problem)} Nothing written.", file=sys.stderr)
+                return 2
+            if item.settings.get("message"):  # a note (e.g. frames that disagree about the layout)
+                print(f"note: {_sentence(item.settings['message'])}")
             if args.csv:
                 print(f"joint trajectory: {write_reproduction_csv(item.stored, args.csv, item.joint_names)}")
         else:

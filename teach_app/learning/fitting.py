@@ -1,4 +1,5 @@
-"""The fit behind the app's learning: one HMM per landmark frame, K chosen or fixed.
+"""The fit behind the app's learning: one task-parameterized HMM over the landmark frames (the
+default, :mod:`teach_app.learning.landmark_models`), or one HMM per frame, K chosen or fixed.
 
 :func:`fit_frames` is pure (no processes, no threads): progress through a callback,
 cancellation through a polled callable, a quick preview model before the search for K, and
@@ -22,7 +23,8 @@ import numpy as np
 from teach_app.model import CANDIDATES, HMM, select_n_states
 from teach_app.model.selection import DEFAULT_CRITERION, check_criterion
 from teach_app.session import ModelRecord, Session
-from teach_app.learning.training_data import FrameData, frame_data, session_frames
+from teach_app.learning.training_data import WORLD, FrameData, frame_data, session_frames
+from teach_app.learning.landmark_models import DEFAULT_FUSION, PER_FRAME, TP_HMM, check_fusion_name, fit_tp, tp_frames
 
 #: Hyper-parameters of :class:`teach_app.model.HMM` that a fit may set.
 HMM_OPTIONS = ("max_iter", "tol", "reg", "init", "left_to_right", "random_state")
@@ -113,8 +115,15 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
                candidates: Iterable[int] = CANDIDATES, progress: Callable[[dict], None] | None = None,
                cancel: Callable[[], bool] | None = None, preview_states: int | None = None,
                on_preview: Callable[[dict[str, FitResult]], None] | None = None, orientation: bool = False,
-               criterion: str = DEFAULT_CRITERION, **hmm_options: Any) -> dict[str, FitResult]:
-    """Fit one HMM per frame; returns ``{frame: FitResult}`` in frame order.
+               criterion: str = DEFAULT_CRITERION, fusion: str = DEFAULT_FUSION,
+               **hmm_options: Any) -> dict[str, FitResult]:
+    """Fit the frames' model; returns ``{frame: FitResult}`` in frame order.
+
+    ``fusion`` "tp-hmm" (default): landmark frames of one effector get one task-parameterized
+    HMM (:func:`teach_app.learning.landmark_models.fit_tp`: K = ``n_states`` or its default
+    :data:`~teach_app.learning.landmark_models.TP_STATES`, no search, no preview), stored as
+    one record per frame; "per-frame" (the paper's), and any session that one TP-HMM cannot
+    learn (the "world" frame alone, landmarks of different effectors), one HMM per frame:
 
     ``source`` is a session (its frames by :func:`teach_app.learning.training_data.session_frames`, with
     ``orientation`` as in :func:`teach_app.learning.training_data.frame_data`) or prepared frame data.
@@ -138,6 +147,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         raise TypeError(f"unknown HMM options {sorted(unknown)}; use {', '.join(HMM_OPTIONS)}")
     items = frame_items(source, orientation)
     try:
+        check_fusion_name(fusion)
         check_criterion(criterion)
         ks = [check_n_states(n_states)] if n_states is not None else sorted({check_n_states(k) for k in candidates})
         preview = None if n_states is not None or on_preview is None or preview_states is None \
@@ -147,8 +157,14 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     if not ks:
         return {it.frame: FitResult(it.frame, error="no candidate number of states given") for it in items}
     frames = [it for it in items if isinstance(it, FrameData)]
+    aligned, _ = tp_frames(frames) if fusion == TP_HMM else (None, None)
+    if aligned is not None:
+        fitted = fit_tp(aligned, n_states=n_states, progress=progress, cancel=cancel, **hmm_options)
+        return {it.frame: it if isinstance(it, FitResult) else fitted[it.frame] for it in items}
     first = [preview] if preview is not None else []
     job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel)
+    if frames and frames[0].frame != WORLD:  # landmark frames: say how they are fused
+        job.extra = {"fusion": PER_FRAME}
     for f in frames:
         job.plan(f, first)
     for f in frames:
@@ -160,7 +176,8 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
 
 
 def fit_session(session: Session, *, n_states: int | None = None, candidates: Iterable[int] = CANDIDATES,
-                orientation: bool | None = None, **hmm_options: Any) -> dict[str, FitResult]:
+                orientation: bool | None = None, fusion: str = DEFAULT_FUSION,
+                **hmm_options: Any) -> dict[str, FitResult]:
     """Fit every frame of ``session``'s enabled demonstrations (:func:`fit_frames`) and make
     ``session.models`` the models that could be fitted (:func:`store_results`, as the teaching
     page does: a frame that is gone or whose fit failed loses its old model); returns
@@ -170,7 +187,8 @@ def fit_session(session: Session, *, n_states: int | None = None, candidates: It
         from teach_app.robot.config import load_rig_config
 
         orientation = load_rig_config(session.robot).learning.orientation
-    results = fit_frames(session, n_states=n_states, candidates=candidates, orientation=orientation, **hmm_options)
+    results = fit_frames(session, n_states=n_states, candidates=candidates, orientation=orientation, fusion=fusion,
+                         **hmm_options)
     store_results(session, results)
     return results
 
@@ -228,6 +246,7 @@ class _Job:
         self.total = 0.0
         self.outcomes: dict[tuple[str, int], tuple[HMM | str, float]] = {}  # (frame, K) -> (model or error, BIC)
         self.seconds: dict[str, float] = {}
+        self.extra: dict[str, Any] = {}  # settings every record of this job holds
 
     def plan(self, data: FrameData, ks: list[int]) -> None:
         for k in ks:
@@ -285,7 +304,7 @@ class _Job:
             "chosen_by": self.criterion if chosen else "fixed", "criterion": self.criterion if chosen else "bic",
             "candidates": list(ks), "failed": failed, "hmm": dict(self.hmm_options),
             "demonstrations": list(data.names), "notes": list(data.notes), "n_samples": data.n_samples,
-            "seconds": self.seconds.get(data.frame, 0.0),
+            "seconds": self.seconds.get(data.frame, 0.0), **self.extra,
         }
         if best is None:
             reasons = "; ".join(f"K={k}: {msg}" for k, msg in failed.items())

@@ -19,13 +19,14 @@ The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduc
    stores it in the session (:func:`update_stored` once it was pushed while played).
 
 :func:`stored_items` makes the session's stored reproductions playable again;
-:func:`dmp_positions` is the DMP the page may draw beside a reproduction.
+:func:`dmp_positions` is the DMP the page may draw beside a reproduction (these three in
+:mod:`teach_app.learning.keeping`). A TP-HMM's reproduction stays in the region the
+demonstrations cover and says why it stopped or missed the end (:attr:`Played.problem`).
 """
 
 from __future__ import annotations
 
-import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,9 +34,10 @@ import numpy as np
 
 from teach_app.learning.fitting import FitResult
 from teach_app.learning.training_data import (
-    WORLD, frame_data, frame_effector, mean_start, orientations, rotation_vectors, session_frames,
+    WORLD, frame_effector, mean_start, orientations, rotation_vectors, session_frames,
 )
-from teach_app.model import DMP, Reproducer, TaskFrame
+from teach_app.learning.landmark_models import PER_FRAME, TP_HMM, demonstrated_region, tp_model
+from teach_app.model import Region, Reproducer, TaskFrame
 from teach_app.model.arrival import reproduce_until_rest
 from teach_app.model.start_state import expected_start
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
@@ -51,6 +53,8 @@ REPRODUCTION_SETTINGS = ("effector", "pos_dims", "vel_dims", "dt")
 #: A reproduction lasts until the motion rests at the learned end; one that never does stops at
 #: this many times the demonstrations' mean duration (with a message saying so).
 BOUND_FACTOR = 3.0
+#: An IK missing the reproduced positions by more than this (m) is reported (:attr:`Played.problem`).
+IK_TOLERANCE = 0.01
 NO_MODEL = ("no model yet: record demonstrations and wait for the fit "
             "(on the command line: `teach-app fit SESSION --out SESSION`)")
 
@@ -106,7 +110,10 @@ class Request:
     landmark now; ``start (3,)`` world, m; ``hand (4,)``: the effector's orientation (w, x, y, z)
     as the robot stands (an orientation model starts from the orientation it expects at
     ``start`` instead: :func:`~teach_app.model.start_state.expected_start`); ``q0``: joint
-    name -> rad, where the IK starts; ``n_steps`` None: :func:`default_steps`.
+    name -> rad, where the IK starts; ``controller`` None: the model's default ("lqr" for a
+    TP-HMM, else "extended"); ``n_steps`` None: :func:`default_steps`; ``region``: where a
+    TP-HMM's reproduction must stay
+    (:func:`~teach_app.learning.landmark_models.demonstrated_region`), None for other models.
     """
 
     models: dict[str, FitResult]
@@ -114,8 +121,9 @@ class Request:
     start: np.ndarray
     hand: np.ndarray
     q0: dict[str, float]
-    controller: str = "extended"
+    controller: str | None = None
     n_steps: int | None = None
+    region: Region | None = None
 
     @property
     def effector(self) -> str:
@@ -129,7 +137,7 @@ def reproduced_effector(models: Mapping[str, FitResult]) -> str:
 
 def prepare(session: Session, rig: Rig, start: np.ndarray | None = None, *,
             models: Mapping[str, FitResult] | None = None, q_now: Mapping[str, float] | None = None,
-            controller: str = "extended", n_steps: int | None = None) -> Request:
+            controller: str | None = None, n_steps: int | None = None) -> Request:
     """A reproduction of ``models`` (default the session's) on ``rig`` from ``start (3,)``
     (default :func:`default_start`) with the robot at ``q_now`` (default its ready pose).
     Raises ``ValueError`` saying what to do (no model, settings missing, no or a bad start)."""
@@ -145,9 +153,14 @@ def prepare(session: Session, rig: Rig, start: np.ndarray | None = None, *,
     if n_steps is not None:
         check_steps(n_steps)
     q0 = dict(rig.ready_q if q_now is None else q_now)
-    hand = matrix_to_quat(rig.fk(q0)[reproduced_effector(models)][:3, :3])
-    return Request(models, {f: frame_matrix(session, rig, f) for f in models}, start.copy(), hand, q0,
-                   controller, n_steps)
+    effector = reproduced_effector(models)
+    hand = matrix_to_quat(rig.fk(q0)[effector][:3, :3])
+    poses = {f: frame_matrix(session, rig, f) for f in models}
+    region = None
+    if tp_model(models) is not None:  # checks that the frames' records agree
+        first = next(iter(models.values())).settings
+        region = demonstrated_region(session, rig, effector, first["demonstrations"], poses, len(first["pos_dims"]))
+    return Request(models, poses, start.copy(), hand, q0, controller, n_steps, region)
 
 
 # -- 2. the rollout and its joint motion --------------------------------------------------------
@@ -197,11 +210,16 @@ def default_steps(models: Mapping[str, FitResult]) -> int:
     return min(max(int(round(BOUND_FACTOR * mean_len)), 1), MAX_REPRODUCTION_STEPS)
 
 
-def reproducer(models: Mapping[str, FitResult], frames: Mapping[str, TaskFrame], controller: str) -> Reproducer:
-    """The :class:`~teach_app.model.Reproducer` of ``models`` with their landmarks at ``frames``."""
+def reproducer(models: Mapping[str, FitResult], frames: Mapping[str, TaskFrame], controller: str | None = None,
+               region: Region | None = None) -> Reproducer:
+    """The :class:`~teach_app.model.Reproducer` of ``models`` with their landmarks at ``frames``:
+    the frames' TP-HMM (:func:`~teach_app.learning.landmark_models.tp_model`) fused for them,
+    kept inside ``region``, or the paper's fusion of one HMM per frame; ``controller`` None: the
+    model's default."""
     first = next(iter(models.values())).settings
-    return Reproducer({f: r.model() for f, r in models.items()}, pos_dims=first["pos_dims"],
-                      vel_dims=first["vel_dims"], dt=float(first["dt"]), controller=controller, frames=dict(frames))
+    model = tp_model(models) or {f: r.model() for f, r in models.items()}
+    return Reproducer(model, pos_dims=first["pos_dims"], vel_dims=first["vel_dims"], dt=float(first["dt"]),
+                      controller=controller, frames=dict(frames), region=region)
 
 
 def roll_out(request: Request, rig: Rig) -> Played:
@@ -209,7 +227,7 @@ def roll_out(request: Request, rig: Rig) -> Played:
     ``request.q0``; the rig's warm start moves). Raises ``ValueError`` saying what is wrong."""
     models = request.models
     frames, base = task_frames(models, request.poses)
-    rep = reproducer(models, frames, request.controller)
+    rep = reproducer(models, frames, request.controller, request.region)
     # An orientation model starts with the orientation it expects at the start, not the hand's
     # (after a stroke that turned, the hand holds its end orientation: model/start_state.py).
     x0 = request.start if base is None else expected_start(rep, request.start)
@@ -217,9 +235,10 @@ def roll_out(request: Request, rig: Rig) -> Played:
     dt = float(next(iter(models.values())).settings["dt"])
     n = n_steps + 1
     joint_names = list(rig.joint_names)
-    settings = {"controller": request.controller, "frames": list(models), "dt": dt,
+    settings = {"controller": rep.controller, "frames": list(models), "dt": dt,
                 "orientation": base is not None, "effector": request.effector,
-                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()}}
+                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()},
+                "fusion": TP_HMM if rep.fused is not None else PER_FRAME}
     if request.n_steps is None:  # until it rests, at most n_steps
         settings["max_steps"] = n_steps
     item = Played("", np.arange(n) * dt, np.zeros((n, len(x0))), None, np.zeros((n, len(joint_names))),
@@ -300,6 +319,28 @@ class Played:
             self.settings.update(at_rest=bool(arrival.at_rest), arrival=arrival.message)
             self._resize(len(out.x))
         self.x, self.h = out.x, out.h
+        self._judge(out)
+
+    def _judge(self, out: Any) -> None:
+        """The guard's verdict on the rollout (:mod:`teach_app.model.guard`) in ``settings``:
+        ``message`` (a sentence or None), ``stop_step`` and ``failed`` (it stopped, or missed
+        the goal: more than a note that the frames disagree about a layout)."""
+        note = None if self.reproducer.fused is None else self.reproducer.fused.note
+        self.settings.update(message=out.message, stop_step=out.stop_step,
+                             failed=out.message is not None and out.message != note)
+
+    @property
+    def problem(self) -> str | None:
+        """Why this reproduction does not do its task, for the user (None when it does): the
+        guard stopped it or it missed the goal (``settings["message"]``), or the IK of the
+        solved steps misses the reproduced positions by more than :data:`IK_TOLERANCE`."""
+        parts = [str(self.settings["message"])] if self.settings.get("failed") else []
+        solved = self.ik_error[self.q_valid]
+        if solved.size and solved.max() > IK_TOLERANCE:
+            k = int(np.flatnonzero(self.q_valid)[np.argmax(solved)])
+            parts.append(f"the robot cannot follow it: the IK misses the reproduced positions by up to "
+                         f"{100 * solved.max():.1f} cm (at {self.t[k]:.2f} s), beyond the arm's reach")
+        return "; ".join(parts) or None
 
     def _resize(self, n: int) -> None:
         """``n`` steps: the joint motion solved so far kept where it still applies."""
@@ -364,62 +405,6 @@ class Played:
                             x[0].copy(), self.settings)
 
 
-# -- 3. kept in the session ---------------------------------------------------------------------
+# -- 3. kept in the session: teach_app.learning.keeping (its names here too, for this module's callers)
 
-def reproduction_name(controller: str, taken: Iterable[str]) -> str:
-    """"Reproduction <n> (<controller>)" with ``n`` one above the highest "Reproduction <n>" of
-    the names ``taken`` (so a name never repeats, also after a removal)."""
-    numbers = [int(m.group(1)) for name in taken if (m := re.match(r"Reproduction (\d+)\b", name))]
-    return f"Reproduction {max(numbers, default=0) + 1} ({controller})"
-
-
-def keep(session: Session, item: Played, *, taken: Iterable[str] = (), source: str | None = None) -> Reproduction:
-    """Name ``item`` (beyond the session's reproductions and the names ``taken``), label its
-    ``source`` (if given) and add it to the session; returns the stored record. Raises
-    :class:`~teach_app.session.SessionError` when the session refuses it (the name is set)."""
-    item.name = reproduction_name(item.controller, [*(r.name for r in session.reproductions), *taken])
-    if source is not None:
-        item.settings["source"] = source
-    item.stored = session.add_reproduction(item.record())
-    return item.stored
-
-
-def update_stored(session: Session, item: Played) -> None:
-    """After a pushed playback whose joint motion is all solved, the session keeps ``item`` as
-    it was played (in the place of its record; nothing if the session no longer holds it)."""
-    if not item.perturb or not item.q_valid.all():
-        return
-    reps = session.reproductions
-    at = [j for j, r in enumerate(reps) if r is item.stored]
-    if at:
-        item.stored = reps[at[0]] = item.record().checked(session.robot)
-
-
-def stored_items(session: Session, joint_names: list[str]) -> list[Played]:
-    """The session's reproductions that hold a joint motion of ``joint_names``, playable as
-    they were recorded (a push needs the model that made them: they have none)."""
-    items = []
-    for rec in session.reproductions:
-        if len(rec.t) < 2 or set(rec.joints) != set(joint_names):
-            continue  # no joint motion for this robot: nothing to play
-        effector = rec.settings.get("effector")
-        if effector is None:  # older records: the effector of their first frame
-            try:
-                effector = frame_effector(session, (rec.settings.get("frames") or session_frames(session))[0])
-            except (ValueError, IndexError, KeyError):
-                effector = ""
-        n = len(rec.t)
-        items.append(Played(rec.name, rec.t, rec.x[:, :3], None, np.stack([rec.joints[j] for j in joint_names], axis=1),
-                            np.ones(n, bool), np.zeros(n), np.zeros(n), list(joint_names), rec.x[0, :3].copy(),
-                            settings={**rec.settings, "effector": effector}, stored=rec))
-    return items
-
-
-def dmp_positions(session: Session, frame: str, pose: np.ndarray, x0: np.ndarray, n_steps: int,
-                  n_kernels: int) -> np.ndarray:
-    """``(n_steps + 1, 3)`` world positions of a DMP learned in ``frame`` (at ``pose (4, 4)``
-    now) from the session's enabled demonstrations' positions, from the start ``x0 (3,)``."""
-    data = frame_data(session, frame)
-    tf = TaskFrame(pose[:3, 3], pose[:3, :3])
-    dmp = DMP(max(n_kernels, 2)).fit([d[:, :3] for d in data.demos], data.dt)
-    return tf.to_world(dmp.rollout(tf.to_local(x0), n_steps).x)
+from teach_app.learning.keeping import dmp_positions, keep, reproduction_name, stored_items, update_stored  # noqa: E402

@@ -28,6 +28,7 @@ from typing import Any
 
 from teach_app import BLAS_THREAD_VARIABLES, limit_blas_threads
 from teach_app._parent_watch import start_learner_worker
+from teach_app.learning.landmark_models import check_fusion_name
 from teach_app.learning.fitting import HMM_OPTIONS, FitCancelled, FitResult, check_n_states, fit_frames, frame_items
 from teach_app.model import CANDIDATES
 from teach_app.model.selection import check_criterion
@@ -163,10 +164,12 @@ class Learner:
         """
         settings = dict(settings or {})
         orientation = bool(settings.pop("orientation", False))
-        unknown = set(settings) - {"n_states", "candidates", "preview_states", "criterion", *HMM_OPTIONS}
+        unknown = set(settings) - {"n_states", "candidates", "preview_states", "criterion", "fusion", *HMM_OPTIONS}
         if unknown:
             raise ValueError(f"unknown learning settings {sorted(unknown)}; use n_states, candidates, "
-                             f"preview_states, criterion, orientation, {', '.join(HMM_OPTIONS)}")
+                             f"preview_states, criterion, fusion, orientation, {', '.join(HMM_OPTIONS)}")
+        if "fusion" in settings:
+            check_fusion_name(settings["fusion"])
         if "criterion" in settings:
             check_criterion(settings["criterion"])
         for name in ("n_states", "preview_states"):

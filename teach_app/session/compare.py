@@ -52,7 +52,7 @@ def session_differences(a: Session, b: Session, *, atol: float = 0.0) -> list[st
     if list(a.models) != list(b.models):
         out.append(f"models: {list(a.models)} vs {list(b.models)}")
     for k in set(a.models) & set(b.models):
-        for attr in ("priors", "trans", "means", "covs", "finals", "ends"):
+        for attr in ("priors", "trans", "means", "covs", "finals", "ends", "goal_mean", "goal_cov"):
             arr(getattr(a.models[k], attr), getattr(b.models[k], attr), f"model {k!r} {attr}")
         if a.models[k].settings != b.models[k].settings:
             out.append(f"model {k!r} settings differ")

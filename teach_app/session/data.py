@@ -28,6 +28,7 @@ from teach_app.session.checks import (
     check_settings, check_text, check_time, digest, new_uid, now_iso,
     robot_joint_names,
 )
+from teach_app.session.fusion import checked_goal
 from teach_app.session.model_settings import check_model_settings, check_reproduction_settings
 
 
@@ -103,6 +104,9 @@ class ModelRecord:
         finals: ``(K,)`` where the demonstrations end (``HMM.finals``), or None if unknown.
         ends: ``(K, D)`` where the demonstrations ended per state (``HMM.ends``, the
             reproduction's goal), or None if unknown (files before it).
+        goal_mean, goal_cov: ``(D,)``, ``(D, D)`` where the demonstrations end seen from this
+            frame (a frame of a task-parameterized HMM, ``settings["fusion"] == "tp-hmm"``:
+            :mod:`teach_app.session.fusion`), or None.
     """
 
     priors: np.ndarray
@@ -112,6 +116,8 @@ class ModelRecord:
     settings: dict = field(default_factory=dict)
     finals: np.ndarray | None = None
     ends: np.ndarray | None = None
+    goal_mean: np.ndarray | None = None
+    goal_cov: np.ndarray | None = None
 
     @classmethod
     def from_model(cls, model: Any, **settings: Any) -> "ModelRecord":
@@ -119,8 +125,7 @@ class ModelRecord:
         and maybe ``finals`` (e.g. an HMM)."""
         finals, ends = getattr(model, "finals", None), getattr(model, "ends", None)
         return cls(*(np.array(a, dtype=float) for a in (model.priors, model.trans, model.means, model.covs)),
-                   settings, None if finals is None else np.array(finals, dtype=float),
-                   None if ends is None else np.array(ends, dtype=float))
+                   settings, *(None if a is None else np.array(a, dtype=float) for a in (finals, ends)))
 
     def hmm(self) -> Any:
         """The :class:`teach_app.model.HMM` of these parameters (``ValueError`` if they are invalid)."""
@@ -151,7 +156,9 @@ class ModelRecord:
         k, d = arrays[2].shape
         settings = check_model_settings(check_settings(self.settings, f"{where} 'settings'"), k, d,
                                         f"{where} 'settings'")
-        return ModelRecord(*arrays, settings, finals, ends)
+        goal = None if self.goal_mean is None and self.goal_cov is None else checked_goal(
+            self.goal_mean, self.goal_cov, d, where)
+        return ModelRecord(*arrays, settings, finals, ends, *(goal or (None, None)))
 
 
 @dataclass(eq=False)

@@ -20,6 +20,7 @@ import numpy as np
 from teach_app.session.checks import MAX_CHANNELS, MAX_DEMONSTRATIONS, SessionError, check_key
 from teach_app.session.h5_inspect import inspect_file
 from teach_app.session.h5_write import FORMAT, POSE_FIELDS, SCHEMA_VERSION, check_seal
+from teach_app.session.fusion import check_fusion
 from teach_app.session.data import (
     Demonstration, ModelRecord, Reproduction, Session, checked_demonstration,
 )
@@ -205,8 +206,11 @@ def read_sections(f: h5py.File, session: Session, sections: set[str], budget: Bu
             if "finals" in g:
                 finals = array(g, "finals", f"{where} 'finals'", budget, 1)
             ends = array(g, "ends", f"{where} 'ends'", budget, 2) if "ends" in g else None
+            goal = {key: array(g, key, f"{where} '{key}'", budget, nd) if key in g else None
+                    for key, nd in (("goal_mean", 1), ("goal_cov", 2))}  # a TP-HMM frame's
             session.set_model(check_key(frame, "model frame"),
-                              ModelRecord(**arrays, settings=settings, finals=finals, ends=ends))
+                              ModelRecord(**arrays, settings=settings, finals=finals, ends=ends, **goal))
+        check_fusion(session.models)  # the frames of one TP-HMM agree
     if "reproductions" in sections:
         rg = get(f, "reproductions", "group 'reproductions'", h5py.Group)
         keys = _numbered(rg, "group 'reproductions'")

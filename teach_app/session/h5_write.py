@@ -146,8 +146,8 @@ def write_sections(f: h5py.File, session: Session, sections: set[str]) -> None:
         mg.attrs["frames"] = json.dumps(list(session.models))
         for frame, model in session.models.items():
             g = mg.create_group(frame)
-            for key in ("priors", "trans", "means", "covs", "finals", "ends"):
-                if getattr(model, key) is not None:  # finals and ends may be unknown
+            for key in ("priors", "trans", "means", "covs", "finals", "ends", "goal_mean", "goal_cov"):
+                if getattr(model, key) is not None:  # finals, ends and a goal may be unknown
                     g.create_dataset(key, data=getattr(model, key))
             _write_text(g, "settings", json.dumps(model.settings))
     if "reproductions" in sections:

@@ -27,6 +27,10 @@ MAX_DT = 10.0
 #: How a stored model's K may have been chosen: the criteria of ``teach_app.model.selection``
 #: (spelled out: a session is read without the model's modules; a test checks they agree).
 CRITERIA = ("reproduction", "bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction")
+#: ``chosen_by`` of a task-parameterized HMM whose K is its measured default (no selection).
+TP_DEFAULT_K = "tp-default"
+#: How landmark frames are fused (:mod:`teach_app.session.fusion`; spelled out here too).
+FUSIONS = ("tp-hmm", "per-frame")
 
 
 def _int(v: Any) -> bool:
@@ -80,7 +84,13 @@ def check_model_settings(settings: dict, n_states: int, n_dims: int, where: str)
     c.need("converged", lambda v: isinstance(v, bool), "true or false")
     c.need("reference", lambda v: v is None or isinstance(v, list) and len(v) == 4 and all(_number(x) for x in v)
            and abs(math.sqrt(sum(x * x for x in v)) - 1.0) < 1e-5, "null or a unit quaternion (4 numbers)")
-    c.need("chosen_by", lambda v: v == "fixed" or v in CRITERIA, f"'fixed' or one of {', '.join(CRITERIA)}")
+    c.need("chosen_by", lambda v: v in ("fixed", TP_DEFAULT_K) or v in CRITERIA,
+           f"'fixed', '{TP_DEFAULT_K}' or one of {', '.join(CRITERIA)}")
+    c.need("fusion", lambda v: v in FUSIONS, f"one of {', '.join(FUSIONS)}")
+    frames = c.need("frames", lambda v: _texts(v, 64) and len(v) >= 1 and len(set(v)) == len(v)
+                    and all(_is_key(x) for x in v), "a list of distinct frame names")
+    if frames is not None and isinstance(settings.get("frame"), str) and settings["frame"] not in frames:
+        raise SessionError(f"{where} 'frame' {settings['frame']!r} is not in its 'frames' {frames}.")
     c.need("criterion", lambda v: v in CRITERIA, f"one of {', '.join(CRITERIA)}")
     c.need("n_states", lambda v: v == k and _int(v), f"the model's number of states, {k}")
     c.need("candidates", lambda v: isinstance(v, list) and len(v) <= MAX_STATES
@@ -118,6 +128,9 @@ def check_reproduction_settings(settings: dict, n_dims: int, where: str) -> dict
     c.need("max_steps", lambda v: _int(v) and 1 <= v <= MAX_SAMPLES, f"a number of steps from 1 to {MAX_SAMPLES}")
     c.need("at_rest", lambda v: isinstance(v, bool), "true or false")
     c.need("arrival", lambda v: isinstance(v, str) and len(v) <= 500, "a sentence")
+    c.need("message", lambda v: v is None or isinstance(v, str) and len(v) <= 1000, "null or a sentence")
+    c.need("stop_step", lambda v: v is None or _int(v) and 0 <= v <= MAX_SAMPLES, "null or a step number")
+    c.need("fusion", lambda v: v in FUSIONS, f"one of {', '.join(FUSIONS)}")
     c.need("landmarks", lambda v: isinstance(v, dict) and len(v) <= 64 and all(
         _is_key(n) and isinstance(p, list) and len(p) == 7 and all(_number(x) for x in p) for n, p in v.items()),
         "a mapping from landmark names to poses (7 numbers)")

@@ -1,0 +1,208 @@
+"""Landmark frames fused by one task-parameterized HMM in the app: fit, store, rebuild, reproduce.
+
+The app's default for a session whose landmark frames all constrain one effector
+(docs/landmarks.md: TP-HMM, K = 10, LQR tracking: 100 % of layouts inside the demonstrated range,
+96.8 % at 1.5x, no runaway; one HMM per frame: 60 % and 40 %). The paper's fusion, one HMM per
+frame, stays selectable as ``fusion="per-frame"``; a session with only the "world" frame learns
+one plain HMM either way.
+
+- :func:`tp_frames`: the frames' training data aligned on the demonstrations that every frame
+  holds (a TP-HMM sees each demonstration from all frames at once), or why a TP-HMM does not
+  apply;
+- :func:`fit_tp`: one :class:`~teach_app.model.TPHMM` fit, stored as one
+  :class:`~teach_app.session.ModelRecord` per frame (:mod:`teach_app.session.fusion`), as
+  :class:`~teach_app.learning.fitting.FitResult` per frame;
+- :func:`tp_model`: the TPHMM of such records (None for per-frame models);
+- :func:`reach_box` and :func:`demonstrated_region`: the region a reproduction must stay in.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
+from functools import lru_cache
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from teach_app.learning.training_data import WORLD, FrameData
+from teach_app.model import TPHMM, Region, TaskFrame
+from teach_app.model.guard import MARGIN
+from teach_app.session import ModelRecord, Session, demonstration_in_frame
+from teach_app.session.fusion import FUSIONS, PER_FRAME, TP_HMM, check_fusion, fusion_of
+from teach_app.session.model_settings import TP_DEFAULT_K
+
+if TYPE_CHECKING:
+    from teach_app.learning.fitting import FitResult
+    from teach_app.robot import Rig
+
+#: The fusion of landmark frames unless told otherwise (measured: docs/landmarks.md).
+DEFAULT_FUSION = TP_HMM
+#: K of a TP-HMM unless the person fixes it: K = 10 met every target of the landmark suite;
+#: BIC picks 12 there, which leaves the region once at 2x, and costs 3.5 times the fit.
+TP_STATES = 10
+#: Joint configurations sampled for the effector's reach box (:func:`reach_box`).
+REACH_SAMPLES = 4000
+
+__all__ = ["DEFAULT_FUSION", "FUSIONS", "PER_FRAME", "TP_HMM", "TP_STATES", "check_fusion_name",
+           "demonstrated_region", "fit_tp", "is_tp", "reach_box", "tp_frames", "tp_model"]
+
+
+def check_fusion_name(name: Any) -> str:
+    """``name`` if it is a fusion (:data:`FUSIONS`), else a ``ValueError`` saying which there are."""
+    if name not in FUSIONS:
+        raise ValueError(f"unknown fusion {name!r}: use 'tp-hmm' (one task-parameterized HMM over the landmark "
+                         "frames, the default) or 'per-frame' (the paper's one HMM per frame)")
+    return str(name)
+
+
+def tp_frames(frames: Sequence[FrameData]) -> tuple[list[FrameData] | None, str | None]:
+    """``(aligned, None)``: the landmark frames' data on the demonstrations every frame holds, in
+    one order (each frame's notes say which were left out and why); or ``(None, reason)`` when one
+    TP-HMM cannot learn them: only the "world" frame, frames of different effectors (e.g. two
+    hands), or no demonstration that recorded every landmark."""
+    frames = list(frames)
+    if not frames or any(f.frame == WORLD for f in frames):
+        return None, "no landmark frames: one HMM in the world"
+    kinds = {(f.effector, len(f.pos_dims), f.orientation, float(f.dt)) for f in frames}
+    if len(kinds) > 1:
+        effectors = sorted({f.effector for f in frames})
+        return None, (f"the landmark frames constrain different effectors ({', '.join(effectors)}) or differ in "
+                      "their dimensions: one HMM per frame")
+    common = [n for n in frames[0].names if all(n in f.names for f in frames)]
+    if not common:
+        return None, "no demonstration recorded every landmark: one HMM per frame"
+    aligned = []
+    for f in frames:
+        left = [n for n in f.names if n not in common]
+        notes = f.notes + [f"{n!r} left out: it did not record every landmark ({', '.join(g.frame for g in frames)})"
+                           for n in left]
+        aligned.append(replace(f, demos=[f.demos[f.names.index(n)] for n in common], names=list(common), notes=notes))
+    return aligned, None
+
+
+def fit_tp(frames: Sequence[FrameData], *, n_states: int | None = None,
+           progress: Callable[[dict], None] | None = None, cancel: Callable[[], bool] | None = None,
+           **hmm_options: Any) -> dict[str, FitResult]:
+    """One TP-HMM on ``frames`` (aligned by :func:`tp_frames`), K = ``n_states`` or
+    :data:`TP_STATES`; ``{frame: FitResult}`` holding each frame's record (or the fit's error in
+    every frame). ``progress`` gets ``phase="em"`` dicts as :func:`~teach_app.learning.fit_frames`
+    sends; ``cancel()`` is polled at every EM iteration (raises ``FitCancelled``)."""
+    from teach_app.learning.fitting import FitCancelled, FitResult
+
+    k = TP_STATES if n_states is None else int(n_states)
+    names = [f.frame for f in frames]
+    label = " + ".join(names)
+    max_iter = max(int(hmm_options.get("max_iter", 100)), 1)
+    first = frames[0]
+    base = {"effector": first.effector, "pos_dims": list(first.pos_dims), "vel_dims": list(first.vel_dims),
+            "dt": float(first.dt), "orientation": first.orientation,
+            "chosen_by": TP_DEFAULT_K if n_states is None else "fixed", "criterion": "bic", "candidates": [k],
+            "failed": {}, "hmm": dict(hmm_options), "demonstrations": list(first.names), "n_samples": first.n_samples,
+            "fusion": TP_HMM, "frames": names}
+
+    def settings(f: FrameData, **more: Any) -> dict[str, Any]:
+        reference = None if f.reference is None else np.asarray(f.reference, dtype=float).tolist()
+        return {**base, "frame": f.frame, "reference": reference, "notes": list(f.notes), **more}
+
+    def on_iteration(iteration: int, log_likelihood: float) -> None:
+        if cancel is not None and cancel():
+            raise FitCancelled
+        if progress is not None:
+            progress(dict(phase="em", frame=label, K=k, iteration=iteration, log_likelihood=log_likelihood,
+                          fraction=min(iteration / max_iter, 1.0)))
+
+    start = time.perf_counter()
+    framed = {f.frame: f.demos for f in frames}
+    try:
+        model = TPHMM(k, **hmm_options).fit(framed, callback=on_iteration)
+        bic = model.bic(framed)
+    except ValueError as exc:
+        message = f"no task-parameterized model could be fitted on frames {label} (K={k}: {exc})"
+        return {f.frame: FitResult(f.frame, error=message, context=settings(f, failed={str(k): str(exc)}))
+                for f in frames}
+    seconds = time.perf_counter() - start
+    if progress is not None:
+        progress(dict(phase="em", frame=label, K=k, iteration=model.n_iter_, bic=bic, fraction=1.0))
+    out = {}
+    for j, f in enumerate(frames):
+        record = ModelRecord(*(np.array(a, dtype=float) for a in (model.priors, model.trans, model.means[:, j],
+                                                                  model.covs[:, j])),
+                             settings(f, n_states=k, n_iter=int(model.n_iter_), converged=bool(model.converged_),
+                                      bic={str(k): float(bic)}, log_likelihoods=list(model.log_likelihoods_),
+                                      seconds=seconds),
+                             *(np.array(a, dtype=float) for a in (model.finals,)), None,
+                             *(np.array(a, dtype=float) for a in (model.goal_means[j], model.goal_covs[j])))
+        out[f.frame] = FitResult(f.frame, record)
+    return out
+
+
+def is_tp(models: Mapping[str, FitResult]) -> bool:
+    """True when ``models`` (frame -> fit result) are the frames of one TP-HMM."""
+    return any(r.ok and fusion_of(r.learned) == TP_HMM for r in models.values())
+
+
+def tp_model(models: Mapping[str, FitResult]) -> TPHMM | None:
+    """The :class:`~teach_app.model.TPHMM` whose frames ``models`` hold (None: per-frame models).
+    Raises ``ValueError`` (a :class:`~teach_app.session.SessionError`) naming the frame when the
+    records disagree (:func:`teach_app.session.fusion.check_fusion`)."""
+    if not is_tp(models):
+        return None
+    records = {f: r.record() for f, r in models.items()}
+    check_fusion(records)
+    frames = next(iter(records.values())).settings["frames"]
+    first = records[frames[0]]
+    stack = lambda key: np.stack([getattr(records[f], key) for f in frames])  # noqa: E731
+    goal = {} if first.goal_mean is None else {"goal_means": stack("goal_mean"), "goal_covs": stack("goal_cov")}
+    return TPHMM.from_params(first.priors, first.trans, np.swapaxes(stack("means"), 0, 1),
+                             np.swapaxes(stack("covs"), 0, 1), frame_names=frames, finals=first.finals, **goal)
+
+
+@lru_cache(maxsize=8)
+def _reach(robot: str, effector: str, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    from teach_app.robot import load_rig
+
+    rig = load_rig(robot)
+    rng = np.random.default_rng(0)
+    lo, hi = (np.array([rig.joint_limits[j][i] for j in rig.joint_names]) for i in (0, 1))
+    points = np.array([rig.fk(rig.q_dict(q))[effector][:3, 3] for q in rng.uniform(lo, hi, (n_samples, len(lo)))])
+    return points.min(0), points.max(0)
+
+
+def reach_box(rig: Rig, effector: str, n_samples: int = REACH_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo (3,), hi (3,))``: the box of ``effector``'s world positions over ``n_samples`` joint
+    configurations drawn uniformly within the limits (seeded; once per robot and process). A
+    box, so it holds points the arm cannot reach; the IK check of the reproduction says so."""
+    lo, hi = _reach(rig.name, effector, n_samples)
+    return lo.copy(), hi.copy()
+
+
+def demonstrated_region(session: Session, rig: Rig, effector: str, names: Sequence[str],
+                        poses: Mapping[str, np.ndarray], n_dims: int, margin: float = MARGIN) -> Region:
+    """The region a reproduction stays in: the world positions of ``effector`` in the
+    demonstrations ``names`` and the landmarks' origins now (``poses``: frame -> ``(4, 4)``),
+    grown by ``margin`` (m), cut to :func:`reach_box`. For an orientation model (``n_dims`` 6) the
+    rotation-vector coordinates are bounded by +/- 2 pi only (rotation vectors stay within pi)."""
+    wanted = set(names)
+    demos = [d for d in session.enabled_demonstrations() if d.name in wanted and effector in d.poses]
+    if not demos:
+        raise ValueError("no demonstration left to bound the reproduction: record one, or fit the model again")
+    positions = [demonstration_in_frame(d, effector)[:, :3] for d in demos]
+    region = Region.around(positions, margin, [m[:3, 3] for m in poses.values()])
+    try:
+        region = region.intersection(*reach_box(rig, effector))
+    except ValueError:  # the demonstrations lie beyond the sampled box: keep theirs
+        pass
+    if n_dims == 3:
+        return region
+    extra = np.full(n_dims - 3, 2.0 * np.pi)
+    return Region(np.concatenate([region.lo, -extra]), np.concatenate([region.hi, extra]), region.margin)
+
+
+def tp_frames_of(model: TPHMM, frames: Mapping[str, TaskFrame]) -> dict[str, TaskFrame]:
+    """``frames`` restricted to the model's frames (a ``ValueError`` names a missing one)."""
+    missing = [f for f in model.frame_names if f not in frames]
+    if missing:
+        raise ValueError(f"no landmark pose for frame(s) {missing} of the model: place the landmarks, or fit again")
+    return {f: frames[f] for f in model.frame_names}
