@@ -122,8 +122,9 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     ``fusion`` "tp-hmm" (default): landmark frames of one effector get one task-parameterized
     HMM (:func:`teach_app.learning.landmark_models.fit_tp`: K = ``n_states`` or its default
     :data:`~teach_app.learning.landmark_models.TP_STATES`, no search, no preview), stored as
-    one record per frame; "per-frame" (the paper's), and any session that one TP-HMM cannot
-    learn (the "world" frame alone, landmarks of different effectors), one HMM per frame:
+    one record per frame; "per-frame" (the paper's), a session with nothing to fuse (the
+    "world" frame, one landmark) and one that a TP-HMM cannot learn (landmarks of different
+    effectors), one HMM per frame:
 
     ``source`` is a session (its frames by :func:`teach_app.learning.training_data.session_frames`, with
     ``orientation`` as in :func:`teach_app.learning.training_data.frame_data`) or prepared frame data.
@@ -163,7 +164,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         return {it.frame: it if isinstance(it, FitResult) else fitted[it.frame] for it in items}
     first = [preview] if preview is not None else []
     job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel)
-    if frames and frames[0].frame != WORLD:  # landmark frames: say how they are fused
+    if len(frames) > 1 and frames[0].frame != WORLD:  # landmark frames: say how they are fused
         job.extra = {"fusion": PER_FRAME}
     for f in frames:
         job.plan(f, first)

@@ -59,12 +59,15 @@ def check_fusion_name(name: Any) -> str:
 
 def tp_frames(frames: Sequence[FrameData]) -> tuple[list[FrameData] | None, str | None]:
     """``(aligned, None)``: the landmark frames' data on the demonstrations every frame holds, in
-    one order (each frame's notes say which were left out and why); or ``(None, reason)`` when one
-    TP-HMM cannot learn them: only the "world" frame, frames of different effectors (e.g. two
-    hands), or no demonstration that recorded every landmark."""
+    one order (each frame's notes say which were left out and why); or ``(None, reason)`` when
+    there is nothing to fuse (the "world" frame, or one landmark: its HMM, K chosen as always) or
+    one TP-HMM cannot learn them (frames of different effectors, e.g. two hands; no
+    demonstration that recorded every landmark)."""
     frames = list(frames)
     if not frames or any(f.frame == WORLD for f in frames):
         return None, "no landmark frames: one HMM in the world"
+    if len(frames) == 1:  # nothing to fuse: the frame's HMM, K chosen as for the world
+        return None, "one landmark frame: one HMM in it"
     kinds = {(f.effector, len(f.pos_dims), f.orientation, float(f.dt)) for f in frames}
     if len(kinds) > 1:
         effectors = sorted({f.effector for f in frames})

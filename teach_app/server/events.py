@@ -20,6 +20,7 @@ class ModelEvent(enum.StrEnum):
     MODEL = "model"          # the shown models changed and are drawn (``Modeling.results``)
     HIGHLIGHT = "highlight"  # the lit state changed (``Modeling.active_state``)
     SETTINGS = "settings"    # K, its choice or the orientation changed by the app (a session opened, the K in use)
+    LAYOUT = "layout"        # the landmarks moved: a task-parameterized model's fused states changed
 
 
 class PlaybackEvent(enum.StrEnum):

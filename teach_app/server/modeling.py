@@ -35,7 +35,10 @@ from teach_app.server.drags import EventWorker
 from teach_app.server.events import Listeners, ModelEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import ModelView
-from teach_app.learning.training_data import session_frames
+from teach_app.learning.landmark_models import DEFAULT_FUSION, PER_FRAME, TP_HMM, check_fusion_name, is_tp, tp_model
+from teach_app.learning.reproduction import task_frames
+from teach_app.learning.training_data import WORLD, session_frames
+from teach_app.session.model_settings import TP_DEFAULT_K
 
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
@@ -51,6 +54,8 @@ class Modeling:
         criterion: how K is chosen (:mod:`teach_app.model.selection`; "bic" is the paper's).
         n_states: the "States" slider's K.
         orientation: learn the effector's orientation too (rotation vectors, P = 6).
+        fusion: how landmark frames are learned: "tp-hmm" (one task-parameterized HMM, the
+            default; K its default of 10 while K is "chosen") or "per-frame" (the paper's).
         hmm_options: extra :data:`teach_app.learning.HMM_OPTIONS` for every fit (e.g. ``max_iter``).
         results: ``{frame: FitResult}`` shown now (may be a provisional preview).
         final: the shown results are the final ones for the current demonstrations.
@@ -65,6 +70,7 @@ class Modeling:
         self.criterion = DEFAULT_CRITERION
         self.n_states = 5
         self.orientation = False
+        self.fusion = DEFAULT_FUSION
         self.hmm_options: dict[str, Any] = {}
         self.results: dict[str, FitResult] = {}
         self.final = False
@@ -106,7 +112,7 @@ class Modeling:
                 return None
             settings: dict[str, Any] = {"n_states": None if self.by_bic else int(self.n_states),
                                         "candidates": list(self.candidates), "orientation": self.orientation,
-                                        "criterion": self.criterion, **self.hmm_options}
+                                        "criterion": self.criterion, "fusion": self.fusion, **self.hmm_options}
             shown = next((r for r in self.results.values() if r.ok), None)
             if self.by_bic and shown is not None:
                 settings["preview_states"] = shown.n_states  # a quick model while BIC searches
@@ -119,9 +125,11 @@ class Modeling:
         return self._job
 
     def set_k(self, *, by_bic: bool | None = None, n_states: int | None = None,
-              orientation: bool | None = None) -> None:
-        """Change how K is chosen (or whether the orientation is learned); refits when that
-        changes the model."""
+              orientation: bool | None = None, fusion: str | None = None) -> None:
+        """Change how K is chosen (or whether the orientation is learned, or how landmark frames
+        are fused); refits when that changes the model."""
+        if fusion is not None:
+            self.fusion = check_fusion_name(fusion)
         if orientation is not None:
             self.orientation = bool(orientation)
         if by_bic is not None:
@@ -175,7 +183,7 @@ class Modeling:
         session = self.app.session
         demos = tuple((d.uid, d.n_samples) for d in session.enabled_demonstrations())
         return (id(session), demos, self.by_bic, self.candidates if self.by_bic else self.n_states,
-                self.orientation, self.criterion)
+                self.orientation, self.criterion, self.fusion)
 
     def _open(self, session: Any) -> None:
         """A session was opened (app lock held): the previous one's models go; the stored
@@ -188,9 +196,11 @@ class Modeling:
         stored = self._stored(session)
         first = next(iter(stored.values()), None)
         chosen = first.settings.get("chosen_by") if first is not None else None
-        if first is not None and (chosen == "fixed" or chosen in CRITERIA):
-            self.by_bic = chosen != "fixed"  # K chosen (by the stored criterion) or fixed
-            self.criterion = chosen if self.by_bic else load_rig_config(session.robot).learning.criterion
+        if first is not None and (chosen in ("fixed", TP_DEFAULT_K) or chosen in CRITERIA):
+            self.by_bic = chosen != "fixed"  # K chosen (by the stored criterion, or a TP-HMM's default) or fixed
+            self.criterion = chosen if chosen in CRITERIA else load_rig_config(session.robot).learning.criterion
+            if len(stored) > 1 and first.frame != WORLD:  # landmark frames: as fused (files before it: per frame)
+                self.fusion = first.settings.get("fusion", PER_FRAME)
             self.n_states = int(first.n_states)
             self.orientation = bool(first.settings.get("orientation"))
             ks = first.settings.get("candidates")
@@ -203,6 +213,7 @@ class Modeling:
             defaults = load_rig_config(session.robot).learning
             self.by_bic, self.orientation, self.candidates = defaults.by_bic, defaults.orientation, CANDIDATES
             self.criterion = defaults.criterion  # rig.toml's states: "auto" is DEFAULT_CRITERION
+            self.fusion = DEFAULT_FUSION
             if defaults.n_states is not None:
                 self.n_states = min(defaults.n_states, max(CANDIDATES))
         names = [d.name for d in session.enabled_demonstrations()]
@@ -259,10 +270,15 @@ class Modeling:
         """Markdown for the panel; names, errors and notes (they quote demonstration names and
         files) are shown as text, never as markup."""
         lines = []
+        tp = next((r for r in results.values() if r.ok and r.settings.get("fusion") == TP_HMM), None)
+        if tp is not None:
+            lines.append(f"One task-parameterized HMM over {markdown_text(' + '.join(tp.settings['frames']))} "
+                         "(reproduced by LQR tracking, inside the region the demonstrations cover).")
         for frame, r in results.items():
             if r.ok:
                 chosen = r.settings.get("chosen_by")
-                how = f"by {markdown_text(str(chosen))}" if chosen not in (None, "fixed") else "fixed"
+                how = ("the task-parameterized default" if chosen == TP_DEFAULT_K else
+                       f"by {markdown_text(str(chosen))}" if chosen not in (None, "fixed") else "fixed")
                 lines.append(f"**{markdown_text(frame)}**: K = {r.n_states} ({how}"
                              f"{', preview' if r.provisional else ''}), "
                              f"{len(r.settings.get('demonstrations', []))} demonstrations")
@@ -292,6 +308,19 @@ class Modeling:
         self.view.show(models, {f: self.app.landmark_matrix(f) for f in models})
 
     def _place_frames(self) -> None:
-        """Keep each model's frame node on its landmark (after a landmark was moved)."""
+        """Keep each model's frame node on its landmark (after a landmark was moved); a TP-HMM's
+        fused states (the panel's graph and poles) follow the landmarks."""
         for frame in self.view.frames:
             self.view.place(frame, self.app.landmark_matrix(frame))
+        if is_tp(self.models()):
+            self._listeners.emit(ModelEvent.LAYOUT)
+
+    def fused(self) -> Any:
+        """The shown TP-HMM fused for the landmarks where they are now (a world
+        :class:`~teach_app.model.HMM`), or None for per-frame models. Raises ``ValueError``."""
+        models = self.models()
+        if not is_tp(models):
+            return None
+        frames, _ = task_frames(models, {f: self.app.landmark_matrix(f) for f in models})
+        first = next(iter(models.values())).settings
+        return tp_model(models).fuse(frames, first["pos_dims"], first["vel_dims"])

@@ -66,7 +66,7 @@ class Reproducing:
         self.current: int | None = None
         self.k = 0
         self._speed = 1.0
-        self.controller = "extended"
+        self.controller = "auto"  # the model's default: "lqr" for a TP-HMM, else "extended"
         self.show_dmp = False
         self.played: list[tuple[int, np.ndarray, np.ndarray]] = []
         self.error: str | None = None
@@ -141,7 +141,8 @@ class Reproducing:
             models = app.modeling.models()
             session, robot = app.session, app.robot
             rig = self._rig(robot)
-            request = reproduction.prepare(session, rig, self.start, models=models, q_now=app.q, controller=controller)
+            request = reproduction.prepare(session, rig, self.start, models=models, q_now=app.q,
+                                           controller=None if controller == "auto" else controller)
         with self._ik_lock:
             item = reproduction.roll_out(request, rig)
         if dmp:

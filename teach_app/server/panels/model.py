@@ -16,6 +16,7 @@ import viser
 from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
 from teach_app.model import CANDIDATES, Reproducer, pole_table
 from teach_app.model.selection import LABELS
+from teach_app.session.fusion import FUSIONS, TP_HMM
 from teach_app.server.events import ModelEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import state_color
@@ -44,6 +45,17 @@ def missing_candidates(r: FitResult) -> dict[int, str]:
     return out
 
 
+def tp_k_note(r: FitResult) -> str:
+    """Why a task-parameterized model shows no curve over K."""
+    if r.settings.get("chosen_by") == "fixed":
+        return f"K = {r.n_states} fixed (the 'States' slider): one task-parameterized model, no other K fitted."
+    return (f"K = {r.n_states}: the task-parameterized default, not chosen by a criterion, so there is no curve. "
+            "Measured over moved landmarks (docs/landmarks.md): K = 10 reached via and end landmarks within 2 cm "
+            "in every layout inside the demonstrated range and 96.8 % at 1.5 times it; BIC picks 12 there, "
+            "which is no better, once ran to the region's edge at 2 times, and costs 3.5 times the fit. "
+            "Turn off 'Choose states by BIC' to fix K yourself.")
+
+
 def _escape(text: str) -> str:
     return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
@@ -62,6 +74,11 @@ class ModelPanel:
             self.states = gui.add_slider("States", min=1, max=max(CANDIDATES), step=1,
                                          initial_value=modeling.n_states, disabled=modeling.by_bic,
                                          hint="K when 'Choose states by BIC' is off.")
+            self.fusion = gui.add_dropdown("Landmark frames", FUSIONS, initial_value=modeling.fusion,
+                                           hint="tp-hmm (default): one task-parameterized HMM whose states are seen "
+                                                "from every landmark, K = 10 unless fixed, reproduced by LQR tracking "
+                                                "inside the demonstrated region (it generalises to moved landmarks: "
+                                                "docs/landmarks.md). per-frame: the paper's one HMM per landmark frame.")
             self.orientation = gui.add_checkbox("Learn orientation", modeling.orientation,
                                                 hint="Also learn the hand's orientation (e.g. the racket's face).")
             self.fit = gui.add_button("Fit model", hint="Fit again now (fits also run by themselves).")
@@ -77,6 +94,7 @@ class ModelPanel:
         self.states.on_update(self._on_states)
         self.orientation.on_update(
             lambda e: e.client is not None and modeling.set_k(orientation=bool(self.orientation.value)))
+        self.fusion.on_update(lambda e: e.client is not None and modeling.set_k(fusion=str(self.fusion.value)))
         self.fit.on_click(lambda e: modeling.fit(force=True))
         self.frame.on_update(lambda e: e.client is not None and self._draw_frame())
         modeling.on_update(self._on_modeling)
@@ -109,12 +127,16 @@ class ModelPanel:
             self._show_settings()
         elif event is ModelEvent.HIGHLIGHT:
             self._draw_graph(self._result())
+        elif event is ModelEvent.LAYOUT:  # a TP-HMM's fused states moved with the landmarks
+            r = self._result()
+            self.poles.content = "" if r is None else self._pole_html(r)
 
     def _show_settings(self) -> None:
         """The settings the shown model was made with (adopted from an opened session, or the
         robot's defaults) and, in the "States" slider, the K in use."""
         m = self.modeling
-        for widget, value in ((self.by_bic, m.by_bic), (self.states, m.n_states), (self.orientation, m.orientation)):
+        for widget, value in ((self.by_bic, m.by_bic), (self.states, m.n_states), (self.orientation, m.orientation),
+                              (self.fusion, m.fusion)):
             if widget.value != value:
                 widget.value = value
         self.states.disabled = m.by_bic
@@ -142,6 +164,13 @@ class ModelPanel:
             for html in (self.bic, self.loglik, self.poles):
                 html.content = ""
             return
+        ll = r.log_likelihoods
+        self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
+                                             xlabel="iteration")
+        self.poles.content = self._pole_html(r)
+        if r.settings.get("fusion") == TP_HMM:  # K was not chosen by a criterion: no curve to show
+            self.bic.content = f'<div class="missing-k" style="font-size:0.75em;color:#666">{_escape(tp_k_note(r))}</div>'
+            return
         ks = sorted(r.bic)  # the curve of the criterion that chose K (or the BIC of a fixed K)
         label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
         missing = missing_candidates(r)
@@ -154,10 +183,6 @@ class ModelPanel:
                     for k, why in sorted(missing.items())) or (
                 '<div class="missing-k" style="font-size:0.75em;color:#666">K fixed: no other K was fitted (turn on '
                 "'Choose states by BIC' to compare them).</div>" if not chosen else ""))
-        ll = r.log_likelihoods
-        self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
-                                             xlabel="iteration")
-        self.poles.content = self._pole_html(r)
 
     def _draw_graph(self, r: FitResult | None) -> None:
         if r is None:
@@ -165,22 +190,26 @@ class ModelPanel:
             return
         frames = list(self.modeling.models())
         active = self.modeling.active_state if frames and frames[0] == r.frame else None
+        # A TP-HMM's frames share one chain of states: its graph is the same from every frame.
+        title = (f"states of the task-parameterized model ({' + '.join(r.settings['frames'])})"
+                 if r.settings.get("fusion") == TP_HMM else f"states in frame {r.frame}")
         self.graph.content = state_graph_svg(r.priors, r.trans, colors=[state_color(i) for i in range(r.n_states)],
-                                             active=active, title=f"states in frame {r.frame}",
-                                             dt=r.settings.get("dt"))
+                                             active=active, title=title, dt=r.settings.get("dt"))
 
     def _pole_html(self, r: FitResult) -> str:
         pos, vel, dt = r.settings["pos_dims"], r.settings["vel_dims"], float(r.settings["dt"])
         try:
             # The extended column is the controller the app reproduces with (the defaults), at
             # its full position gain: the adaptive gain reaches it off the demonstrations and
-            # is near 0 on them, where the controller follows the basic field.
-            rep = Reproducer(r.model(), pos_dims=pos, vel_dims=vel, dt=dt)
-            basic = pole_table(r.means, r.covs, pos, vel, system="basic")
-            extended = pole_table(r.means, r.covs, pos, vel, system="extended", kp=rep.kp_max, kv=rep.kv,
+            # is near 0 on them, where the controller follows the basic field. A TP-HMM's
+            # states are those fused for the landmarks where they are now.
+            model = self.modeling.fused() if r.settings.get("fusion") == TP_HMM else r.model()
+            rep = Reproducer(model, pos_dims=pos, vel_dims=vel, dt=dt, controller="extended")
+            basic = pole_table(model.means, model.covs, pos, vel, system="basic")
+            extended = pole_table(model.means, model.covs, pos, vel, system="extended", kp=rep.kp_max, kv=rep.kv,
                                   position_target=rep.position_target)
         except (ValueError, np.linalg.LinAlgError) as exc:
-            return f"<div>No pole table: {exc}</div>"
+            return f"<div>No pole table: {_escape(str(exc))}</div>"
         return pole_table_html(basic, extended, [state_color(i) for i in range(r.n_states)]) + \
             ('<div style="font-size:0.7em;color:#666"><b>basic</b>: the largest real part (1/s) of the poles of '
              "the state's own velocity field dx = M x + v, which the controller follows on the demonstrations "

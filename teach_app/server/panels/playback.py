@@ -29,9 +29,11 @@ class PlaybackPanel:
         with gui.add_folder("Playback", order=4):
             gui.add_markdown("Drag the **start** gizmo (or shift-click in the scene), then Reproduce. "
                              "While it plays, drag the hand's gizmo to push the robot.")
-            self.controller = gui.add_dropdown("Controller", ("extended", "basic"), initial_value=rep.controller,
-                                               hint="extended: the acceleration controller of the paper's eq. 3-5 (with the measured "
-                                                    "defaults, docs/method.md); basic: Euler on the GMR velocity.")
+            self.controller = gui.add_dropdown("Controller", ("auto", "lqr", "extended", "basic"), initial_value=rep.controller,
+                                               hint="auto: lqr for a task-parameterized model, else extended. lqr: "
+                                                    "minimal-intervention tracking of the fused states (docs/landmarks.md); "
+                                                    "extended: the acceleration controller of the paper's eq. 3-5 (with the "
+                                                    "measured defaults, docs/method.md); basic: Euler on the GMR velocity.")
             self.dmp = gui.add_checkbox("Show DMP", rep.show_dmp, hint="Also draw a DMP reproduction from the same start.")
             self.reproduce = gui.add_button("Reproduce", hint="From the start point, with the landmarks where they are now.")
             self.items = gui.add_dropdown("Reproductions", ("-",), initial_value="-")
@@ -97,8 +99,12 @@ class PlaybackPanel:
                 self.time.value = float(item.t[min(rep.k, item.n - 1)])
             err = float(np.max(item.ik_error[item.q_valid])) if item.q_valid.any() else 0.0
             pushes = f", {len(item.perturb)} pushes" if item.perturb else ""
+            problem = item.problem  # stopped, missed the end landmark, or beyond the robot's reach
+            note = item.settings.get("message")
             self.status.content = (f"**{markdown_text(item.name)}**: {item.t[-1]:.2f} s, "
                                    f"{'playing' if rep.playing else 'paused'}{pushes}; "
-                                   f"largest IK error {err * 1000:.1f} mm")
+                                   f"largest IK error {err * 1000:.1f} mm" +
+                                   (f"\n\n**Did not reach its end**: {markdown_text(problem)}" if problem else
+                                    f"\n\nNote: {markdown_text(str(note))}" if note else ""))
         if rep.error:
             self.status.content = markdown_text(rep.error)
