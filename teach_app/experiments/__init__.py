@@ -142,7 +142,9 @@ def _summary(name: str, r: dict) -> list[str]:
                      + "; ".join(f"{k} {e.get('velocity_within_one_std')}" for k, e in w["impact"].items()) + ".")
         return lines
     ks = ", ".join(f"{frame} {k}" for frame, k in r["n_states"].items())
-    lines = [f"{r['demonstrations']} demonstrations, one HMM per landmark frame, K by the default criterion ({ks}).",
+    how = ("one task-parameterized HMM over both landmark frames (the app's default)" if r.get("fusion") == "tp-hmm"
+           else "one HMM per landmark frame, K by the default criterion")
+    lines = [f"{r['demonstrations']} demonstrations, {how} ({ks}).",
              f"Inside the demonstrated range ({r['layouts']} layouts, default Reproducer): the spoon passed within "
              f"2 cm of the plate in {r['plate_within_target']} and ended within 2 cm of the mouth in "
              f"{r['mouth_within_target']} (worst {100 * r['plate_max']:.1f} cm / {100 * r['mouth_max']:.1f} cm).",

@@ -339,7 +339,8 @@ class Played:
         if solved.size and solved.max() > IK_TOLERANCE:
             k = int(np.flatnonzero(self.q_valid)[np.argmax(solved)])
             parts.append(f"the robot cannot follow it: the IK misses the reproduced positions by up to "
-                         f"{100 * solved.max():.1f} cm (at {self.t[k]:.2f} s), beyond the arm's reach")
+                         f"{1000 * solved.max():.1f} mm (at {self.t[k]:.2f} s; more than "
+                         f"{1000 * IK_TOLERANCE:.0f} mm), beyond the arm's reach")
         return "; ".join(parts) or None
 
     def _resize(self, n: int) -> None:

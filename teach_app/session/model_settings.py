@@ -130,6 +130,7 @@ def check_reproduction_settings(settings: dict, n_dims: int, where: str) -> dict
     c.need("arrival", lambda v: isinstance(v, str) and len(v) <= 500, "a sentence")
     c.need("message", lambda v: v is None or isinstance(v, str) and len(v) <= 1000, "null or a sentence")
     c.need("stop_step", lambda v: v is None or _int(v) and 0 <= v <= MAX_SAMPLES, "null or a step number")
+    c.need("failed", lambda v: isinstance(v, bool), "true or false")
     c.need("fusion", lambda v: v in FUSIONS, f"one of {', '.join(FUSIONS)}")
     c.need("landmarks", lambda v: isinstance(v, dict) and len(v) <= 64 and all(
         _is_key(n) and isinstance(p, list) and len(p) == 7 and all(_number(x) for x in p) for n, p in v.items()),
