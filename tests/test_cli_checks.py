@@ -67,14 +67,20 @@ def session_file(tmp_path_factory):
 
 
 @pytest.mark.parametrize("args, words", [
-    (["reproduce", "{f}", "--csv", "/nonexistent/folder/x.csv"], "cannot write /nonexistent/folder/x.csv"),
+    # A session the robot can follow (the synthetic one's random positions are out of reach,
+    # which reproduce reports before it writes anything).
+    (["reproduce", "{wam}", "--csv", "/nonexistent/folder/x.csv"], "cannot write /nonexistent/folder/x.csv"),
     (["export", "{f}", "--out", "{f}"], "cannot write"),
     (["fit", "/nonexistent/x.h5"], "there is no session file"),
     (["fit", "/dev/zero"], "character device"),
     (["fit", "/"], "folder"),
 ])
-def test_command_errors_are_sentences_and_sizes_are_bounded(args, words, session_file):
-    args = [a.replace("{f}", str(session_file)) for a in args]
+def test_command_errors_are_sentences_and_sizes_are_bounded(args, words, session_file, tmp_path):
+    from teach_app.resources import SHIPPED_SESSIONS_DIR
+
+    wam = tmp_path / "strokes copy.h5"
+    wam.write_bytes((SHIPPED_SESSIONS_DIR / "wam_strokes.h5").read_bytes())
+    args = [a.replace("{f}", str(session_file)).replace("{wam}", str(wam)) for a in args]
     result = _cli(*args)
     assert result.returncode == 2, (result.stdout, result.stderr)
     assert words in _one_sentence(result.stderr), result.stderr

@@ -96,7 +96,9 @@ def test_fit_removes_stale_models_and_says_when_nothing_is_saved(tmp_path, capsy
     plate = session.models["plate"]
     # A model of a frame the demonstrations no longer have (e.g. fitted before landmarks were
     # recorded): reproduce would use it next to the new ones.
-    session.set_model("world", ModelRecord(plate.priors, plate.trans, plate.means, plate.covs, dict(plate.settings)))
+    # (A per-frame model: the shipped session's own are the frames of one TP-HMM.)
+    settings = {k: v for k, v in plate.settings.items() if k not in ("fusion", "frames")}
+    session.set_model("world", ModelRecord(plate.priors, plate.trans, plate.means, plate.covs, settings))
     stale = save_session(session, tmp_path / "stale.h5")
     assert main(["fit", str(stale), "--states", "4"]) == 0
     printed = capsys.readouterr().out

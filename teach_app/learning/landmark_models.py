@@ -153,7 +153,7 @@ def tp_model(models: Mapping[str, FitResult]) -> TPHMM | None:
     if not is_tp(models):
         return None
     records = {f: r.record() for f, r in models.items()}
-    check_fusion(records)
+    check_fusion(records, only=True)
     frames = next(iter(records.values())).settings["frames"]
     first = records[frames[0]]
     stack = lambda key: np.stack([getattr(records[f], key) for f in frames])  # noqa: E731

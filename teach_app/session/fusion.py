@@ -60,11 +60,12 @@ def checked_goal(mean: Any, cov: Any, n_dims: int, where: str) -> tuple[np.ndarr
     return means[0], covs[0]
 
 
-def check_fusion(models: Mapping[str, ModelRecord]) -> None:
+def check_fusion(models: Mapping[str, ModelRecord], *, only: bool = False) -> None:
     """Raise :class:`SessionError` unless the TP-HMM records among ``models`` (checked
     records, frame -> record) form one model: every frame it lists has a record that says
     ``"tp-hmm"`` with the same frame list, the same K and D, identical priors, transitions and
-    finals, and all or none hold a goal; and no per-frame record sits beside them."""
+    finals, and all or none hold a goal; with ``only``, also no other model beside them (what a
+    reproduction needs; a file may hold a stale one, which the next fit removes)."""
     tp = {f: r for f, r in models.items() if fusion_of(r) == TP_HMM}
     if not tp:
         return
@@ -73,7 +74,7 @@ def check_fusion(models: Mapping[str, ModelRecord]) -> None:
     if not isinstance(frames, list) or not frames:
         raise SessionError(f"model {first_frame!r} says 'fusion': 'tp-hmm' but its 'settings' have no "
                            "'frames' (the model's frames, in order): fit the model again.")
-    for frame in models:
+    for frame in models if only else ():
         if frame not in frames:
             raise SessionError(f"model {frame!r} is not one of the frames {frames} of the task-parameterized "
                                "model beside it: fit the models again.")
