@@ -11,8 +11,9 @@ import pytest
 
 from test_server_model import teach
 from teach_app.kinematics import load_rig
-from teach_app.model import Reproducer
-from teach_app.poses import matrix_to_pose
+from teach_app.learning.landmark_models import tp_model
+from teach_app.model import Reproducer, TaskFrame
+from teach_app.poses import matrix_to_pose, pose_to_matrix
 from teach_app.server.reproducing import SPEED_RANGE, export_name
 from teach_app.testing import HeadlessClient, running_app
 
@@ -228,9 +229,9 @@ def _feed(app, d_plate, d_mouth) -> None:
 @pytest.fixture(scope="module")
 def fed(tmp_path_factory):
     with running_app(robot="hoap3", new=True, sessions_dir=tmp_path_factory.mktemp("feeding")) as app:
-        # The paper's 4 states per landmark frame: with 4 smooth demonstrations BIC keeps
-        # falling up to K = 12, and frames of 12 narrow states fuse badly (measured: the
-        # reproduction ends 16 cm from the moved mouth with K = 12, 1.4 cm with K = 4).
+        # The paper's 4 states (with 4 smooth demonstrations BIC keeps falling up to K = 12,
+        # and one HMM per frame of 12 narrow states fused badly: the reproduction ended 16 cm
+        # from the moved mouth with K = 12, 1.4 cm with K = 4); the default TP-HMM with them.
         app.modeling.set_k(by_bic=False, n_states=4)
         for d_plate, d_mouth in (([0.03, 0.02, 0], [0.0, -0.02, 0.02]), ([-0.03, 0.0, 0], [0.02, 0.03, 0.0]),
                                  ([0.0, -0.03, 0], [-0.02, 0.0, -0.02]), ([0.02, 0.03, 0], [0.0, 0.02, 0.03])):
@@ -251,18 +252,23 @@ def _moved_mouth_target(app) -> np.ndarray:
 def test_two_moved_landmarks_are_used_where_they_are_now(fed):
     app, item = fed
     assert set(app.modeling.models()) == {"plate", "mouth"}
-    frames = item.reproducer.frames
+    # Two landmarks of one effector: one task-parameterized HMM (the default), fused once for
+    # the landmarks where they are now.
+    assert item.settings["fusion"] == "tp-hmm" and item.controller == "lqr"
+    frames = {name: TaskFrame(pose_to_matrix(p)[:3, 3], pose_to_matrix(p)[:3, :3])
+              for name, p in item.settings["landmarks"].items()}
     for name in ("plate", "mouth"):
         # Moved by position only (move_landmark without wxyz): the rig's orientation is kept.
         set_pose = app.rig.landmarks[name].pose
         assert np.allclose(frames[name].origin, set_pose[:3, 3] + MOVED[name])
         assert np.allclose(frames[name].rotation, set_pose[:3, :3])
-    # Each frame's model, carried by its landmark's new pose, ends at that landmark: the mouth's
-    # own model alone brings the spoon to the moved mouth.
-    mouth = app.modeling.results["mouth"]
-    alone = Reproducer(mouth.model(), pos_dims=[0, 1, 2], vel_dims=[3, 4, 5], dt=mouth.settings["dt"])
-    end = frames["mouth"].to_world(alone.rollout(frames["mouth"].to_local(item.x0), item.n - 1).x[-1])
-    assert np.linalg.norm(end - _moved_mouth_target(app)) < 0.02
+    # Each frame's view, carried by its landmark's new pose, ends at that landmark: the mouth's
+    # own goal is at the moved mouth, and so is the fused one the reproduction tracks.
+    model = tp_model(app.modeling.models())
+    fused, _, own, _ = model.fuse_goal(frames, [0, 1, 2], [3, 4, 5])
+    assert np.linalg.norm(own[model.frame_names.index("mouth"), :3] - _moved_mouth_target(app)) < 0.02
+    np.testing.assert_allclose(item.reproducer.fused.goal_position, fused[:3])
+    assert np.linalg.norm(fused[:3] - _moved_mouth_target(app)) < 0.02
 
 
 def test_the_reproduction_follows_the_moved_landmarks(fed):

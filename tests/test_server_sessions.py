@@ -204,7 +204,9 @@ def test_teach_app_fit_without_flags_gives_the_pages_model(tmp_path, robot, effe
     assert main(["fit", str(path), "--out", str(tmp_path / "cli.h5")]) == 0
     cli = load_session(tmp_path / "cli.h5").models[frame]
     assert len(page.settings["pos_dims"]) == p and cli.settings["pos_dims"] == page.settings["pos_dims"]
-    assert cli.settings["chosen_by"] == page.settings["chosen_by"] == DEFAULT_CRITERION
+    # HOAP-3's two landmarks of one effector: one task-parameterized HMM, K its default.
+    expected = "tp-default" if robot == "hoap3" else DEFAULT_CRITERION
+    assert cli.settings["chosen_by"] == page.settings["chosen_by"] == expected
     assert cli.means.shape == page.means.shape
     np.testing.assert_allclose(cli.means, page.means, atol=1e-6)
     np.testing.assert_allclose(cli.covs, page.covs, atol=1e-6)

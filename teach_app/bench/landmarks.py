@@ -54,6 +54,9 @@ OPTIONS: dict[str, tuple[str, int | str, dict, dict]] = {
     "TP-HMM K=10, LQR, tol 1e-4": ("tp", 10, {}, {"tol": 1e-4}),
     "TP-HMM K=10, LQR, bandwidth 5": ("tp", 10, {"lqr_bandwidth": 5.0}, {}),
     "TP-HMM K=10, LQR, bandwidth 12": ("tp", 10, {"lqr_bandwidth": 12.0}, {}),
+    # The app's own path: teach_app.learning.fit_frames with its defaults, the session records
+    # per frame, the model rebuilt from them (teach_app.learning.landmark_models.tp_model).
+    "the app's default (fit_frames -> records -> model)": ("app", "default", {}, {}),
 }
 #: Candidates of a BIC selection: per frame as the app does; for the TP-HMM a coarser set
 #: (each fit costs F frames' densities).
@@ -140,6 +143,17 @@ def fit(option: tuple, case: Case):
                  for n, d in case.framed.items()}
     elif kind == "frames":
         model = {n: HMM(k, **options).fit(d) for n, d in case.framed.items()}
+    elif kind == "app":
+        from teach_app.learning.fitting import fit_frames
+        from teach_app.learning.landmark_models import tp_model
+        from teach_app.learning.training_data import FrameData
+
+        names = [f"demonstration {i + 1}" for i in range(case.n_demos)]
+        results = fit_frames([FrameData(n, d, case.pos, case.vel, case.dt, "hand", names=names)
+                              for n, d in case.framed.items()], **options)
+        if not all(r.ok for r in results.values()):
+            raise RuntimeError(f"the app's fit failed on {case.family}: {[r.error for r in results.values()]}")
+        model = tp_model(results) or {f: r.model() for f, r in results.items()}
     elif k == "bic":  # the lowest BIC over the candidates, as select_n_states does for an HMM
         model = min((TPHMM(c, **options).fit(case.framed) for c in TP_CANDIDATES), key=lambda m: m.bic(case.framed))
     else:
