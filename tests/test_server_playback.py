@@ -12,7 +12,7 @@ import pytest
 from test_server_model import teach
 from teach_app.kinematics import load_rig
 from teach_app.learning.landmark_models import tp_model
-from teach_app.model import Reproducer, TaskFrame
+from teach_app.model import TaskFrame
 from teach_app.poses import matrix_to_pose, pose_to_matrix
 from teach_app.server.reproducing import SPEED_RANGE, export_name
 from teach_app.testing import HeadlessClient, running_app
