@@ -180,3 +180,21 @@ def test_a_mouth_far_beyond_reach_stops_with_a_sentence_and_writes_nothing(tmp_p
     err = capsys.readouterr().err
     assert err.startswith("teach-app reproduce: ") and "outside the region the demonstrations cover" in err
     assert err.count("\n") == 1 and not out.exists() and not csv.exists()
+
+
+def test_frames_of_two_effectors_get_one_hmm_each_and_say_why(demos_only):
+    from dataclasses import replace
+
+    from teach_app.learning.training_data import training_data
+
+    plate, mouth = training_data(demos_only)
+    results = fit_frames([plate, replace(mouth, effector="l_hand")], n_states=3)
+    assert all(r.ok and r.settings["fusion"] == "per-frame" and "frames" not in r.settings for r in results.values())
+    assert any("not one task-parameterized model" in n and "different effectors" in n
+               for n in results["plate"].settings["notes"])
+    # With the same effector, demonstrations that lack a landmark are left out of the one model.
+    short = replace(mouth, demos=mouth.demos[1:], names=mouth.names[1:])
+    results = fit_frames([plate, short], n_states=3)
+    assert {r.settings["fusion"] for r in results.values()} == {"tp-hmm"}
+    assert results["plate"].settings["demonstrations"] == mouth.names[1:]
+    assert any(mouth.names[0] in n and "left out" in n for n in results["plate"].settings["notes"])

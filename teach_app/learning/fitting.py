@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -158,10 +158,14 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     if not ks:
         return {it.frame: FitResult(it.frame, error="no candidate number of states given") for it in items}
     frames = [it for it in items if isinstance(it, FrameData)]
-    aligned, _ = tp_frames(frames) if fusion == TP_HMM else (None, None)
+    aligned, why = tp_frames(frames) if fusion == TP_HMM else (None, None)
     if aligned is not None:
         fitted = fit_tp(aligned, n_states=n_states, progress=progress, cancel=cancel, **hmm_options)
         return {it.frame: it if isinstance(it, FitResult) else fitted[it.frame] for it in items}
+    if fusion == TP_HMM and len(frames) > 1:  # asked for, but it cannot learn these frames: say why
+        frames = [replace(f, notes=[*f.notes, f"not one task-parameterized model: {why}"]) for f in frames]
+        items = [next((f for f in frames if f.frame == it.frame), it) if isinstance(it, FrameData) else it
+                 for it in items]
     first = [preview] if preview is not None else []
     job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel)
     if len(frames) > 1 and frames[0].frame != WORLD:  # landmark frames: say how they are fused
