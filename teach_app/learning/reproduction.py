@@ -237,8 +237,9 @@ def roll_out(request: Request, rig: Rig) -> Played:
     joint_names = list(rig.joint_names)
     settings = {"controller": rep.controller, "frames": list(models), "dt": dt,
                 "orientation": base is not None, "effector": request.effector,
-                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()},
-                "fusion": TP_HMM if rep.fused is not None else PER_FRAME}
+                "landmarks": {f: matrix_to_pose(m).tolist() for f, m in request.poses.items()}}
+    if rep.fused is not None or len(models) > 1:  # how landmark frames were fused
+        settings["fusion"] = TP_HMM if rep.fused is not None else PER_FRAME
     if request.n_steps is None:  # until it rests, at most n_steps
         settings["max_steps"] = n_steps
     item = Played("", np.arange(n) * dt, np.zeros((n, len(x0))), None, np.zeros((n, len(joint_names))),
