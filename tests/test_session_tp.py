@@ -198,3 +198,29 @@ def test_frames_of_two_effectors_get_one_hmm_each_and_say_why(demos_only):
     assert {r.settings["fusion"] for r in results.values()} == {"tp-hmm"}
     assert results["plate"].settings["demonstrations"] == mouth.names[1:]
     assert any(mouth.names[0] in n and "left out" in n for n in results["plate"].settings["notes"])
+
+
+def test_one_hmm_per_frame_says_when_it_misses_the_end_landmark(tmp_path):
+    """The paper's fusion with the mouth turned half a turn: the frames' regressions disagree and
+    the reproduction ends far from the mouth; it says so (a goal of its own it has none: the
+    surest frame's end), inside the region the demonstrations cover."""
+    session = load_session(FEEDING)
+    session.models, session.reproductions = {}, []
+    fit_session(session, fusion="per-frame", n_states=4)
+    rig = load_rig("hoap3")
+    poses = Layout({"mouth": (0.0, 0.0, 3.14)}).poses(rig)
+    session.set_landmark("mouth", matrix_to_pose(poses["mouth"]))
+    request = reproduction.prepare(session, rig, _start(session))
+    assert request.region is not None and request.region.contains(request.start)
+    item = reproduction.roll_out(request, rig)
+    assert item.settings["fusion"] == "per-frame" and item.reproducer.fused is None
+    assert item.goal[0] == "mouth" and np.linalg.norm(item.goal[1] - poses["mouth"][:3, 3]) < 0.02
+    miss = np.linalg.norm(item.positions[-1] - item.goal[1])
+    assert miss > 0.1 and np.all(request.region.contains(item.positions))
+    assert item.settings["failed"] and f"ended {100 * miss:.1f} cm from" in item.problem
+    assert "'mouth'" in item.problem
+    # The same layout with the default TP-HMM reaches the turned mouth.
+    session.models = {}
+    fit_session(session)
+    item = reproduction.roll_out(reproduction.prepare(session, rig, _start(session)), rig)
+    assert np.linalg.norm(item.positions[-1] - poses["mouth"][:3, 3]) < 0.02 and item.problem is None

@@ -46,7 +46,7 @@ TP_STATES = 10
 REACH_SAMPLES = 4000
 
 __all__ = ["DEFAULT_FUSION", "FUSIONS", "PER_FRAME", "TP_HMM", "TP_STATES", "check_fusion_name",
-           "demonstrated_region", "fit_tp", "is_tp", "reach_box", "tp_frames", "tp_model"]
+           "demonstrated_region", "fit_tp", "is_tp", "per_frame_goal", "reach_box", "tp_frames", "tp_model"]
 
 
 def check_fusion_name(name: Any) -> str:
@@ -182,17 +182,20 @@ def reach_box(rig: Rig, effector: str, n_samples: int = REACH_SAMPLES) -> tuple[
 
 
 def demonstrated_region(session: Session, rig: Rig, effector: str, names: Sequence[str],
-                        poses: Mapping[str, np.ndarray], n_dims: int, margin: float = MARGIN) -> Region:
+                        poses: Mapping[str, np.ndarray], n_dims: int, margin: float = MARGIN,
+                        start: np.ndarray | None = None) -> Region:
     """The region a reproduction stays in: the world positions of ``effector`` in the
-    demonstrations ``names`` and the landmarks' origins now (``poses``: frame -> ``(4, 4)``),
-    grown by ``margin`` (m), cut to :func:`reach_box`. For an orientation model (``n_dims`` 6) the
+    demonstrations ``names``, the landmarks' origins now (``poses``: frame -> ``(4, 4)``) and the
+    ``start (3,)`` (a start off the demonstrations is no reason to stop), grown by ``margin``
+    (m), cut to :func:`reach_box`. For an orientation model (``n_dims`` 6) the
     rotation-vector coordinates are bounded by +/- 2 pi only (rotation vectors stay within pi)."""
     wanted = set(names)
     demos = [d for d in session.enabled_demonstrations() if d.name in wanted and effector in d.poses]
     if not demos:
         raise ValueError("no demonstration left to bound the reproduction: record one, or fit the model again")
     positions = [demonstration_in_frame(d, effector)[:, :3] for d in demos]
-    region = Region.around(positions, margin, [m[:3, 3] for m in poses.values()])
+    points = [m[:3, 3] for m in poses.values()] + ([] if start is None else [np.asarray(start, dtype=float)[:3]])
+    region = Region.around(positions, margin, points)
     try:
         region = region.intersection(*reach_box(rig, effector))
     except ValueError:  # the demonstrations lie beyond the sampled box: keep theirs
@@ -203,9 +206,23 @@ def demonstrated_region(session: Session, rig: Rig, effector: str, names: Sequen
     return Region(np.concatenate([region.lo, -extra]), np.concatenate([region.hi, extra]), region.margin)
 
 
-def tp_frames_of(model: TPHMM, frames: Mapping[str, TaskFrame]) -> dict[str, TaskFrame]:
-    """``frames`` restricted to the model's frames (a ``ValueError`` names a missing one)."""
-    missing = [f for f in model.frame_names if f not in frames]
-    if missing:
-        raise ValueError(f"no landmark pose for frame(s) {missing} of the model: place the landmarks, or fit again")
-    return {f: frames[f] for f in model.frame_names}
+def per_frame_goal(models: Mapping[str, FitResult], frames: Mapping[str, TaskFrame]) -> tuple[str, np.ndarray] | None:
+    """Where one HMM per frame should end for landmarks at ``frames``: ``(frame, position (3,))``,
+    the end of the frame surest of it (the least spread of its final states' positions, e.g.
+    the mouth's), carried to the world; None without finals. The paper's fusion has no goal of
+    its own: this is what its reproduction is held to (:attr:`~teach_app.learning.reproduction.Played.problem`)."""
+    best = None
+    for name, result in models.items():
+        record = result.record()
+        if record.finals is None or not record.finals.sum() > 0:
+            return None
+        weight = record.finals / record.finals.sum()
+        pos = list(result.settings["pos_dims"][:3])
+        ends = record.ends if record.ends is not None else record.means
+        spread = np.einsum("k,kij->ij", weight, record.covs[:, pos][:, :, pos])
+        size = float(np.linalg.slogdet(spread)[1])
+        if best is None or size < best[0]:
+            best = (size, name, weight @ ends[:, pos])
+    _, name, local = best
+    frame = frames[name]
+    return name, frame.rotation[:3, :3] @ local + frame.origin[:3]

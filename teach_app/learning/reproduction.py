@@ -21,7 +21,8 @@ The page's Reproduce (``teach_app.server.reproducing``) and ``teach-app reproduc
 :func:`stored_items` makes the session's stored reproductions playable again;
 :func:`dmp_positions` is the DMP the page may draw beside a reproduction (these three in
 :mod:`teach_app.learning.keeping`). A TP-HMM's reproduction stays in the region the
-demonstrations cover and says why it stopped or missed the end (:attr:`Played.problem`).
+demonstrations cover (so does one of several per-frame HMMs) and says why it stopped or missed
+the end (:attr:`Played.problem`).
 """
 
 from __future__ import annotations
@@ -36,9 +37,10 @@ from teach_app.learning.fitting import FitResult
 from teach_app.learning.training_data import (
     WORLD, frame_effector, mean_start, orientations, rotation_vectors, session_frames,
 )
-from teach_app.learning.landmark_models import PER_FRAME, TP_HMM, demonstrated_region, tp_model
+from teach_app.learning.landmark_models import PER_FRAME, TP_HMM, demonstrated_region, per_frame_goal, tp_model
 from teach_app.model import Region, Reproducer, TaskFrame
 from teach_app.model.arrival import reproduce_until_rest
+from teach_app.model.guard import GOAL_TOLERANCE
 from teach_app.model.start_state import expected_start
 from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.robot import Rig
@@ -112,8 +114,8 @@ class Request:
     ``start`` instead: :func:`~teach_app.model.start_state.expected_start`); ``q0``: joint
     name -> rad, where the IK starts; ``controller`` None: the model's default ("lqr" for a
     TP-HMM, else "extended"); ``n_steps`` None: :func:`default_steps`; ``region``: where a
-    TP-HMM's reproduction must stay
-    (:func:`~teach_app.learning.landmark_models.demonstrated_region`), None for other models.
+    reproduction of fused landmark frames (a TP-HMM, or one HMM per frame) must stay
+    (:func:`~teach_app.learning.landmark_models.demonstrated_region`), None for one model.
     """
 
     models: dict[str, FitResult]
@@ -157,9 +159,10 @@ def prepare(session: Session, rig: Rig, start: np.ndarray | None = None, *,
     hand = matrix_to_quat(rig.fk(q0)[effector][:3, :3])
     poses = {f: frame_matrix(session, rig, f) for f in models}
     region = None
-    if tp_model(models) is not None:  # checks that the frames' records agree
+    if tp_model(models) is not None or len(models) > 1:  # fused landmark frames never run away
         first = next(iter(models.values())).settings
-        region = demonstrated_region(session, rig, effector, first["demonstrations"], poses, len(first["pos_dims"]))
+        region = demonstrated_region(session, rig, effector, first["demonstrations"], poses, len(first["pos_dims"]),
+                                     start=start)
     return Request(models, poses, start.copy(), hand, q0, controller, n_steps, region)
 
 
@@ -244,6 +247,8 @@ def roll_out(request: Request, rig: Rig) -> Played:
         settings["max_steps"] = n_steps
     item = Played("", np.arange(n) * dt, np.zeros((n, len(x0))), None, np.zeros((n, len(joint_names))),
                   np.zeros(n, bool), np.zeros(n), np.zeros(n), joint_names, x0, rep, settings=settings, base=base)
+    if rep.fused is None and len(models) > 1:  # the paper's fusion: held to the surest frame's end
+        item.goal = per_frame_goal(models, frames)
     item.roll_out()
     item.solve(rig, 0, item.n, request.q0)
     return item
@@ -278,6 +283,7 @@ class Played:
     settings: dict[str, Any] = field(default_factory=dict)
     base: np.ndarray | None = None
     stored: Reproduction | None = None  # its record in the session
+    goal: tuple[str, np.ndarray] | None = None  # one HMM per frame: (frame, world position) it should end at
 
     @property
     def effector(self) -> str:
@@ -327,8 +333,15 @@ class Played:
         ``message`` (a sentence or None), ``stop_step`` and ``failed`` (it stopped, or missed
         the goal: more than a note that the frames disagree about a layout)."""
         note = None if self.reproducer.fused is None else self.reproducer.fused.note
-        self.settings.update(message=out.message, stop_step=out.stop_step,
-                             failed=out.message is not None and out.message != note)
+        message = out.message
+        if message is None and self.goal is not None:  # the paper's fusion: no goal of the model's own
+            miss = float(np.linalg.norm(out.x[-1, :3] - self.goal[1]))
+            if miss > GOAL_TOLERANCE:
+                message = (f"ended {100 * miss:.1f} cm from where the demonstrations end relative to landmark "
+                           f"{self.goal[0]!r} (more than {100 * GOAL_TOLERANCE:.0f} cm): one HMM per landmark frame "
+                           "cannot bring the hand there for this layout; try the task-parameterized model")
+        self.settings.update(message=message, stop_step=out.stop_step,
+                             failed=message is not None and message != note)
 
     @property
     def problem(self) -> str | None:
