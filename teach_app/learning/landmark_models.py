@@ -13,7 +13,9 @@ one plain HMM either way.
   :class:`~teach_app.session.ModelRecord` per frame (:mod:`teach_app.session.fusion`), as
   :class:`~teach_app.learning.fitting.FitResult` per frame;
 - :func:`tp_model`: the TPHMM of such records (None for per-frame models);
-- :func:`reach_box` and :func:`demonstrated_region`: the region a reproduction must stay in.
+- :func:`task_frames`: each frame's :class:`~teach_app.model.TaskFrame` for the landmarks' poses;
+- :func:`reach_box` and :func:`demonstrated_region`: the region a reproduction must stay in;
+- :func:`per_frame_goal` and :func:`judge`: what a reproduction is held to, and its verdict.
 """
 
 from __future__ import annotations
@@ -26,9 +28,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from teach_app.learning.training_data import WORLD, FrameData
+from teach_app.learning.training_data import WORLD, FrameData, rotation_vectors
 from teach_app.model import TPHMM, Region, TaskFrame
-from teach_app.model.guard import MARGIN
+from teach_app.model.guard import GOAL_TOLERANCE, MARGIN
+from teach_app.poses import matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.session import ModelRecord, Session, demonstration_in_frame
 from teach_app.session.fusion import FUSIONS, PER_FRAME, TP_HMM, check_fusion, fusion_of
 from teach_app.session.model_settings import TP_DEFAULT_K
@@ -46,7 +49,8 @@ TP_STATES = 10
 REACH_SAMPLES = 4000
 
 __all__ = ["DEFAULT_FUSION", "FUSIONS", "PER_FRAME", "TP_HMM", "TP_STATES", "check_fusion_name",
-           "demonstrated_region", "fit_tp", "is_tp", "per_frame_goal", "reach_box", "tp_frames", "tp_model"]
+           "demonstrated_region", "fit_tp", "is_tp", "judge", "per_frame_goal", "reach_box", "task_frames", "tp_frames",
+           "tp_model"]
 
 
 def check_fusion_name(name: Any) -> str:
@@ -206,6 +210,35 @@ def demonstrated_region(session: Session, rig: Rig, effector: str, names: Sequen
     return Region(np.concatenate([region.lo, -extra]), np.concatenate([region.hi, extra]), region.margin)
 
 
+def task_frames(models: Mapping[str, FitResult], poses: Mapping[str, np.ndarray]
+                ) -> tuple[dict[str, TaskFrame], np.ndarray | None]:
+    """Each frame's :class:`TaskFrame` for a reproduction with the landmarks at ``poses``
+    (frame -> ``(4, 4)`` world pose), and the base quaternion of the orientation coordinates
+    (None for position models).
+
+    Orientation models (P = 6) hold rotation vectors relative to ``q_landmark q_ref`` of their
+    frame (:mod:`teach_app.learning.training_data`). All frames are expressed relative to the first
+    frame's base ``C``: frame f's block is rotated by ``D = C^-1 q_landmark q_ref`` and shifted by
+    ``log D`` (exact for one frame, first order in the rotation vector for the others).
+    """
+    p = len(next(iter(models.values())).settings["pos_dims"])
+    if p == 3:
+        return {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in poses.items()}, None
+    if p != 6:
+        raise ValueError(f"playback needs position (P = 3) or position + orientation (P = 6) models, not P = {p}")
+    bases = {f: quat_multiply(matrix_to_quat(poses[f][:3, :3]), np.asarray(r.settings["reference"], dtype=float))
+             for f, r in models.items()}
+    base = next(iter(bases.values()))
+    frames = {}
+    for f, m in poses.items():
+        d = quat_multiply(quat_conjugate(base), bases[f])
+        rotation = np.zeros((6, 6))
+        rotation[:3, :3], rotation[3:, 3:] = m[:3, :3], quat_to_matrix(d)
+        frames[f] = TaskFrame(np.concatenate([m[:3, 3], rotation_vectors(d[None], np.array([1.0, 0, 0, 0]))[0]]),
+                              rotation)
+    return frames, base
+
+
 def per_frame_goal(models: Mapping[str, FitResult], frames: Mapping[str, TaskFrame]) -> tuple[str, np.ndarray] | None:
     """Where one HMM per frame should end for landmarks at ``frames``: ``(frame, position (3,))``,
     the end of the frame surest of it (the least spread of its final states' positions, e.g.
@@ -226,3 +259,19 @@ def per_frame_goal(models: Mapping[str, FitResult], frames: Mapping[str, TaskFra
     _, name, local = best
     frame = frames[name]
     return name, frame.rotation[:3, :3] @ local + frame.origin[:3]
+
+
+def judge(end: np.ndarray, message: str | None, note: str | None, goal: tuple[str, np.ndarray] | None
+          ) -> tuple[str | None, bool]:
+    """``(message, failed)`` of a rollout ending at ``end (3,)`` (world, m): the guard's
+    ``message`` (:mod:`teach_app.model.guard`), or for one HMM per frame held to its ``goal``
+    (:func:`per_frame_goal`) a sentence when it ends more than the guard's 2 cm away; ``failed``
+    unless all is well or the message is only the fused model's ``note`` (frames that disagree
+    about a layout the reproduction still finishes)."""
+    if message is None and goal is not None:  # the paper's fusion: no goal of the model's own
+        miss = float(np.linalg.norm(end - goal[1]))
+        if miss > GOAL_TOLERANCE:
+            message = (f"ended {100 * miss:.1f} cm from where the demonstrations end relative to landmark "
+                       f"{goal[0]!r} (more than {100 * GOAL_TOLERANCE:.0f} cm): one HMM per landmark frame cannot "
+                       "bring the hand there for this layout; try the task-parameterized model")
+    return message, message is not None and message != note

@@ -35,14 +35,15 @@ import numpy as np
 
 from teach_app.learning.fitting import FitResult
 from teach_app.learning.training_data import (
-    WORLD, frame_effector, mean_start, orientations, rotation_vectors, session_frames,
+    WORLD, frame_effector, mean_start, orientations, session_frames,
 )
-from teach_app.learning.landmark_models import PER_FRAME, TP_HMM, demonstrated_region, per_frame_goal, tp_model
+from teach_app.learning.landmark_models import (
+    PER_FRAME, TP_HMM, demonstrated_region, judge, per_frame_goal, task_frames, tp_model,
+)
 from teach_app.model import Region, Reproducer, TaskFrame
 from teach_app.model.arrival import reproduce_until_rest
-from teach_app.model.guard import GOAL_TOLERANCE
 from teach_app.model.start_state import expected_start
-from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_conjugate, quat_multiply, quat_to_matrix
+from teach_app.poses import matrix_to_pose, matrix_to_quat, pose_to_matrix, quat_to_matrix
 from teach_app.robot import Rig
 from teach_app.session import Reproduction, Session
 from teach_app.session.checks import MAX_REPRODUCTION_STEPS
@@ -167,35 +168,6 @@ def prepare(session: Session, rig: Rig, start: np.ndarray | None = None, *,
 
 
 # -- 2. the rollout and its joint motion --------------------------------------------------------
-
-def task_frames(models: Mapping[str, FitResult], poses: Mapping[str, np.ndarray]
-                ) -> tuple[dict[str, TaskFrame], np.ndarray | None]:
-    """Each frame's :class:`TaskFrame` for a reproduction with the landmarks at ``poses``
-    (frame -> ``(4, 4)`` world pose), and the base quaternion of the orientation coordinates
-    (None for position models).
-
-    Orientation models (P = 6) hold rotation vectors relative to ``q_landmark q_ref`` of their
-    frame (:mod:`teach_app.learning.training_data`). All frames are expressed relative to the first
-    frame's base ``C``: frame f's block is rotated by ``D = C^-1 q_landmark q_ref`` and shifted by
-    ``log D`` (exact for one frame, first order in the rotation vector for the others).
-    """
-    p = len(next(iter(models.values())).settings["pos_dims"])
-    if p == 3:
-        return {f: TaskFrame(m[:3, 3], m[:3, :3]) for f, m in poses.items()}, None
-    if p != 6:
-        raise ValueError(f"playback needs position (P = 3) or position + orientation (P = 6) models, not P = {p}")
-    bases = {f: quat_multiply(matrix_to_quat(poses[f][:3, :3]), np.asarray(r.settings["reference"], dtype=float))
-             for f, r in models.items()}
-    base = next(iter(bases.values()))
-    frames = {}
-    for f, m in poses.items():
-        d = quat_multiply(quat_conjugate(base), bases[f])
-        rotation = np.zeros((6, 6))
-        rotation[:3, :3], rotation[3:, 3:] = m[:3, :3], quat_to_matrix(d)
-        frames[f] = TaskFrame(np.concatenate([m[:3, 3], rotation_vectors(d[None], np.array([1.0, 0, 0, 0]))[0]]),
-                              rotation)
-    return frames, base
-
 
 def check_steps(n_steps: int) -> int:
     """``n_steps``, or ``ValueError`` when it is not 1 to :data:`MAX_REPRODUCTION_STEPS`."""
@@ -333,15 +305,8 @@ class Played:
         ``message`` (a sentence or None), ``stop_step`` and ``failed`` (it stopped, or missed
         the goal: more than a note that the frames disagree about a layout)."""
         note = None if self.reproducer.fused is None else self.reproducer.fused.note
-        message = out.message
-        if message is None and self.goal is not None:  # the paper's fusion: no goal of the model's own
-            miss = float(np.linalg.norm(out.x[-1, :3] - self.goal[1]))
-            if miss > GOAL_TOLERANCE:
-                message = (f"ended {100 * miss:.1f} cm from where the demonstrations end relative to landmark "
-                           f"{self.goal[0]!r} (more than {100 * GOAL_TOLERANCE:.0f} cm): one HMM per landmark frame "
-                           "cannot bring the hand there for this layout; try the task-parameterized model")
-        self.settings.update(message=message, stop_step=out.stop_step,
-                             failed=message is not None and message != note)
+        message, failed = judge(out.x[-1, :3], out.message, note, self.goal)
+        self.settings.update(message=message, stop_step=out.stop_step, failed=failed)
 
     @property
     def problem(self) -> str | None:

@@ -35,8 +35,9 @@ from teach_app.server.drags import EventWorker
 from teach_app.server.events import Listeners, ModelEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import ModelView
-from teach_app.learning.landmark_models import DEFAULT_FUSION, PER_FRAME, TP_HMM, check_fusion_name, is_tp, tp_model
-from teach_app.learning.reproduction import task_frames
+from teach_app.learning.landmark_models import (
+    DEFAULT_FUSION, PER_FRAME, TP_HMM, check_fusion_name, is_tp, task_frames, tp_model,
+)
 from teach_app.learning.training_data import WORLD, session_frames
 from teach_app.session.model_settings import TP_DEFAULT_K
 
