@@ -46,6 +46,10 @@ def test_the_shipped_rigs_choose_k_by_the_default_criterion():
 @pytest.fixture
 def rig_says_bic(monkeypatch):
     """Every robot's rig.toml says ``states = "bic"`` (its orientation as shipped)."""
+    # Imported before config is patched: imported after, it would bind the patched function for
+    # good (monkeypatch would "restore" that), and later tests would see states = "bic".
+    import teach_app.server.modeling  # noqa: F401
+
     real = config.load_rig_config
 
     def patched(name, *args, **kwargs):

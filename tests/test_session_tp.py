@@ -154,7 +154,7 @@ def _moved(path, tmp_path, layout: Layout, name: str):
 def test_fit_and_reproduce_with_the_landmarks_moved_twice_beyond_the_demonstrations(tmp_path, capsys):
     fitted = tmp_path / "fed.h5"
     assert main(["fit", str(FEEDING), "--out", str(fitted)]) == 0
-    assert "task-parameterized over plate + mouth" in capsys.readouterr().out
+    assert "(tp-default), one task-parameterized HMM over plate + mouth" in capsys.readouterr().out
     rng = np.random.default_rng(5)
     for i in range(3):
         moved, poses = _moved(fitted, tmp_path, random_layout(rng, 2.0), f"moved{i}.h5")
@@ -224,3 +224,16 @@ def test_one_hmm_per_frame_says_when_it_misses_the_end_landmark(tmp_path):
     fit_session(session)
     item = reproduction.roll_out(reproduction.prepare(session, rig, _start(session)), rig)
     assert np.linalg.norm(item.positions[-1] - poses["mouth"][:3, 3]) < 0.02 and item.problem is None
+
+
+def test_k_of_a_tp_hmm_by_bic_when_asked_and_its_default_otherwise(demos_only):
+    from teach_app.learning.landmark_models import TP_CANDIDATES
+
+    results = fit_frames(demos_only, criterion="bic")
+    r = results["mouth"]
+    assert r.settings["fusion"] == "tp-hmm" and r.settings["chosen_by"] == "bic"
+    assert sorted(r.bic) == list(TP_CANDIDATES) and r.n_states == min(r.bic, key=r.bic.get)
+    assert results["plate"].bic == r.bic
+    other = fit_frames(demos_only, criterion="heldout")["plate"]
+    assert other.n_states == 10 and other.settings["chosen_by"] == "tp-default"
+    assert any("'heldout' chooses K for one HMM per landmark frame" in n for n in other.settings["notes"])

@@ -155,9 +155,8 @@ def run(args: argparse.Namespace) -> int:
 
                     label = LABELS.get(r.settings.get("criterion", "bic"), "BIC")
                     tp = r.settings.get("fusion") == "tp-hmm"
-                    how = (f"{r.settings.get('chosen_by')}, task-parameterized over {' + '.join(r.settings['frames'])}"
-                           if tp else r.settings.get("chosen_by"))
-                    print(f"{frame}: K = {r.n_states} ({how}), {label} {r.bic[r.n_states]:.4g}, "
+                    how = f", one task-parameterized HMM over {' + '.join(r.settings['frames'])}" if tp else ""
+                    print(f"{frame}: K = {r.n_states} ({r.settings.get('chosen_by')}){how}, {label} {r.bic[r.n_states]:.4g}, "
                           f"{r.settings.get('n_iter')} EM iterations, {len(r.settings.get('demonstrations', []))} "
                           "demonstrations")
                 else:

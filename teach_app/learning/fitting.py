@@ -120,8 +120,9 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     """Fit the frames' model; returns ``{frame: FitResult}`` in frame order.
 
     ``fusion`` "tp-hmm" (default): landmark frames of one effector get one task-parameterized
-    HMM (:func:`teach_app.learning.landmark_models.fit_tp`: K = ``n_states`` or its default
-    :data:`~teach_app.learning.landmark_models.TP_STATES`, no search, no preview), stored as
+    HMM (:func:`teach_app.learning.landmark_models.fit_tp`: K = ``n_states``, by BIC with
+    ``criterion="bic"``, else its default :data:`~teach_app.learning.landmark_models.TP_STATES`;
+    no preview), stored as
     one record per frame; "per-frame" (the paper's), a session with nothing to fuse (the
     "world" frame, one landmark) and one that a TP-HMM cannot learn (landmarks of different
     effectors), one HMM per frame:
@@ -160,7 +161,8 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     frames = [it for it in items if isinstance(it, FrameData)]
     aligned, why = tp_frames(frames) if fusion == TP_HMM else (None, None)
     if aligned is not None:
-        fitted = fit_tp(aligned, n_states=n_states, progress=progress, cancel=cancel, **hmm_options)
+        fitted = fit_tp(aligned, n_states=n_states, criterion=criterion, progress=progress, cancel=cancel,
+                        **hmm_options)
         return {it.frame: it if isinstance(it, FitResult) else fitted[it.frame] for it in items}
     if fusion == TP_HMM and len(frames) > 1:  # asked for, but it cannot learn these frames: say why
         frames = [replace(f, notes=[*f.notes, f"not one task-parameterized model: {why}"]) for f in frames]

@@ -31,6 +31,7 @@ import numpy as np
 from teach_app.learning.training_data import WORLD, FrameData, rotation_vectors
 from teach_app.model import TPHMM, Region, TaskFrame
 from teach_app.model.guard import GOAL_TOLERANCE, MARGIN
+from teach_app.model.selection import DEFAULT_CRITERION
 from teach_app.poses import matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix
 from teach_app.session import ModelRecord, Session, demonstration_in_frame
 from teach_app.session.fusion import FUSIONS, PER_FRAME, TP_HMM, check_fusion, fusion_of
@@ -45,6 +46,8 @@ DEFAULT_FUSION = TP_HMM
 #: K of a TP-HMM unless the person fixes it: K = 10 met every target of the landmark suite;
 #: BIC picks 12 there, which leaves the region once at 2x, and costs 3.5 times the fit.
 TP_STATES = 10
+#: K tried when K is chosen by BIC (``criterion="bic"``), as ``teach-app bench landmarks`` measured it.
+TP_CANDIDATES = (4, 6, 8, 10, 12)
 #: Joint configurations sampled for the effector's reach box (:func:`reach_box`).
 REACH_SAMPLES = 4000
 
@@ -89,57 +92,72 @@ def tp_frames(frames: Sequence[FrameData]) -> tuple[list[FrameData] | None, str 
     return aligned, None
 
 
-def fit_tp(frames: Sequence[FrameData], *, n_states: int | None = None,
+def fit_tp(frames: Sequence[FrameData], *, n_states: int | None = None, criterion: str | None = None,
            progress: Callable[[dict], None] | None = None, cancel: Callable[[], bool] | None = None,
            **hmm_options: Any) -> dict[str, FitResult]:
-    """One TP-HMM on ``frames`` (aligned by :func:`tp_frames`), K = ``n_states`` or
-    :data:`TP_STATES`; ``{frame: FitResult}`` holding each frame's record (or the fit's error in
-    every frame). ``progress`` gets ``phase="em"`` dicts as :func:`~teach_app.learning.fit_frames`
-    sends; ``cancel()`` is polled at every EM iteration (raises ``FitCancelled``)."""
+    """One TP-HMM on ``frames`` (aligned by :func:`tp_frames`); ``{frame: FitResult}`` holding
+    each frame's record (or the fit's error in every frame).
+
+    K: ``n_states`` if given; else with ``criterion="bic"`` (the paper's, asked for by name) the
+    lowest BIC over :data:`TP_CANDIDATES`; else :data:`TP_STATES` (the other criteria of
+    :mod:`teach_app.model.selection` choose K for one HMM per frame; a note says so).
+    ``progress`` gets dicts as :func:`~teach_app.learning.fit_frames` sends; ``cancel()`` is
+    polled at every EM iteration (raises ``FitCancelled``)."""
     from teach_app.learning.fitting import FitCancelled, FitResult
 
-    k = TP_STATES if n_states is None else int(n_states)
+    by_bic = n_states is None and criterion == "bic"
+    ks = list(TP_CANDIDATES) if by_bic else [TP_STATES if n_states is None else int(n_states)]
     names = [f.frame for f in frames]
     label = " + ".join(names)
     max_iter = max(int(hmm_options.get("max_iter", 100)), 1)
     first = frames[0]
+    notes = [] if n_states is not None or criterion in (None, "bic", DEFAULT_CRITERION) else [
+        f"K = {TP_STATES}, the task-parameterized default: the criterion {criterion!r} chooses K for one HMM per "
+        "landmark frame (fusion 'per-frame')"]
     base = {"effector": first.effector, "pos_dims": list(first.pos_dims), "vel_dims": list(first.vel_dims),
             "dt": float(first.dt), "orientation": first.orientation,
-            "chosen_by": TP_DEFAULT_K if n_states is None else "fixed", "criterion": "bic", "candidates": [k],
-            "failed": {}, "hmm": dict(hmm_options), "demonstrations": list(first.names), "n_samples": first.n_samples,
-            "fusion": TP_HMM, "frames": names}
+            "chosen_by": "bic" if by_bic else TP_DEFAULT_K if n_states is None else "fixed", "criterion": "bic",
+            "candidates": ks, "hmm": dict(hmm_options), "demonstrations": list(first.names),
+            "n_samples": first.n_samples, "fusion": TP_HMM, "frames": names}
 
     def settings(f: FrameData, **more: Any) -> dict[str, Any]:
         reference = None if f.reference is None else np.asarray(f.reference, dtype=float).tolist()
-        return {**base, "frame": f.frame, "reference": reference, "notes": list(f.notes), **more}
+        return {**base, "frame": f.frame, "reference": reference, "notes": [*f.notes, *notes], **more}
 
-    def on_iteration(iteration: int, log_likelihood: float) -> None:
+    def on_iteration(k: int, done: int, iteration: int, log_likelihood: float) -> None:
         if cancel is not None and cancel():
             raise FitCancelled
         if progress is not None:
-            progress(dict(phase="em", frame=label, K=k, iteration=iteration, log_likelihood=log_likelihood,
-                          fraction=min(iteration / max_iter, 1.0)))
+            progress(dict(phase="bic" if by_bic else "em", frame=label, K=k, iteration=iteration,
+                          log_likelihood=log_likelihood, fraction=min((done + iteration / max_iter) / len(ks), 1.0)))
 
     start = time.perf_counter()
     framed = {f.frame: f.demos for f in frames}
-    try:
-        model = TPHMM(k, **hmm_options).fit(framed, callback=on_iteration)
-        bic = model.bic(framed)
-    except ValueError as exc:
-        message = f"no task-parameterized model could be fitted on frames {label} (K={k}: {exc})"
-        return {f.frame: FitResult(f.frame, error=message, context=settings(f, failed={str(k): str(exc)}))
-                for f in frames}
+    fitted, bics, failed = {}, {}, {}
+    for i, k in enumerate(ks):
+        try:
+            fitted[k] = TPHMM(k, **hmm_options).fit(framed, callback=lambda it, ll, k=k, i=i: on_iteration(k, i, it, ll))
+            bics[k] = fitted[k].bic(framed)
+        except ValueError as exc:
+            failed[str(k)] = str(exc)
+        if progress is not None:
+            progress(dict(phase="bic" if by_bic else "em", frame=label, K=k, iteration=max_iter,
+                          fraction=(i + 1) / len(ks), **({"bic": bics[k]} if k in bics else {"error": failed[str(k)]})))
+    if not bics:
+        reasons = "; ".join(f"K={k}: {m}" for k, m in failed.items())
+        return {f.frame: FitResult(f.frame, error=f"no task-parameterized model could be fitted on frames {label} "
+                                                  f"({reasons})", context=settings(f, failed=failed)) for f in frames}
+    k = min(bics, key=bics.get)
+    model = fitted[k]
     seconds = time.perf_counter() - start
-    if progress is not None:
-        progress(dict(phase="em", frame=label, K=k, iteration=model.n_iter_, bic=bic, fraction=1.0))
     out = {}
     for j, f in enumerate(frames):
         record = ModelRecord(*(np.array(a, dtype=float) for a in (model.priors, model.trans, model.means[:, j],
                                                                   model.covs[:, j])),
                              settings(f, n_states=k, n_iter=int(model.n_iter_), converged=bool(model.converged_),
-                                      bic={str(k): float(bic)}, log_likelihoods=list(model.log_likelihoods_),
-                                      seconds=seconds),
-                             *(np.array(a, dtype=float) for a in (model.finals,)), None,
+                                      failed=failed, bic={str(c): float(b) for c, b in bics.items()},
+                                      log_likelihoods=list(model.log_likelihoods_), seconds=seconds),
+                             np.array(model.finals, dtype=float), None,
                              *(np.array(a, dtype=float) for a in (model.goal_means[j], model.goal_covs[j])))
         out[f.frame] = FitResult(f.frame, record)
     return out

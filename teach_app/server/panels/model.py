@@ -17,6 +17,7 @@ from teach_app.charts import line_chart_svg, state_graph_svg, to_hex
 from teach_app.model import CANDIDATES, Reproducer, pole_table
 from teach_app.model.selection import LABELS
 from teach_app.session.fusion import FUSIONS, TP_HMM
+from teach_app.session.model_settings import TP_DEFAULT_K
 from teach_app.server.events import ModelEvent
 from teach_app.server.guards import markdown_text
 from teach_app.server.scene import state_color
@@ -46,9 +47,7 @@ def missing_candidates(r: FitResult) -> dict[int, str]:
 
 
 def tp_k_note(r: FitResult) -> str:
-    """Why a task-parameterized model shows no curve over K."""
-    if r.settings.get("chosen_by") == "fixed":
-        return f"K = {r.n_states} fixed (the 'States' slider): one task-parameterized model, no other K fitted."
+    """Why a task-parameterized model with its default K shows no curve over K."""
     return (f"K = {r.n_states}: the task-parameterized default, not chosen by a criterion, so there is no curve. "
             "Measured over moved landmarks (docs/landmarks.md): K = 10 reached via and end landmarks within 2 cm "
             "in every layout inside the demonstrated range and 96.8 % at 1.5 times it; BIC picks 12 there, "
@@ -168,7 +167,7 @@ class ModelPanel:
         self.loglik.content = line_chart_svg(np.arange(1, len(ll) + 1), ll, title="EM log-likelihood",
                                              xlabel="iteration")
         self.poles.content = self._pole_html(r)
-        if r.settings.get("fusion") == TP_HMM:  # K was not chosen by a criterion: no curve to show
+        if r.settings.get("chosen_by") == TP_DEFAULT_K:  # K was not chosen by a criterion: no curve to show
             self.bic.content = f'<div class="missing-k" style="font-size:0.75em;color:#666">{_escape(tp_k_note(r))}</div>'
             return
         ks = sorted(r.bic)  # the curve of the criterion that chose K (or the BIC of a fixed K)
