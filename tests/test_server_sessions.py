@@ -27,6 +27,13 @@ def _modal(client: HeadlessClient, title: str) -> bool:
     return any(g["type"] == "GuiModalMessage" and g["label"] == title for g in client.gui.values())
 
 
+def _question(client: HeadlessClient) -> str:
+    """The save question's text, once it has arrived (it follows the modal's title)."""
+    asking = lambda c: any("holds another session:" in str(g.get("_markdown", "")) for g in c.gui.values())
+    client.wait_for(asking, 5.0)
+    return next(str(g["_markdown"]) for g in client.gui.values() if "holds another session:" in str(g.get("_markdown", "")))
+
+
 def _click(client: HeadlessClient, label: str) -> None:
     """Click ``label`` once it has arrived (a modal's buttons follow its title)."""
     client.wait_for(lambda c: c.find_gui(label) is not None, 5.0)
@@ -55,7 +62,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         c.set("Session name", "mine")
         c.click("Save session")
         c.wait_for(lambda c: _modal(c, "Replace mine.h5?"), 10.0)
-        question = next(str(g["_markdown"]) for g in c.gui.values() if "holds another session:" in str(g.get("_markdown", "")))
+        question = _question(c)
         assert "a wam session with 1 demonstration" in question
         assert load_session(mine).robot == "wam"
         _click(c, "Cancel")

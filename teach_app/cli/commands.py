@@ -21,6 +21,7 @@ import numpy as np
 
 from teach_app.cli.checks import bounded_int, finite_float
 from teach_app.session.checks import MAX_REPRODUCTION_STEPS, MAX_STATES
+from teach_app.session.fusion import FUSIONS
 
 # The fit, the IK and the reproduction (scipy, placo, pinocchio) are imported where they are
 # used, so that building the command line (``teach-app --help``) stays quick.
@@ -42,8 +43,6 @@ def __getattr__(name: str):
 #: ``teach-app fit --criterion`` choices: :data:`teach_app.model.selection.CRITERIA`, spelled out
 #: here so that building the command line imports no model (a test checks they agree).
 FIT_CRITERIA = ("reproduction", "bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction")
-#: ``teach-app fit --fusion`` choices (:data:`teach_app.session.fusion.FUSIONS`).
-FUSIONS = ("tp-hmm", "per-frame")
 #: ``teach-app reproduce --controller`` choices; "auto" is the model's default.
 CONTROLLERS = ("auto", "lqr", "extended", "basic")
 
@@ -109,8 +108,9 @@ def add_arguments(sub) -> None:
                           "being reproduction): reproduction (the smallest K that reproduces every "
                           "demonstration), bic (the paper's), bic-effective, bic-resampled, heldout, "
                           "heldout-reproduction")
-    fit.add_argument("--fusion", default="tp-hmm", choices=FUSIONS,
-                     help="how landmark frames are learned: tp-hmm (default: one task-parameterized HMM over "
+    fit.add_argument("--fusion", default=None, choices=FUSIONS,
+                     help="how two or more landmark frames are learned (default: the robot's [learning] "
+                          "fusion in its rig.toml, as the page): tp-hmm (one task-parameterized HMM over "
                           "all frames, K = --states or 10; reproduced by LQR tracking inside the demonstrated "
                           "region) or per-frame (the paper's one HMM per frame, K by --criterion)")
     fit.add_argument("--orientation", action=argparse.BooleanOptionalAction, default=None,
@@ -147,8 +147,8 @@ def run(args: argparse.Namespace) -> int:
             # Unless told, the robot's defaults: the page starts a session without models with them too.
             defaults = load_rig_config(session.robot).learning
             states = defaults.n_states if args.states is None else None if args.states == "bic" else args.states
-            results = fit_session(session, n_states=states, orientation=args.orientation, fusion=args.fusion,
-                                  criterion=args.criterion or defaults.criterion)
+            results = fit_session(session, n_states=states, orientation=args.orientation,
+                                  fusion=args.fusion or defaults.fusion, criterion=args.criterion or defaults.criterion)
             for frame, r in results.items():
                 if r.ok:
                     from teach_app.model.selection import LABELS

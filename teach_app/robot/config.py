@@ -21,6 +21,7 @@ import numpy as np
 
 from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
 from teach_app.resources import ROBOTS_DIR, require
+from teach_app.session.fusion import FUSIONS, TP_HMM
 
 EffectorMode = Literal["position", "normal", "pose"]
 EFFECTOR_MODES = ("position", "normal", "pose")
@@ -115,12 +116,15 @@ class LearningDefaults:
     ``orientation``: also learn the effector's orientation (the WAM's racket face);
     ``n_states``: a fixed number of states K, or None to choose K by ``criterion`` (a name of
     :data:`teach_app.model.selection.CRITERIA`; rig.toml's ``states = "auto"`` is the default
-    criterion, ``states = "bic"`` the paper's BIC).
+    criterion, ``states = "bic"`` the paper's BIC); ``fusion``: how two or more landmark frames
+    are learned, ``"tp-hmm"`` (one task-parameterized HMM) or ``"per-frame"`` (the paper's one
+    HMM per frame) (docs/landmarks.md).
     """
 
     orientation: bool = False
     n_states: int | None = None
     criterion: str = DEFAULT_CRITERION
+    fusion: str = TP_HMM
 
     @property
     def by_bic(self) -> bool:
@@ -130,23 +134,29 @@ class LearningDefaults:
 
 def _learning(table: Any, where: str) -> LearningDefaults:
     words = ", ".join(f'"{w}"' for w in (AUTO_STATES, *CRITERIA))
-    if not isinstance(table, dict) or set(table) - {"orientation", "states"}:
-        raise RigConfigError(f"{where}: [learning] takes orientation = true/false and states = {words} "
-                             "or a number of states")
+    fusions = " or ".join(f'"{f}"' for f in FUSIONS)
+    if not isinstance(table, dict) or set(table) - {"orientation", "states", "fusion"}:
+        raise RigConfigError(f"{where}: [learning] takes orientation = true/false, states = {words} "
+                             f"or a number of states, and fusion = {fusions}")
     orientation = table.get("orientation", False)
     states = table.get("states", AUTO_STATES)
+    fusion = table.get("fusion", TP_HMM)
     if not isinstance(orientation, bool):
         raise RigConfigError(f"{where}: learning.orientation must be true or false, not {orientation!r}")
+    if fusion not in FUSIONS:
+        raise RigConfigError(f"{where}: learning.fusion must be {fusions} (one task-parameterized HMM, or the "
+                             f"paper's one HMM per landmark frame), not {fusion!r}")
     if isinstance(states, str):
         if states != AUTO_STATES and states not in CRITERIA:
             raise RigConfigError(f"{where}: learning.states must be {words} (K chosen: \"auto\" by the app's "
                                  f"default criterion {DEFAULT_CRITERION!r}, \"bic\" by the paper's BIC) or a number "
                                  f"of states >= 1, not {states!r}")
-        return LearningDefaults(orientation, None, DEFAULT_CRITERION if states == AUTO_STATES else states)
+        return LearningDefaults(orientation, None, DEFAULT_CRITERION if states == AUTO_STATES else states,
+                                fusion)
     if isinstance(states, bool) or not isinstance(states, int) or states < 1:
         raise RigConfigError(f"{where}: learning.states must be {words} or a whole number of states >= 1, "
                              f"not {states!r}")
-    return LearningDefaults(orientation, int(states))
+    return LearningDefaults(orientation, int(states), fusion=fusion)
 
 
 @dataclass(frozen=True)

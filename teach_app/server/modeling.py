@@ -214,7 +214,7 @@ class Modeling:
             defaults = load_rig_config(session.robot).learning
             self.by_bic, self.orientation, self.candidates = defaults.by_bic, defaults.orientation, CANDIDATES
             self.criterion = defaults.criterion  # rig.toml's states: "auto" is DEFAULT_CRITERION
-            self.fusion = DEFAULT_FUSION
+            self.fusion = defaults.fusion
             if defaults.n_states is not None:
                 self.n_states = min(defaults.n_states, max(CANDIDATES))
         names = [d.name for d in session.enabled_demonstrations()]

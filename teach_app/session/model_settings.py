@@ -19,6 +19,7 @@ from typing import Any
 from teach_app.session.checks import (
     MAX_DEMONSTRATIONS, MAX_SAMPLES, MAX_STATES, SessionError, check_key,
 )
+from teach_app.session.fusion import FUSIONS
 
 #: Longest stored curve (EM log-likelihoods) and list of names or notes.
 MAX_LIST = 100_000
@@ -29,8 +30,6 @@ MAX_DT = 10.0
 CRITERIA = ("reproduction", "bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction")
 #: ``chosen_by`` of a task-parameterized HMM whose K is its measured default (no selection).
 TP_DEFAULT_K = "tp-default"
-#: How landmark frames are fused (:mod:`teach_app.session.fusion`; spelled out here too).
-FUSIONS = ("tp-hmm", "per-frame")
 
 
 def _int(v: Any) -> bool:
