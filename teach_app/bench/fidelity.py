@@ -18,8 +18,9 @@ Data from :mod:`teach_app.bench._synthetic` (2-D, dt = 0.01 s, metres):
   demonstration's start a reproduction until rest (:func:`teach_app.model.arrival.reproduce_until_rest`,
   at most 3x the longest demonstration). Per family and criterion: the K chosen, the end
   errors (to where the hand stopped), how many came to rest within 2 cm of it, the time to
-  select; and whether K sits at the top of the range where held-out demonstrations do not
-  prefer it.
+  select; per case the K that held-out demonstrations prefer (their ``-2 log L`` and their
+  reproduction error, :func:`heldout_preference`), and how often K sits at the top of the
+  range where neither prefers it.
 """
 
 from __future__ import annotations
@@ -148,51 +149,75 @@ def arrivals(model: HMM, demos: list[np.ndarray], ends: list[np.ndarray], dt: fl
     return err, np.array([a.at_rest for a in out])
 
 
+#: The held-out criteria whose preferred K tells whether K at the top of the range is supported.
+HELDOUT = ("heldout", "heldout-reproduction")
+#: Their fits' regularisation: :class:`HMM`'s own default, not the selection's broader
+#: :data:`teach_app.model.selection.REG` (under which held-out states generalise better and
+#: the held-out likelihood prefers more states: the reference would move with the change it judges).
+HELDOUT_REG = 1e-3
+
+
+def heldout_preference(demos: list[np.ndarray], dt: float) -> dict[str, int]:
+    """The K each held-out criterion (:data:`HELDOUT`: the held-out demonstrations' ``-2 log L``,
+    and their reproduction error; folds of :func:`teach_app.model._criteria.folds`, one
+    demonstration each up to 4) scores best over :data:`CANDIDATES`, fitted with :data:`HELDOUT_REG`."""
+    out = {}
+    for criterion in HELDOUT:
+        scores = select_n_states(demos, CANDIDATES, criterion=criterion, dt=dt, reg=HELDOUT_REG)[1]
+        out[criterion] = min(scores, key=scores.get)
+    return out
+
+
 def person_rows(seeds: list[int], criteria: list[str]) -> tuple[list[dict], dict]:
-    """Per family and criterion: K chosen, end errors, arrivals, time to select (CPU seconds,
-    the machine being shared), and how often K = 12 was chosen where neither held-out
-    criterion ("heldout", "heldout-reproduction", when measured) has its best at 12."""
+    """Per family and criterion: K chosen, what the held-out criteria prefer (:func:`heldout_preference`,
+    per case), end errors, arrivals, time to select (CPU seconds, the machine being shared), and
+    how often K = 12 (the top of :data:`CANDIDATES`) was chosen where neither held-out
+    criterion has its best at 12 ("without held-out support")."""
     per: dict[tuple[str, str], dict] = {}
     top = max(CANDIDATES)
     for seed in seeds:
         for case in person_sets(seed):
-            chosen, held_top = {}, False
             for criterion in criteria:
                 start = time.process_time()
                 model, scores = select_n_states(case["demos"], CANDIDATES, criterion=criterion, dt=case["dt"])
                 seconds = time.process_time() - start
-                if criterion.startswith("heldout") and min(scores, key=scores.get) == top:
-                    held_top = True
                 err, rest = arrivals(model, case["demos"], case["ends"], case["dt"])
-                entry = per.setdefault((case["family"], criterion), {"K": [], "err": [], "ok": [], "seconds": [],
-                                                                     "top": 0, "top_preferred": 0})
+                entry = per.setdefault((case["family"], criterion), {"K": [], "LL": [], "rep": [], "err": [], "ok": [],
+                                                                     "seconds": [], "top": 0, "unsupported": 0})
                 entry["K"].append(model.n_states)
                 entry["err"] += err.tolist()
                 entry["ok"] += ((err < ARRIVED) & rest).tolist()
                 entry["seconds"].append(seconds)
-                chosen[criterion] = model.n_states
-            for criterion, k in chosen.items():
-                if k == top:
-                    per[(case["family"], criterion)]["top"] += 1
-                    per[(case["family"], criterion)]["top_preferred"] += int(held_top)
+            held = heldout_preference(case["demos"], case["dt"])
+            for criterion in criteria:
+                entry = per[(case["family"], criterion)]
+                entry["LL"].append(held["heldout"])
+                entry["rep"].append(held["heldout-reproduction"])
+                if entry["K"][-1] == top:
+                    entry["top"] += 1
+                    entry["unsupported"] += int(top not in held.values())
     rows, totals = [], {}
     for (family, criterion), e in per.items():
         err, ok = np.array(e["err"]), np.array(e["ok"])
         rows.append({"family": family, "criterion": criterion, "K chosen": " ".join(map(str, e["K"])),
+                     "held-out LL prefers": " ".join(map(str, e["LL"])),
+                     "held-out repro. prefers": " ".join(map(str, e["rep"])),
+                     f"K = {top} (without held-out support)": f"{e['top']} ({e['unsupported']})",
                      "end error median / max cm": f"{100 * np.median(err):.1f} / {100 * err.max():.1f}",
                      "at rest within 2 cm": f"{int(ok.sum())}/{len(ok)}", "share": float(ok.mean()),
-                     "K = 12 (held-out prefers it)": f"{e['top']} ({e['top_preferred']})",
                      "select CPU s median / max": f"{np.median(e['seconds']):.2f} / {max(e['seconds']):.2f}"})
-        t = totals.setdefault(criterion, {"ok": 0, "n": 0, "worst family": 1.0, "top": 0, "top_not_preferred": 0,
-                                          "median K": []})
+        t = totals.setdefault(criterion, {"ok": 0, "n": 0, "worst family": 1.0, "top": 0, "top_unsupported": 0,
+                                          "median K": [], "select CPU s": []})
         t["ok"] += int(ok.sum())
         t["n"] += len(ok)
         t["worst family"] = min(t["worst family"], float(ok.mean()))
         t["top"] += e["top"]
-        t["top_not_preferred"] += e["top"] - e["top_preferred"]
+        t["top_unsupported"] += e["unsupported"]
         t["median K"] += e["K"]
+        t["select CPU s"] += e["seconds"]
     for t in totals.values():
         t["median K"] = float(np.median(t["median K"]))
+        t["select CPU s"] = float(np.median(t["select CPU s"]))
         t["share"] = t["ok"] / max(t["n"], 1)
     return rows, totals
 
