@@ -7,6 +7,7 @@ import pytest
 
 from teach_app.bench._synthetic import reaching
 from teach_app.model import HMM, select_n_states
+from teach_app.model.selection import REG
 
 hmmlearn = pytest.importorskip("hmmlearn.hmm", reason="hmmlearn (test extra) is the reference")
 
@@ -102,11 +103,15 @@ def test_every_criterion_returns_its_curve_and_the_model_of_all_demonstrations(c
     best, scores = select_n_states(demos, range(1, 7), criterion=criterion)
     assert sorted(scores) == [1, 2, 3, 4, 5, 6] and all(np.isfinite(list(scores.values())))
     assert best.n_states == min(scores, key=scores.get)
-    # The chosen K fitted to all demonstrations (as HMM(K).fit(demos) would be).
-    np.testing.assert_allclose(best.means, HMM(best.n_states).fit(demos).means, rtol=1e-9, atol=1e-12)
+    # The chosen K fitted to all demonstrations (as HMM(K, reg=REG).fit(demos) would be: the
+    # selection's regularisation).
+    np.testing.assert_allclose(best.means, HMM(best.n_states, reg=REG).fit(demos).means, rtol=1e-9, atol=1e-12)
     if criterion != "heldout-reproduction":  # (that one scores rollouts, not evidence)
-        # Four smooth reaches at 100 Hz: the paper's BIC takes more states than these.
-        assert best.n_states < select_n_states(demos, range(1, 7), criterion="bic")[0].n_states
+        # Four smooth reaches at 100 Hz: with HMM's own regularisation the paper's BIC takes
+        # more states than these (with the selection's broader REG, held-out states generalise
+        # better, and "heldout" takes as many).
+        fewer = select_n_states(demos, range(1, 7), criterion=criterion, reg=1e-3)[0].n_states
+        assert fewer < select_n_states(demos, range(1, 7), criterion="bic", reg=1e-3)[0].n_states
 
 
 def test_an_unknown_criterion_says_which_there_are():
@@ -370,6 +375,27 @@ def test_the_reproduction_criterion_scores_a_model_fitted_before_and_stops_at_th
     again, scores2 = select_n_states(demos, range(1, 13), fitted={k: (first, first.bic(demos))},
                                      on_fit=lambda kk, model, score: done.__setitem__(kk, model))
     assert again is first and k not in done and scores2 == pytest.approx(scores)  # scored, not fitted again
+
+
+def test_the_reproduction_criterion_refits_a_stalling_candidate_with_more_regularisation():
+    # Two unlabelled variants dragged as a person would: some candidates' reproductions stall on
+    # the way; each scored model is a plain fit at REG or, where that one stalled, at STALL_REG.
+    from teach_app.bench.fidelity import person_sets
+    from teach_app.model.selection import STALL_REG
+
+    case = next(c for c in person_sets(0) if c["family"] == "two variants" and c["n"] == 5)
+    seen = {}
+    best, scores = select_n_states(case["demos"], range(1, 9), dt=case["dt"],
+                                   on_fit=lambda k, model, score: seen.update({k: model}))
+    assert {m.reg for m in seen.values()} <= {REG, STALL_REG} and STALL_REG in {m.reg for m in seen.values()}
+    for k, m in seen.items():
+        np.testing.assert_allclose(m.means, HMM(k, reg=m.reg).fit(case["demos"]).means, rtol=1e-9, atol=1e-12)
+    assert best is seen[best.n_states]
+    # Given the larger regularisation, nothing is refitted.
+    given = {}
+    select_n_states(case["demos"], [2, 3], dt=case["dt"], reg=STALL_REG,
+                    on_fit=lambda k, model, score: given.update({k: model.reg}))
+    assert given == {2: STALL_REG, 3: STALL_REG}
 
 
 def test_from_params_rejects_asymmetric_covariances():

@@ -21,12 +21,16 @@ BIC keeps adding states until the top of the range. The criteria here (``criteri
   demonstration's start a reproduction until rest, scored by
   :func:`~teach_app.model._criteria.reproduction_errors`
   (its path's distance to the demonstration, its end's distance to where the demonstration
-  ended, in units of the demonstrations' extent, and whether it came to rest). The search
-  goes up from K = 1 and stops at the first K that reproduces every demonstration within
-  :data:`PASS`; if none does, K is, among those whose reproductions came to rest most
-  often, the smallest within :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best.
+  ended, in units of the demonstrations' extent, and whether it came to rest). A candidate
+  whose model leaves a reproduction short of rest is fitted again with :data:`STALL_REG`
+  (broader states, whose velocity fields have fewer false resting points on the way) and
+  the refit kept if more of its reproductions come to rest. The search goes up from K = 1
+  and stops at the first K that reproduces every demonstration within :data:`PASS`; if none
+  does, K is, among those whose reproductions came to rest most often, the smallest within
+  :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best.
 
-Every score is "lower is better"; the chosen model is always fitted to all demonstrations.
+Every fit here uses the regularisation :data:`REG` unless ``reg`` is given. Every score is
+"lower is better"; the chosen model is always fitted to all demonstrations.
 :data:`DEFAULT_CRITERION` was chosen by measurement (README, "Choice of K").
 """
 
@@ -64,6 +68,15 @@ ABS_TOL = 0.005
 #: "reproduction": a K reproduces the demonstrations when each one's error is at most this
 #: (a share of the extent: 1.5 cm of path and end together on a 50 cm motion).
 PASS = 0.03
+#: The regularisation of the fits made here (``reg`` of :class:`HMM`: this share of each
+#: coordinate's variance is added to every covariance) unless the caller gives one: three
+#: times HMM's default. Measured on person-like drags: with 1e-3 (HMM's default) six of 48
+#: sets of two-variant demonstrations brought every reproduction to rest only with K = 12;
+#: more breadth keeps a state's velocity field from resting on the way (docs/benchmarks.md).
+REG = 3e-3
+#: "reproduction": a candidate whose model leaves a reproduction short of rest is refitted
+#: with this regularisation (1e-2 for every fit lost LASA's detail: median DTW 1.12x the floor).
+STALL_REG = 1e-2
 #: Labels of the criteria's curves (the page shows the criterion used).
 LABELS = {"bic": "BIC", "bic-effective": "BIC (effective samples)", "bic-resampled": "BIC (resampled)",
           "heldout": "held-out -2 log L", "heldout-reproduction": "held-out reproduction error",
@@ -128,29 +141,48 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
 class Scored:
     """A candidate K scored: ``score`` (lower is better), the ``model`` of all demonstrations
     when the criterion fitted it (else None), and for "reproduction" whether every
-    demonstration was reproduced within :data:`PASS` (``passed``)."""
+    demonstration was reproduced within :data:`PASS` (``passed``) and how many reproductions
+    never came to rest (``unrested``)."""
 
     score: float
     model: HMM | None = None
     passed: bool = False
     unrested: int = 0
+    reg: float | None = None      # the regularisation of the scored fit, when not the given one
 
 
 def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
                     callback: Callable[[int, float], None] | None = None) -> Scored:
     """The criterion's score of K states (see :class:`Scored`), summed over its fits. Raises
     ``ValueError`` when K does not suit the data."""
-    total, model, passed, unrested = 0.0, None, False, 0
+    total, model, passed, unrested, reg = 0.0, None, False, 0, None
     for train, test in prepared.fits:
         m = HMM(k, **hmm_kwargs).fit(train, callback=callback)
         part = _score_model(prepared, m, train, test)
+        part = _unstalled(prepared, k, hmm_kwargs, part, train, test, callback)
         total += part.score
-        passed, unrested = part.passed, part.unrested
+        passed, unrested, reg = part.passed, part.unrested, part.reg
         if part.model is not None and not prepared.subset:
             model = part.model
     if not np.isfinite(total):
         raise ValueError("non-finite score")
-    return Scored(float(total), model, passed, unrested)
+    return Scored(float(total), model, passed, unrested, reg=reg)
+
+
+def _unstalled(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], scored: Scored, train: list[np.ndarray],
+               test: list[np.ndarray] | None, callback: Callable[[int, float], None] | None = None) -> Scored:
+    """"reproduction": ``scored``, or when some of its reproductions never came to rest, the
+    refit with :data:`STALL_REG` if more of that one's come to rest (``model`` is the fit)."""
+    reg = hmm_kwargs.get("reg", REG)
+    if prepared.criterion != "reproduction" or not scored.unrested or reg >= STALL_REG:
+        return scored
+    try:
+        m = HMM(k, **{**hmm_kwargs, "reg": STALL_REG}).fit(train, callback=callback)
+    except ValueError:
+        return scored
+    refit = _score_model(prepared, m, train, test)
+    refit.reg = STALL_REG
+    return refit if (refit.unrested, refit.score) < (scored.unrested, scored.score) else scored
 
 
 def _score_model(prepared: Prepared, m: HMM, train: list[np.ndarray], test: list[np.ndarray] | None,
@@ -196,8 +228,11 @@ def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
 def enough(scores: dict[int, float], criterion: str, passed: Iterable[int] = ()) -> bool:
     """Whether a search up from small K can stop (``scores {K: score}`` of the K evaluated so
     far): "reproduction" stops at the first K that ``passed``; the other criteria never stop
-    early. (A stop when more states bring nothing better was tried: the score is not monotone
-    in K, e.g. two variants' chains of one state each rest early and far, so it stopped at 2.)"""
+    early. (Stops when more states bring nothing better were tried: after three more states,
+    the score is not monotone in K, e.g. two variants' chains of one state each rest early and
+    far, so it stopped at 2; after one more state with every reproduction within 8 % of the
+    extent, LASA's median DTW rose from 1.08x to 1.41x the demonstrations' floor, and within
+    4 % to 1.10x, for a tenth of the candidates saved.)"""
     return criterion == "reproduction" and any(k in scores for k in passed)
 
 
@@ -209,7 +244,7 @@ def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], model: HMM | 
         train, test = prepared.fits[0]
         scored = _score_model(prepared, model, train, test, bic)
         scored.model = model
-        return scored
+        return _unstalled(prepared, k, hmm_kwargs, scored, train, test)
     scored = score_candidate(prepared, k, hmm_kwargs)
     if scored.model is None and model is not None:
         scored.model = model
@@ -243,8 +278,9 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     Returns the chosen K's model fitted to all demonstrations and ``{K: score}`` for every
     candidate that could be fitted and was scored, in increasing K ("reproduction" stops at
     the first K that reproduces every demonstration, :func:`enough`; the UI draws this curve;
-    lower is better). A K that the data cannot support (more states than distinct samples, a
-    degenerate covariance) is left out.
+    lower is better). Fits use ``reg`` = :data:`REG` unless ``hmm_kwargs`` give it. A K that
+    the data cannot support (more states than distinct samples, a degenerate covariance) is
+    left out.
 
     Hooks (the app's progress bar and its cancel button): ``on_iteration(K, iteration,
     log_likelihood)`` after every EM iteration; ``on_fit(K, model of all demonstrations (None:
@@ -258,6 +294,7 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     runs them in turn; "reproduction" gives it two candidates at a time).
     """
     demos = check_demos(demos)
+    hmm_kwargs = {"reg": REG, **hmm_kwargs}
     ks = sorted({int(k) for k in candidates})
     if not ks:
         raise ValueError("no candidate numbers of states given: pass e.g. candidates=teach_app.model.CANDIDATES (1 to 12)")
@@ -265,6 +302,7 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     fitted = dict(fitted or {})
     scores: dict[int, float] = {}
     models: dict[int, HMM | None] = {}
+    regs: dict[int, float] = {}
     errors: list[str] = []
     passed: list[int] = []
     unrested: dict[int, int] = {}
@@ -276,6 +314,8 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
                 on_fit(k, scored, float("nan"))
             return
         scores[k], models[k], unrested[k] = scored.score, scored.model, scored.unrested
+        if scored.reg is not None:
+            regs[k] = scored.reg
         if scored.passed:
             passed.append(k)
         if report and on_fit is not None:
@@ -305,7 +345,7 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     model = models[best]
     if model is None:
         known = fitted.get(best, ("", 0.0))[0]
-        model = known if isinstance(known, HMM) else HMM(best, **hmm_kwargs).fit(demos)
+        model = known if isinstance(known, HMM) else HMM(best, **{**hmm_kwargs, "reg": regs.get(best, hmm_kwargs["reg"])}).fit(demos)
     return model, {k: scores[k] for k in sorted(scores)}
 
 
