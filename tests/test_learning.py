@@ -425,3 +425,18 @@ def test_a_killed_worker_gives_an_error_and_a_fresh_worker():
     learner.shutdown()  # idempotent
     with pytest.raises(RuntimeError, match="shut down"):
         learner.submit(wam_session(2))
+
+
+def test_a_sweep_split_between_the_worker_and_its_helper_gives_the_in_process_fit(learner_and_events):
+    # The learner's worker fits every other candidate in its helper process: the same curve and
+    # the same model as fit_frames in this process, one candidate after another.
+    learner, events = learner_and_events
+    assert learner.sweep_processes == 2
+    session = wam_session(4, seed=2)
+    for settings in ({}, {"criterion": "bic", "candidates": range(1, 7)}):
+        result = events.result(learner.submit(session, settings))["ball"]
+        here = fit_frames(session, **settings)["ball"]
+        assert result.n_states == here.n_states and result.bic == pytest.approx(here.bic, rel=1e-12)
+        np.testing.assert_allclose(result.means, here.means, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="sweep_processes"):
+        Learner(sweep_processes=0)

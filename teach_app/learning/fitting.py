@@ -13,7 +13,7 @@ fit's models into a session, as the teaching page does; :func:`fit_session` does
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -113,7 +113,8 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
                candidates: Iterable[int] = CANDIDATES, progress: Callable[[dict], None] | None = None,
                cancel: Callable[[], bool] | None = None, preview_states: int | None = None,
                on_preview: Callable[[dict[str, FitResult]], None] | None = None, orientation: bool = False,
-               criterion: str = DEFAULT_CRITERION, **hmm_options: Any) -> dict[str, FitResult]:
+               criterion: str = DEFAULT_CRITERION, map: Callable[..., Iterator] = map,
+               **hmm_options: Any) -> dict[str, FitResult]:
     """Fit one HMM per frame; returns ``{frame: FitResult}`` in frame order.
 
     ``source`` is a session (its frames by :func:`teach_app.learning.training_data.session_frames`, with
@@ -126,6 +127,9 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     with ``preview_states`` states and ``on_preview({frame: FitResult})`` gets those results
     (``provisional=True``) before the search (which reuses that fit): a quick model to draw
     while the search runs.
+
+    ``map`` runs the sweep's candidates (:func:`select_n_states`'s hook: the learner's worker
+    passes one that fits every other candidate in a helper process).
 
     ``progress(info)`` gets small dicts: ``phase`` ("bic" or "em"), ``frame``, ``K``,
     ``iteration``, ``log_likelihood``, ``fraction`` (0..1 over the whole job); when a K is
@@ -148,7 +152,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         return {it.frame: FitResult(it.frame, error="no candidate number of states given") for it in items}
     frames = [it for it in items if isinstance(it, FrameData)]
     first = [preview] if preview is not None else []
-    job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel)
+    job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel, map)
     for f in frames:
         job.plan(f, first)
     for f in frames:
@@ -219,7 +223,8 @@ class _Job:
     For the progress fraction each fit weighs K (its EM cost grows with K)."""
 
     def __init__(self, criterion: str | None, hmm_options: dict[str, Any], progress: Callable[[dict], None] | None,
-                 cancel: Callable[[], bool] | None) -> None:
+                 cancel: Callable[[], bool] | None, map: Callable[..., Iterator] = map) -> None:
+        self.map = map  # runs the sweep's candidates (select_n_states's hook)
         self.criterion = criterion  # None: K fixed (each fit scored by its BIC)
         self.phase = "bic" if criterion is not None else "em"
         self.hmm_options, self.progress, self.cancel = hmm_options, progress, cancel
@@ -264,7 +269,7 @@ class _Job:
             best, bic = select_n_states(
                 data.demos, ks, criterion=criterion, dt=data.dt,
                 on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
-                on_fit=fitted, cancel=self._check_cancel, **self.hmm_options,
+                on_fit=fitted, cancel=self._check_cancel, map=self.map, **self.hmm_options,
                 fitted={k: self.outcomes[(data.frame, k)] for k in ks if (data.frame, k) in self.outcomes})
         except ValueError as exc:  # no K could be fitted, or the demonstrations were refused before any
             for k in ks:

@@ -2,7 +2,9 @@
 
 :class:`Learner` runs :func:`teach_app.learning.fitting.fit_frames` (the pure fit: K by BIC or fixed,
 progress, cancellation, failures turned into error results) in one ``spawn`` worker process
-so that the server's GIL stays free::
+so that the server's GIL stays free; the worker fits every other candidate K of a sweep in a
+helper process of its own (:class:`_PairMap`), so that a sweep uses both cores of a 2-core
+machine (at a lower priority than the server, so that a drag stays responsive)::
 
     with Learner(on_progress=show_progress, on_result=draw_models) as learner:
         job = learner.submit(session, {"n_states": None})   # None: K by BIC
@@ -15,8 +17,10 @@ Frame data go to the worker as plain dicts of arrays; results come back as :clas
 
 from __future__ import annotations
 
+import functools
 import logging
 import multiprocessing
+import multiprocessing.util
 import os
 import queue as queue_module
 import threading
@@ -24,6 +28,7 @@ import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from teach_app import BLAS_THREAD_VARIABLES, limit_blas_threads
@@ -45,12 +50,83 @@ PROGRESS_INTERVAL = 0.02
 
 _worker: dict[str, Any] = {}
 
+#: Processes that fit a sweep's candidates: the worker and this many helpers less one.
+SWEEP_PROCESSES = 2
+#: The helpers' niceness above the worker's: the server's drag and IK come first.
+HELPER_NICENESS = 5
 
-def _init_worker(messages: Any, latest: Any) -> None:
+
+def _init_worker(messages: Any, latest: Any, sweep_processes: int = SWEEP_PROCESSES) -> None:
     """Pool initializer (after :func:`teach_app._parent_watch.start_learner_worker` started
     the watch that ends an orphaned worker): the queue and the latest-job counter arrive by
-    inheritance."""
+    inheritance. Starts the sweep's helper process (warming it up in the background)."""
     _worker["messages"], _worker["latest"] = messages, latest
+    _worker["map"] = map
+    if sweep_processes > 1:
+        helpers = ProcessPoolExecutor(max_workers=sweep_processes - 1, mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=_init_helper, initargs=(os.getpid(), latest))
+        helpers.submit(_worker_pid)  # start it now: spawn and imports take about a second
+        # A worker joins its children when it ends, before its executors' exit hooks run, and
+        # its queues close at exit priority 10: stop the helpers before both, or the worker
+        # (and the learner's shutdown) waits forever.
+        multiprocessing.util.Finalize(helpers, helpers.shutdown, kwargs={"wait": True, "cancel_futures": True},
+                                      exitpriority=100)
+        _worker["map"] = _PairMap(helpers, sweep_processes)
+
+
+def _init_helper(parent: int, latest: Any) -> None:
+    """A sweep helper ends itself with its worker, runs below its priority, sees the latest
+    job number (to stop a superseded job's fit), and has the model imported before its first
+    candidate."""
+    from teach_app._parent_watch import watch_parent
+
+    watch_parent(parent)
+    try:
+        os.nice(HELPER_NICENESS)
+    except OSError:  # not allowed here: same priority then
+        pass
+    _worker["latest"] = latest
+    import teach_app.model.selection  # noqa: F401
+
+
+def _helper_step(job: int, iteration: int, log_likelihood: float) -> None:
+    """A helper's EM-iteration hook: a superseded job's fit stops here."""
+    if _worker["latest"].value != job:
+        raise FitCancelled
+
+
+class _PairMap:
+    """A ``map`` for :func:`teach_app.model.select_n_states` that fits every ``n``-th candidate
+    here (with its progress and cancel hooks) and the others in the helper processes (their
+    progress is reported when they are done; they stop at their next EM iteration once
+    ``job`` is superseded). Results come in the candidates' order."""
+
+    def __init__(self, helpers: ProcessPoolExecutor, n: int) -> None:
+        self.helpers, self.n = helpers, n
+        self.job = 0          # the job whose candidates are fitted now (set by _run_job)
+        self.broken = False   # a helper died: every candidate is fitted here from then on
+
+    def __call__(self, fn: Callable, items: Any) -> Any:
+        items = list(items)
+        remote: dict[int, Future] = {}
+        if not self.broken:
+            try:
+                step = functools.partial(_helper_step, self.job)
+                remote = {i: self.helpers.submit(fn, (*item[:3], step)) for i, item in enumerate(items) if i % self.n}
+            except RuntimeError:  # BrokenProcessPool, or shut down
+                self.broken = True
+        try:
+            for i, item in enumerate(items):
+                if i in remote:
+                    try:
+                        yield remote[i].result()
+                        continue
+                    except BrokenProcessPool:
+                        self.broken = True
+                yield fn(item)
+        finally:
+            for future in remote.values():
+                future.cancel()
 
 
 def _worker_pid() -> int:
@@ -62,6 +138,9 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
     job's progress messages (one process, one queue: they arrive in order). A superseded job
     stops at its next EM iteration and puts nothing."""
     messages, latest = _worker["messages"], _worker["latest"]
+    sweep = _worker.get("map", map)
+    if isinstance(sweep, _PairMap):
+        sweep.job = job
     last = [0.0]
 
     def progress(info: dict) -> None:
@@ -78,7 +157,7 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
 
     try:
         fitted = fit_frames([i for i in items if isinstance(i, FrameData)], progress=progress,
-                            cancel=lambda: latest.value != job,
+                            cancel=lambda: latest.value != job, map=sweep,
                             on_preview=lambda r: messages.put(("preview", job, merged(r))), **settings)
         results = merged(fitted)
     except FitCancelled:
@@ -110,11 +189,15 @@ class Learner:
     The worker process is started at construction and warmed up (it imports numpy, scipy and
     the model), so spawn's ~1 s is paid when the server starts, not at the first fit. A worker
     that dies (killed, out of memory) gives its job an error result; the next submission
-    starts a fresh worker.
+    starts a fresh worker. ``sweep_processes``: how many processes fit a sweep's candidates
+    (the worker and ``sweep_processes - 1`` helpers it starts; 1: the worker alone).
     """
 
     def __init__(self, *, on_progress: ProgressCallback | None = None,
-                 on_result: ResultCallback | None = None) -> None:
+                 on_result: ResultCallback | None = None, sweep_processes: int = SWEEP_PROCESSES) -> None:
+        if sweep_processes < 1:
+            raise ValueError(f"sweep_processes must be at least 1, got {sweep_processes}")
+        self.sweep_processes = int(sweep_processes)
         self.on_progress = on_progress
         self.on_result = on_result
         self._context = multiprocessing.get_context("spawn")
@@ -132,7 +215,7 @@ class Learner:
     def _new_executor(self) -> ProcessPoolExecutor:
         # The worker ends itself when this process is gone, also after a crash or SIGKILL.
         executor = ProcessPoolExecutor(max_workers=1, mp_context=self._context, initializer=start_learner_worker,
-                                       initargs=(os.getpid(), self._messages, self._latest))
+                                       initargs=(os.getpid(), self._messages, self._latest, self.sweep_processes))
         # The worker inherits the environment when it is spawned, which submit does at once:
         # single-threaded BLAS there (teach_app.limit_blas_threads), the server's own unchanged.
         saved = {name: os.environ.get(name) for name in BLAS_THREAD_VARIABLES}
