@@ -5,6 +5,14 @@ fitted by the background :class:`teach_app.learning.Learner`: K by the default c
 (and by the paper's BIC) over 1..12, and K = 8
 fixed; position only (P = 3) and with orientation (P = 6). Time from ``submit`` to
 ``on_result`` (median and min of the repeats), with the worker already started.
+
+"Demonstration end -> final model": as the page teaches. 8 person-like drags of about 2 s
+(:mod:`teach_app.bench._person`: strokes to the ball, every kind of drag, replayed through the
+real recorder, so they end at rest) are fitted; then a ninth demonstration is added and the
+session submitted as the page does when a demonstration ends (K by the default criterion, the
+shown model's K as the preview), and the time to the final result is measured. The sweep in
+the worker alone and with its helper process (:data:`teach_app.learning.worker.SWEEP_PROCESSES`)
+are measured in turns in one run (two learners), so that the machine's load hits both alike.
 """
 
 from __future__ import annotations
@@ -17,7 +25,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from teach_app.bench import report
+from teach_app.bench import _person, report
 from teach_app.learning import Learner
 from teach_app.model.selection import DEFAULT_CRITERION
 from teach_app.session import Session
@@ -46,11 +54,106 @@ def swings(n_demos: int = 8, duration: float = 2.0, dt: float = 0.01, jitter: fl
     return session
 
 
+def dragged(n_demos: int = 9, seed: int = 0) -> Session:
+    """A WAM session of ``n_demos`` person-like drags of a stroke to the ball, about 2 s each
+    with the rest the recorder keeps (every kind of drag in turn), recorded by the app's
+    recorder (metres)."""
+    rng = np.random.default_rng(seed)
+    family = _person.Family("strokes to the ball", "stroke", duration=(1.5, 1.8))
+    kinds = [_person.DRAG_KINDS[i % len(_person.DRAG_KINDS)] for i in range(n_demos)]
+    session = Session.new("wam")
+    for drag in _person.demonstration_set(family, kinds, rng):
+        recording = _person.record(drag)
+        poses = recording.poses["hand"].copy()
+        poses[:, :3] += BALL[:3] - drag.end_pose[:3]  # the stroke ends at the ball
+        session.add_demonstration(recording.t, {"racket": poses}, {}, {"ball": BALL})
+    return session
+
+
+def _prefix(session: Session, n: int) -> Session:
+    """A session of the first ``n`` demonstrations of ``session``."""
+    out = Session.new(session.robot)
+    for d in session.demonstrations[:n]:
+        out.add_demonstration(d.t, d.poses, d.joints, d.landmarks)
+    return out
+
+
+def demonstration_end_rows(repeat: int, n_demos: int = 8, processes: tuple[int, ...] = (1, 2)) -> list[dict]:
+    """Per number of sweep processes: the times from submitting the session with one more
+    demonstration (the shown model's K as the preview) to the final result, measured in turns."""
+    full = dragged(n_demos + 1)
+    before, after = _prefix(full, n_demos), full
+    times: dict[int, list[float]] = {p: [] for p in processes}
+    previews: dict[int, list[float]] = {p: [] for p in processes}
+    chosen: dict[int, tuple] = {}
+    learners: dict[int, Learner] = {}
+    events: dict[int, dict] = {}
+
+    def hooks(p: int) -> dict:
+        state = events.setdefault(p, {"done": threading.Event(), "final": None, "preview": None})
+
+        def on_result(job: int, results: dict) -> None:
+            now = time.perf_counter()
+            if next(iter(results.values())).provisional:
+                state["preview"] = now
+                return
+            state["final"] = (now, results)
+            state["done"].set()
+        return {"on_result": on_result}
+
+    def fit(p: int, session: Session, settings: dict) -> tuple[float, float | None, dict]:
+        state = events[p]
+        state["done"].clear()
+        state["preview"] = None
+        t0 = time.perf_counter()
+        learners[p].submit(session, settings)
+        if not state["done"].wait(120):
+            raise RuntimeError("the learner gave no result within 120 s")
+        now, results = state["final"]
+        return now - t0, None if state["preview"] is None else state["preview"] - t0, results
+
+    try:
+        for p in processes:
+            learners[p] = Learner(sweep_processes=p, **hooks(p))
+            learners[p].ping()
+        time.sleep(2.0)  # the helpers warm up (spawn, imports)
+        for _ in range(repeat):
+            for p in processes:
+                _, _, results = fit(p, before, {})
+                shown = results["ball"].n_states
+                seconds, preview, results = fit(p, after, {"preview_states": shown})
+                times[p].append(seconds)
+                if preview is not None:
+                    previews[p].append(preview)
+                r = results["ball"]
+                chosen[p] = (shown, r.n_states, len(r.bic))
+    finally:
+        for learner in learners.values():
+            learner.shutdown()
+    rows = []
+    for p in processes:
+        shown, k, scored = chosen[p]
+        rows.append({"fit": f"demonstration end -> final model, {n_demos} + 1 drags of ~2 s, {DEFAULT_CRITERION}, "
+                            f"{p} sweep process{'es' if p > 1 else ''}",
+                     "K": k, "K before": shown, "K scored": scored,
+                     "first model s (median)": statistics.median(previews[p]) if previews[p] else None,
+                     "final s (median)": statistics.median(times[p]), "final s (min)": min(times[p]),
+                     "final s (max)": max(times[p]), "target s": 0.5,
+                     "final in time": statistics.median(times[p]) <= 0.5})
+    return rows
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="teach-app bench learning")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--json", default=None)
+    parser.add_argument("--only", choices=("all", "demonstration-end"), default="all",
+                        help="demonstration-end: only the demonstration end -> final model rows")
     args = parser.parse_args(argv)
+    if args.only == "demonstration-end":
+        rows = demonstration_end_rows(args.repeat)
+        report("learning: demonstration end -> final model", rows, json_path=args.json)
+        return 0
     session = swings()
     done = threading.Event()
     delivered: dict[int, tuple[float, dict]] = {}
@@ -63,7 +166,7 @@ def main(argv: list[str]) -> int:
         delivered[job] = (time.perf_counter(), results)
         done.set()
 
-    rows = []
+    rows = demonstration_end_rows(args.repeat)
     start = time.perf_counter()
     with Learner(on_result=on_result) as learner:
         learner.ping()
