@@ -321,24 +321,36 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
         if report and on_fit is not None:
             on_fit(k, scored.model, scored.score)
 
+    # "reproduction" fits two fresh candidates at a time (a pool's two processes) and stops
+    # at the first that passes; one fitted before is scored at once (a rollout, no fit), and
+    # once it passes only the fresh ones below it are still fitted.
     step = 2 if prepared.criterion == "reproduction" else len(ks)
-    for at in range(0, len(ks), step):
-        chunk = ks[at:at + step]
-        fresh = [k for k in chunk if k not in fitted]
-        for k in chunk:
-            if k in fitted:
-                model, bic = fitted[k]
-                if isinstance(model, str):
-                    take(k, model, report=False)
-                else:
-                    try:
-                        take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
-                    except ValueError as exc:
-                        take(k, str(exc), report=False)
-        for k, scored in map(fit_candidate, _jobs(prepared, fresh, hmm_kwargs, on_iteration, cancel)):
+    pending: list[int] = []
+
+    def fit(chunk: list[int]) -> None:
+        for k, scored in map(fit_candidate, _jobs(prepared, chunk, hmm_kwargs, on_iteration, cancel)):
             take(k, scored, report=True)
+
+    for k in ks:
+        if k not in fitted:
+            pending.append(k)
+        else:
+            model, bic = fitted[k]
+            if isinstance(model, str):
+                take(k, model, report=False)
+            else:
+                try:
+                    take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
+                except ValueError as exc:
+                    take(k, str(exc), report=False)
+        if len(pending) == step or (pending and enough(scores, prepared.criterion, passed)):
+            fit(pending)
+            pending = []
         if scores and enough(scores, prepared.criterion, passed):
             break
+    else:
+        if pending:
+            fit(pending)
     if not scores:
         raise ValueError("no candidate number of states could be fitted: " + "; ".join(errors))
     best = choose(scores, prepared.criterion, passed, unrested)
