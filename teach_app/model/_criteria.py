@@ -24,6 +24,11 @@ MAX_SELECTION_DEMOS = 12
 #: this many extents off; the paths are compared at this many points.
 NOT_AT_REST = 1.0
 PATH_POINTS = 50
+#: Reproductions are rolled out to this many times the median demonstration's length first;
+#: only those not at rest by then go on to the bound of 2x the longest (a rollout step does not
+#: depend on the bound, so the result is the same; a pause or a hold makes a demonstration
+#: longer than its reproduction, which moves without them).
+FIRST_BOUND = 1.25
 
 
 def correlation_time(demos: Sequence[np.ndarray]) -> float:
@@ -108,7 +113,12 @@ def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[
     extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in train]), axis=0))) + 1e-12
     rep = Reproducer(model, pos_dims=pos, vel_dims=prepared.vel_dims, dt=prepared.dt)
     starts = np.stack([d[0, pos] for d in test])
-    arrivals = reproduce_until_rest(rep, starts, int(2 * max(len(d) for d in test)))
+    bound = int(2 * max(len(d) for d in test))
+    arrivals = reproduce_until_rest(rep, starts, min(int(FIRST_BOUND * np.median([len(d) for d in test])), bound))
+    late = [i for i, a in enumerate(arrivals) if not a.at_rest]
+    if late and arrivals[late[0]].n_steps < bound:
+        for i, a in zip(late, reproduce_until_rest(rep, starts[late], bound)):
+            arrivals[i] = a
     out = np.empty(len(test))
     for i, (a, d) in enumerate(zip(arrivals, test)):
         x = a.rollout.x
