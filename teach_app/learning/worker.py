@@ -96,10 +96,12 @@ def _helper_step(job: int, iteration: int, log_likelihood: float) -> None:
 
 
 class _PairMap:
-    """A ``map`` for :func:`teach_app.model.select_n_states` that fits every ``n``-th candidate
-    here (with its progress and cancel hooks) and the others in the helper processes (their
+    """A ``map`` for :func:`teach_app.model.select_n_states` that fits all but every ``n``-th
+    candidate, from the first, here (with their progress and cancel hooks: the larger K,
+    the worker not being niced) and the others queued in the helper processes at once (their
     progress is reported when they are done; they stop at their next EM iteration once
-    ``job`` is superseded). Results come in the candidates' order."""
+    ``job`` is superseded). Results come lazily in the candidates' order; closing it (a search
+    that stopped) drops the queued ones."""
 
     def __init__(self, helpers: ProcessPoolExecutor, n: int) -> None:
         self.helpers, self.n = helpers, n
@@ -112,7 +114,8 @@ class _PairMap:
         if not self.broken:
             try:
                 step = functools.partial(_helper_step, self.job)
-                remote = {i: self.helpers.submit(fn, (*item[:3], step)) for i, item in enumerate(items) if i % self.n}
+                remote = {i: self.helpers.submit(fn, (*item[:3], step)) for i, item in enumerate(items)
+                          if i % self.n == 0 and len(items) > 1}
             except RuntimeError:  # BrokenProcessPool, or shut down
                 self.broken = True
         try:

@@ -225,15 +225,15 @@ def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
     return min(k for k, v in pool.items() if v <= limit)
 
 
-def enough(scores: dict[int, float], criterion: str, passed: Iterable[int] = ()) -> bool:
-    """Whether a search up from small K can stop (``scores {K: score}`` of the K evaluated so
-    far): "reproduction" stops at the first K that ``passed``; the other criteria never stop
+def enough(k: int, criterion: str, passed: Iterable[int] = ()) -> bool:
+    """Whether a search up from small K can stop after scoring ``k`` (every smaller candidate
+    scored): "reproduction" stops at the first K that ``passed``; the other criteria never stop
     early. (Stops when more states bring nothing better were tried: after three more states,
     the score is not monotone in K, e.g. two variants' chains of one state each rest early and
     far, so it stopped at 2; after one more state with every reproduction within 8 % of the
     extent, LASA's median DTW rose from 1.08x to 1.41x the demonstrations' floor, and within
     4 % to 1.10x, for a tenth of the candidates saved.)"""
-    return criterion == "reproduction" and any(k in scores for k in passed)
+    return criterion == "reproduction" and k in passed
 
 
 def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], model: HMM | None = None,
@@ -291,7 +291,8 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     ("bic" by the given BIC, "bic-effective", "reproduction") scores it, the others use it as
     the final model if K is chosen. ``map`` runs the candidates (e.g. ``executor.map`` of a
     process pool to use every core, then without ``on_iteration`` and ``cancel``; the builtin
-    runs them in turn; "reproduction" gives it two candidates at a time).
+    runs them in turn; "reproduction" consumes its results in increasing K and stops at the
+    first that passes, closing it if it is a generator).
     """
     demos = check_demos(demos)
     hmm_kwargs = {"reg": REG, **hmm_kwargs}
@@ -321,36 +322,31 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
         if report and on_fit is not None:
             on_fit(k, scored.model, scored.score)
 
-    # "reproduction" fits two fresh candidates at a time (a pool's two processes) and stops
-    # at the first that passes; one fitted before is scored at once (a rollout, no fit), and
-    # once it passes only the fresh ones below it are still fitted.
-    step = 2 if prepared.criterion == "reproduction" else len(ks)
-    pending: list[int] = []
-
-    def fit(chunk: list[int]) -> None:
-        for k, scored in map(fit_candidate, _jobs(prepared, chunk, hmm_kwargs, on_iteration, cancel)):
-            take(k, scored, report=True)
-
+    # Candidates fitted before (the preview's) are scored first: a rollout, no fit. The fresh
+    # ones are fitted in increasing K; "reproduction" stops at the first that passes (and
+    # needs none above a fitted one that passed). ``map`` may run them ahead in parallel.
     for k in ks:
-        if k not in fitted:
-            pending.append(k)
-        else:
+        if k in fitted:
             model, bic = fitted[k]
             if isinstance(model, str):
                 take(k, model, report=False)
-            else:
-                try:
-                    take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
-                except ValueError as exc:
-                    take(k, str(exc), report=False)
-        if len(pending) == step or (pending and enough(scores, prepared.criterion, passed)):
-            fit(pending)
-            pending = []
-        if scores and enough(scores, prepared.criterion, passed):
-            break
-    else:
-        if pending:
-            fit(pending)
+                continue
+            try:
+                take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
+            except ValueError as exc:
+                take(k, str(exc), report=False)
+    limit = min(passed, default=np.inf) if prepared.criterion == "reproduction" else np.inf
+    results = map(fit_candidate, _jobs(prepared, [k for k in ks if k not in fitted and k < limit], hmm_kwargs,
+                                       on_iteration, cancel))
+    try:
+        for k, scored in results:
+            take(k, scored, report=True)
+            if enough(k, prepared.criterion, passed):
+                break
+    finally:
+        close = getattr(results, "close", None)  # a generator's pending work is dropped
+        if close is not None:
+            close()
     if not scores:
         raise ValueError("no candidate number of states could be fitted: " + "; ".join(errors))
     best = choose(scores, prepared.criterion, passed, unrested)
