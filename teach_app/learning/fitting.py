@@ -296,6 +296,7 @@ class _Job:
             reasons = "; ".join(f"K={k}: {msg}" for k, msg in failed.items())
             return FitResult(data.frame, error=f"no model could be fitted in frame {data.frame!r} ({reasons})",
                              provisional=provisional, context=settings)
-        settings.update(n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_),
+        # "reg": the regularisation the model was fitted with (the selection's REG or STALL_REG).
+        settings.update(reg=float(best.reg), n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_),
                         bic={str(k): b for k, b in bic.items()}, log_likelihoods=list(best.log_likelihoods_))
         return FitResult(data.frame, ModelRecord.from_model(best, **settings), provisional=provisional)
