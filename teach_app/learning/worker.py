@@ -52,8 +52,9 @@ _worker: dict[str, Any] = {}
 
 #: Processes that fit a sweep's candidates: the worker and this many helpers less one.
 SWEEP_PROCESSES = 2
-#: The helpers' niceness above the worker's: the server's drag and IK come first.
-HELPER_NICENESS = 5
+#: The helpers' niceness above the worker's: the server's drag and IK come first (at 5 the
+#: drag's round trip during a fit was 1.35-1.85x idle in ``bench server``, at 19 1.04-1.15x).
+HELPER_NICENESS = 19
 
 
 def _init_worker(messages: Any, latest: Any, sweep_processes: int = SWEEP_PROCESSES) -> None:
