@@ -260,8 +260,8 @@ class _Job:
                 self.outcomes[(data.frame, k)] = (model, score)
                 self._report(data, k, self.max_iter, error=model)
                 return
-            if model is not None:  # a model of all demonstrations, reusable (with its BIC)
-                self.outcomes[(data.frame, k)] = (model, score if criterion == "bic" else model.bic(data.demos))
+            if model is not None:  # a model of all demonstrations, reusable (with its BIC; None: computed if needed)
+                self.outcomes[(data.frame, k)] = (model, score if criterion == "bic" else None)
             self._report(data, k, self.max_iter, bic=score, **({} if model is None else {"n_iter": model.n_iter_}))
 
         start = time.perf_counter()

@@ -51,8 +51,9 @@ from teach_app.model.hmm import HMM
 #: The numbers of states K tried by default.
 CANDIDATES: tuple[int, ...] = tuple(range(1, 13))
 
-#: What a candidate's fit gives: the model, or why there is none (a message), and its score.
-Outcome = tuple[HMM | str, float]
+#: What a candidate's fit gives: the model, or why there is none (a message), and its BIC
+#: (None: not computed; "bic" computes it when it scores that model).
+Outcome = tuple[HMM | str, float | None]
 
 CRITERIA = ("bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction", "reproduction")
 #: The default criterion (docs/method.md section 2, "Choice of K"; docs/benchmarks.md).
