@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from teach_app.kinematics import load_rig
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitCancelled, FitResult, Learner, fit_frames
-from teach_app.model.selection import DEFAULT_CRITERION, PASS
+from teach_app.model.selection import DEFAULT_CRITERION, PASS, REG, STALL_REG
 from teach_app.poses import quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.session import Session
@@ -290,6 +290,7 @@ def test_the_default_criterion_chooses_the_smallest_k_that_reproduces_the_demons
     else:
         assert sorted(result.bic) == list(range(1, 13))
         assert result.bic[k] <= 1.1 * min(result.bic.values()) + 0.005
+    assert result.settings["reg"] in (REG, STALL_REG)  # the selection's, or its refit of a stalling K
     _check_model(result, k, 6)
 
 
@@ -425,3 +426,18 @@ def test_a_killed_worker_gives_an_error_and_a_fresh_worker():
     learner.shutdown()  # idempotent
     with pytest.raises(RuntimeError, match="shut down"):
         learner.submit(wam_session(2))
+
+
+def test_a_sweep_split_between_the_worker_and_its_helper_gives_the_in_process_fit(learner_and_events):
+    # The learner's worker fits every other candidate in its helper process: the same curve and
+    # the same model as fit_frames in this process, one candidate after another.
+    learner, events = learner_and_events
+    assert learner.sweep_processes == 2
+    session = wam_session(4, seed=2)
+    for settings in ({}, {"criterion": "bic", "candidates": range(1, 7)}):
+        result = events.result(learner.submit(session, settings))["ball"]
+        here = fit_frames(session, **settings)["ball"]
+        assert result.n_states == here.n_states and result.bic == pytest.approx(here.bic, rel=1e-12)
+        np.testing.assert_allclose(result.means, here.means, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="sweep_processes"):
+        Learner(sweep_processes=0)

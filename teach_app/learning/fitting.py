@@ -14,7 +14,7 @@ fit's models into a session, as the teaching page does; :func:`fit_session` does
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -116,6 +116,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
                cancel: Callable[[], bool] | None = None, preview_states: int | None = None,
                on_preview: Callable[[dict[str, FitResult]], None] | None = None, orientation: bool = False,
                criterion: str = DEFAULT_CRITERION, fusion: str = DEFAULT_FUSION,
+               map: Callable[..., Iterator] = map,
                **hmm_options: Any) -> dict[str, FitResult]:
     """Fit the frames' model; returns ``{frame: FitResult}`` in frame order.
 
@@ -137,6 +138,9 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     with ``preview_states`` states and ``on_preview({frame: FitResult})`` gets those results
     (``provisional=True``) before the search (which reuses that fit): a quick model to draw
     while the search runs.
+
+    ``map`` runs the sweep's candidates (:func:`select_n_states`'s hook: the learner's worker
+    passes one that fits every other candidate in a helper process).
 
     ``progress(info)`` gets small dicts: ``phase`` ("bic" or "em"), ``frame``, ``K``,
     ``iteration``, ``log_likelihood``, ``fraction`` (0..1 over the whole job); when a K is
@@ -169,7 +173,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         items = [next((f for f in frames if f.frame == it.frame), it) if isinstance(it, FrameData) else it
                  for it in items]
     first = [preview] if preview is not None else []
-    job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel)
+    job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel, map)
     if len(frames) > 1 and frames[0].frame != WORLD:  # landmark frames: say how they are fused
         job.extra = {"fusion": PER_FRAME}
     for f in frames:
@@ -244,7 +248,8 @@ class _Job:
     For the progress fraction each fit weighs K (its EM cost grows with K)."""
 
     def __init__(self, criterion: str | None, hmm_options: dict[str, Any], progress: Callable[[dict], None] | None,
-                 cancel: Callable[[], bool] | None) -> None:
+                 cancel: Callable[[], bool] | None, map: Callable[..., Iterator] = map) -> None:
+        self.map = map  # runs the sweep's candidates (select_n_states's hook)
         self.criterion = criterion  # None: K fixed (each fit scored by its BIC)
         self.phase = "bic" if criterion is not None else "em"
         self.hmm_options, self.progress, self.cancel = hmm_options, progress, cancel
@@ -281,8 +286,8 @@ class _Job:
                 self.outcomes[(data.frame, k)] = (model, score)
                 self._report(data, k, self.max_iter, error=model)
                 return
-            if model is not None:  # a model of all demonstrations, reusable (with its BIC)
-                self.outcomes[(data.frame, k)] = (model, score if criterion == "bic" else model.bic(data.demos))
+            if model is not None:  # a model of all demonstrations, reusable (with its BIC; None: computed if needed)
+                self.outcomes[(data.frame, k)] = (model, score if criterion == "bic" else None)
             self._report(data, k, self.max_iter, bic=score, **({} if model is None else {"n_iter": model.n_iter_}))
 
         start = time.perf_counter()
@@ -290,7 +295,7 @@ class _Job:
             best, bic = select_n_states(
                 data.demos, ks, criterion=criterion, dt=data.dt,
                 on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
-                on_fit=fitted, cancel=self._check_cancel, **self.hmm_options,
+                on_fit=fitted, cancel=self._check_cancel, map=self.map, **self.hmm_options,
                 fitted={k: self.outcomes[(data.frame, k)] for k in ks if (data.frame, k) in self.outcomes})
         except ValueError as exc:  # no K could be fitted, or the demonstrations were refused before any
             for k in ks:
@@ -317,6 +322,7 @@ class _Job:
             reasons = "; ".join(f"K={k}: {msg}" for k, msg in failed.items())
             return FitResult(data.frame, error=f"no model could be fitted in frame {data.frame!r} ({reasons})",
                              provisional=provisional, context=settings)
-        settings.update(n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_),
+        # "reg": the regularisation the model was fitted with (the selection's REG or STALL_REG).
+        settings.update(reg=float(best.reg), n_states=best.n_states, n_iter=best.n_iter_, converged=bool(best.converged_),
                         bic={str(k): b for k, b in bic.items()}, log_likelihoods=list(best.log_likelihoods_))
         return FitResult(data.frame, ModelRecord.from_model(best, **settings), provisional=provisional)

@@ -21,12 +21,16 @@ BIC keeps adding states until the top of the range. The criteria here (``criteri
   demonstration's start a reproduction until rest, scored by
   :func:`~teach_app.model._criteria.reproduction_errors`
   (its path's distance to the demonstration, its end's distance to where the demonstration
-  ended, in units of the demonstrations' extent, and whether it came to rest). The search
-  goes up from K = 1 and stops at the first K that reproduces every demonstration within
-  :data:`PASS`; if none does, K is, among those whose reproductions came to rest most
-  often, the smallest within :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best.
+  ended, in units of the demonstrations' extent, and whether it came to rest). A candidate
+  whose model leaves a reproduction short of rest is fitted again with :data:`STALL_REG`
+  (broader states, whose velocity fields have fewer false resting points on the way) and
+  the refit kept if more of its reproductions come to rest. The search goes up from K = 1
+  and stops at the first K that reproduces every demonstration within :data:`PASS`; if none
+  does, K is, among those whose reproductions came to rest most often, the smallest within
+  :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best.
 
-Every score is "lower is better"; the chosen model is always fitted to all demonstrations.
+Every fit here uses the regularisation :data:`REG` unless ``reg`` is given. Every score is
+"lower is better"; the chosen model is always fitted to all demonstrations.
 :data:`DEFAULT_CRITERION` was chosen by measurement (README, "Choice of K").
 """
 
@@ -47,8 +51,9 @@ from teach_app.model.hmm import HMM
 #: The numbers of states K tried by default.
 CANDIDATES: tuple[int, ...] = tuple(range(1, 13))
 
-#: What a candidate's fit gives: the model, or why there is none (a message), and its score.
-Outcome = tuple[HMM | str, float]
+#: What a candidate's fit gives: the model, or why there is none (a message), and its BIC
+#: (None: not computed; "bic" computes it when it scores that model).
+Outcome = tuple[HMM | str, float | None]
 
 CRITERIA = ("bic", "bic-effective", "bic-resampled", "heldout", "heldout-reproduction", "reproduction")
 #: The default criterion (docs/method.md section 2, "Choice of K"; docs/benchmarks.md).
@@ -64,6 +69,15 @@ ABS_TOL = 0.005
 #: "reproduction": a K reproduces the demonstrations when each one's error is at most this
 #: (a share of the extent: 1.5 cm of path and end together on a 50 cm motion).
 PASS = 0.03
+#: The regularisation of the fits made here (``reg`` of :class:`HMM`: this share of each
+#: coordinate's variance is added to every covariance) unless the caller gives one: three
+#: times HMM's default. Measured on person-like drags: with 1e-3 (HMM's default) six of 48
+#: sets of two-variant demonstrations brought every reproduction to rest only with K = 12;
+#: more breadth keeps a state's velocity field from resting on the way (docs/benchmarks.md).
+REG = 3e-3
+#: "reproduction": a candidate whose model leaves a reproduction short of rest is refitted
+#: with this regularisation (1e-2 for every fit lost LASA's detail: median DTW 1.12x the floor).
+STALL_REG = 1e-2
 #: Labels of the criteria's curves (the page shows the criterion used).
 LABELS = {"bic": "BIC", "bic-effective": "BIC (effective samples)", "bic-resampled": "BIC (resampled)",
           "heldout": "held-out -2 log L", "heldout-reproduction": "held-out reproduction error",
@@ -128,29 +142,48 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
 class Scored:
     """A candidate K scored: ``score`` (lower is better), the ``model`` of all demonstrations
     when the criterion fitted it (else None), and for "reproduction" whether every
-    demonstration was reproduced within :data:`PASS` (``passed``)."""
+    demonstration was reproduced within :data:`PASS` (``passed``) and how many reproductions
+    never came to rest (``unrested``)."""
 
     score: float
     model: HMM | None = None
     passed: bool = False
     unrested: int = 0
+    reg: float | None = None      # the regularisation of the scored fit, when not the given one
 
 
 def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
                     callback: Callable[[int, float], None] | None = None) -> Scored:
     """The criterion's score of K states (see :class:`Scored`), summed over its fits. Raises
     ``ValueError`` when K does not suit the data."""
-    total, model, passed, unrested = 0.0, None, False, 0
+    total, model, passed, unrested, reg = 0.0, None, False, 0, None
     for train, test in prepared.fits:
         m = HMM(k, **hmm_kwargs).fit(train, callback=callback)
         part = _score_model(prepared, m, train, test)
+        part = _unstalled(prepared, k, hmm_kwargs, part, train, test, callback)
         total += part.score
-        passed, unrested = part.passed, part.unrested
+        passed, unrested, reg = part.passed, part.unrested, part.reg
         if part.model is not None and not prepared.subset:
             model = part.model
     if not np.isfinite(total):
         raise ValueError("non-finite score")
-    return Scored(float(total), model, passed, unrested)
+    return Scored(float(total), model, passed, unrested, reg=reg)
+
+
+def _unstalled(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], scored: Scored, train: list[np.ndarray],
+               test: list[np.ndarray] | None, callback: Callable[[int, float], None] | None = None) -> Scored:
+    """"reproduction": ``scored``, or when some of its reproductions never came to rest, the
+    refit with :data:`STALL_REG` if more of that one's come to rest (``model`` is the fit)."""
+    reg = hmm_kwargs.get("reg", REG)
+    if prepared.criterion != "reproduction" or not scored.unrested or reg >= STALL_REG:
+        return scored
+    try:
+        m = HMM(k, **{**hmm_kwargs, "reg": STALL_REG}).fit(train, callback=callback)
+    except ValueError:
+        return scored
+    refit = _score_model(prepared, m, train, test)
+    refit.reg = STALL_REG
+    return refit if (refit.unrested, refit.score) < (scored.unrested, scored.score) else scored
 
 
 def _score_model(prepared: Prepared, m: HMM, train: list[np.ndarray], test: list[np.ndarray] | None,
@@ -193,12 +226,15 @@ def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
     return min(k for k, v in pool.items() if v <= limit)
 
 
-def enough(scores: dict[int, float], criterion: str, passed: Iterable[int] = ()) -> bool:
-    """Whether a search up from small K can stop (``scores {K: score}`` of the K evaluated so
-    far): "reproduction" stops at the first K that ``passed``; the other criteria never stop
-    early. (A stop when more states bring nothing better was tried: the score is not monotone
-    in K, e.g. two variants' chains of one state each rest early and far, so it stopped at 2.)"""
-    return criterion == "reproduction" and any(k in scores for k in passed)
+def enough(k: int, criterion: str, passed: Iterable[int] = ()) -> bool:
+    """Whether a search up from small K can stop after scoring ``k`` (every smaller candidate
+    scored): "reproduction" stops at the first K that ``passed``; the other criteria never stop
+    early. (Stops when more states bring nothing better were tried: after three more states,
+    the score is not monotone in K, e.g. two variants' chains of one state each rest early and
+    far, so it stopped at 2; after one more state with every reproduction within 8 % of the
+    extent, LASA's median DTW rose from 1.08x to 1.41x the demonstrations' floor, and within
+    4 % to 1.10x, for a tenth of the candidates saved.)"""
+    return criterion == "reproduction" and k in passed
 
 
 def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], model: HMM | None = None,
@@ -209,7 +245,7 @@ def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], model: HMM | 
         train, test = prepared.fits[0]
         scored = _score_model(prepared, model, train, test, bic)
         scored.model = model
-        return scored
+        return _unstalled(prepared, k, hmm_kwargs, scored, train, test)
     scored = score_candidate(prepared, k, hmm_kwargs)
     if scored.model is None and model is not None:
         scored.model = model
@@ -243,8 +279,9 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     Returns the chosen K's model fitted to all demonstrations and ``{K: score}`` for every
     candidate that could be fitted and was scored, in increasing K ("reproduction" stops at
     the first K that reproduces every demonstration, :func:`enough`; the UI draws this curve;
-    lower is better). A K that the data cannot support (more states than distinct samples, a
-    degenerate covariance) is left out.
+    lower is better). Fits use ``reg`` = :data:`REG` unless ``hmm_kwargs`` give it. A K that
+    the data cannot support (more states than distinct samples, a degenerate covariance) is
+    left out.
 
     Hooks (the app's progress bar and its cancel button): ``on_iteration(K, iteration,
     log_likelihood)`` after every EM iteration; ``on_fit(K, model of all demonstrations (None:
@@ -255,9 +292,11 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     ("bic" by the given BIC, "bic-effective", "reproduction") scores it, the others use it as
     the final model if K is chosen. ``map`` runs the candidates (e.g. ``executor.map`` of a
     process pool to use every core, then without ``on_iteration`` and ``cancel``; the builtin
-    runs them in turn; "reproduction" gives it two candidates at a time).
+    runs them in turn; "reproduction" consumes its results in increasing K and stops at the
+    first that passes, closing it if it is a generator).
     """
     demos = check_demos(demos)
+    hmm_kwargs = {"reg": REG, **hmm_kwargs}
     ks = sorted({int(k) for k in candidates})
     if not ks:
         raise ValueError("no candidate numbers of states given: pass e.g. candidates=teach_app.model.CANDIDATES (1 to 12)")
@@ -265,6 +304,7 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     fitted = dict(fitted or {})
     scores: dict[int, float] = {}
     models: dict[int, HMM | None] = {}
+    regs: dict[int, float] = {}
     errors: list[str] = []
     passed: list[int] = []
     unrested: dict[int, int] = {}
@@ -276,36 +316,45 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
                 on_fit(k, scored, float("nan"))
             return
         scores[k], models[k], unrested[k] = scored.score, scored.model, scored.unrested
+        if scored.reg is not None:
+            regs[k] = scored.reg
         if scored.passed:
             passed.append(k)
         if report and on_fit is not None:
             on_fit(k, scored.model, scored.score)
 
-    step = 2 if prepared.criterion == "reproduction" else len(ks)
-    for at in range(0, len(ks), step):
-        chunk = ks[at:at + step]
-        fresh = [k for k in chunk if k not in fitted]
-        for k in chunk:
-            if k in fitted:
-                model, bic = fitted[k]
-                if isinstance(model, str):
-                    take(k, model, report=False)
-                else:
-                    try:
-                        take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
-                    except ValueError as exc:
-                        take(k, str(exc), report=False)
-        for k, scored in map(fit_candidate, _jobs(prepared, fresh, hmm_kwargs, on_iteration, cancel)):
+    # Candidates fitted before (the preview's) are scored first: a rollout, no fit. The fresh
+    # ones are fitted in increasing K; "reproduction" stops at the first that passes (and
+    # needs none above a fitted one that passed). ``map`` may run them ahead in parallel.
+    for k in ks:
+        if k in fitted:
+            model, bic = fitted[k]
+            if isinstance(model, str):
+                take(k, model, report=False)
+                continue
+            try:
+                take(k, _score(prepared, k, hmm_kwargs, model, bic), report=False)
+            except ValueError as exc:
+                take(k, str(exc), report=False)
+    limit = min(passed, default=np.inf) if prepared.criterion == "reproduction" else np.inf
+    results = map(fit_candidate, _jobs(prepared, [k for k in ks if k not in fitted and k < limit], hmm_kwargs,
+                                       on_iteration, cancel))
+    try:
+        for k, scored in results:
             take(k, scored, report=True)
-        if scores and enough(scores, prepared.criterion, passed):
-            break
+            if enough(k, prepared.criterion, passed):
+                break
+    finally:
+        close = getattr(results, "close", None)  # a generator's pending work is dropped
+        if close is not None:
+            close()
     if not scores:
         raise ValueError("no candidate number of states could be fitted: " + "; ".join(errors))
     best = choose(scores, prepared.criterion, passed, unrested)
     model = models[best]
     if model is None:
         known = fitted.get(best, ("", 0.0))[0]
-        model = known if isinstance(known, HMM) else HMM(best, **hmm_kwargs).fit(demos)
+        model = known if isinstance(known, HMM) else HMM(best, **{**hmm_kwargs, "reg": regs.get(best, hmm_kwargs["reg"])}).fit(demos)
     return model, {k: scores[k] for k in sorted(scores)}
 
 
