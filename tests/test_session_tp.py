@@ -201,14 +201,14 @@ def test_frames_of_two_effectors_get_one_hmm_each_and_say_why(demos_only):
 
 
 def test_one_hmm_per_frame_says_when_it_misses_the_end_landmark(tmp_path):
-    """The paper's fusion with the mouth turned half a turn: the frames' regressions disagree and
+    """The paper's fusion with the mouth moved 5 cm and turned half a turn: the frames' regressions disagree and
     the reproduction ends far from the mouth; it says so (a goal of its own it has none: the
     surest frame's end), inside the region the demonstrations cover."""
     session = load_session(FEEDING)
     session.models, session.reproductions = {}, []
     fit_session(session, fusion="per-frame", n_states=4)
     rig = load_rig("hoap3")
-    poses = Layout({"mouth": (0.0, 0.0, 3.14)}).poses(rig)
+    poses = Layout({"mouth": (0.05, 0.0, 3.14)}).poses(rig)
     session.set_landmark("mouth", matrix_to_pose(poses["mouth"]))
     request = reproduction.prepare(session, rig, _start(session))
     assert request.region is not None and request.region.contains(request.start)
