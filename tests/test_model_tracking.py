@@ -116,7 +116,13 @@ def test_reproducer_with_a_region_stops_every_start_that_leaves_it():
     rep = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, region=region)
     inside = rep.rollout(demos[0][0, :2], 300)
     assert inside.stop_step is None and np.all(region.contains(inside.x))
-    batch = rep.rollout(np.array([demos[0][0, :2], demos[0][0, :2]]), 300, perturb={50: np.array([[0.0, 0.0], [0.5, 0.0]])})
-    assert batch.stop_step[0] is None and batch.stop_step[1] == 49
-    assert "leave the region" in batch.message[1]
-    assert np.all(region.contains(batch.x[1]))
+    # A push outside that comes back is let be (the push is no step of the motion's own) ...
+    start = demos[0][0, :2]
+    batch = rep.rollout(np.array([start, start]), 300, perturb={50: np.array([[0.0, 0.0], [0.5, 0.0]])})
+    assert batch.stop_step == [None, None] and not region.contains(batch.x[1, 50])
+    assert region.contains(batch.x[1, -1]) and np.all(np.diff(region.outside_by(batch.x[1, 50:])) <= 1e-12)
+    # ... a motion that moves out of the region stops before it leaves, and says so.
+    half = Region.around([d[: len(d) // 2, :2] for d in demos], margin=0.0, points=[start])
+    cut = Reproducer(model, pos_dims=[0, 1], vel_dims=[2, 3], dt=DT, region=half).rollout(start, 300)
+    assert cut.stop_step is not None and "leave the region" in cut.message
+    assert np.all(half.contains(cut.x)) and np.all(cut.x[cut.stop_step:] == cut.x[cut.stop_step])

@@ -114,9 +114,9 @@ class Request:
     as the robot stands (an orientation model starts from the orientation it expects at
     ``start`` instead: :func:`~teach_app.model.start_state.expected_start`); ``q0``: joint
     name -> rad, where the IK starts; ``controller`` None: the model's default ("lqr" for a
-    TP-HMM, else "extended"); ``n_steps`` None: :func:`default_steps`; ``region``: where a
-    reproduction of fused landmark frames (a TP-HMM, or one HMM per frame) must stay
-    (:func:`~teach_app.learning.landmark_models.demonstrated_region`), None for one model.
+    TP-HMM, else "extended"); ``n_steps`` None: :func:`default_steps`; ``region``: where the
+    reproduction must stay (:func:`~teach_app.learning.landmark_models.demonstrated_region`;
+    None: unbounded, for a script that wants the bare controller).
     """
 
     models: dict[str, FitResult]
@@ -159,11 +159,11 @@ def prepare(session: Session, rig: Rig, start: np.ndarray | None = None, *,
     effector = reproduced_effector(models)
     hand = matrix_to_quat(rig.fk(q0)[effector][:3, :3])
     poses = {f: frame_matrix(session, rig, f) for f in models}
-    region = None
-    if tp_model(models) is not None or len(models) > 1:  # fused landmark frames never run away
-        first = next(iter(models.values())).settings
-        region = demonstrated_region(session, rig, effector, first["demonstrations"], poses, len(first["pos_dims"]),
-                                     start=start)
+    # Never run away, whatever the model and controller (a basic controller can diverge off a
+    # model's states; landmarks moved past the demonstrations pull the frames apart).
+    first = next(iter(models.values())).settings
+    region = demonstrated_region(session, rig, effector, first["demonstrations"], poses, len(first["pos_dims"]),
+                                 start=start)
     return Request(models, poses, start.copy(), hand, q0, controller, n_steps, region)
 
 

@@ -94,15 +94,19 @@ def reproduce_until_rest(reproducer: Reproducer, x0: np.ndarray, max_steps: int,
     arrivals = []
     for b, f in enumerate(first):
         x, v, hh, kp = (out.x, out.dx, out.h, out.kp) if single else (out.x[b], out.dx[b], out.h[b], out.kp[b])
+        # The guard's verdict (a region, a TP-HMM's goal) stays with the cut rollout.
+        stop, said = (out.stop_step, out.message) if single else (
+            out.stop_step[b] if out.stop_step is not None else None, out.message[b] if out.message is not None else None)
         if f >= 0:
             n = int(f)
             message = f"came to rest at the learned end after {n * reproducer.dt:.2f} s"
+        elif stop is not None:  # held where the guard stopped it: no idle standing to the bound
+            n = min(int(stop) + n_hold, int(max_steps))
+            message = (f"stopped after {int(stop) * reproducer.dt:.2f} s, before it came to rest at the "
+                       "learned end")
         else:
             n = int(max_steps)
             message = (f"never came to rest at the learned end: stopped at the bound of {n * reproducer.dt:.2f} s "
                        f"(still moving at {np.linalg.norm(v[-1]):.3g} units/s)")
-        # The guard's verdict (a region, a TP-HMM's goal) stays with the cut rollout.
-        stop, said = (out.stop_step, out.message) if single else (
-            out.stop_step[b] if out.stop_step is not None else None, out.message[b] if out.message is not None else None)
         arrivals.append(Arrival(Rollout(x[:n + 1], v[:n + 1], hh[:n + 1], kp[:n + 1], stop, said), f >= 0, n, message))
     return arrivals[0] if single else arrivals

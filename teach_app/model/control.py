@@ -317,13 +317,14 @@ class Reproducer:
         ``dx0`` defaults to zero. ``perturb`` maps a step index to a displacement ``(P,)`` or
         ``(B, P)`` added to the position at that step, before that step's command. With a
         ``region`` (or a TPHMM's goal) the rollout is checked by
-        :func:`~teach_app.model.guard.guard`: the hand stops where it would leave the region.
+        :func:`~teach_app.model.guard.guard`: the hand stops where it would leave the region
+        (moving further out; a push outside that comes back is let be).
         """
         out = self._rollout(x0, n_steps, dx0, perturb)
         if self.region is None and self.fused is None:
             return out
         goal, note = (None, None) if self.fused is None else (self.fused.goal_position, self.fused.note)
-        x, dx, stop_step, message = guard_rollout(out.x, out.dx, self.region, goal, note)
+        x, dx, stop_step, message = guard_rollout(out.x, out.dx, self.region, goal, note, pushed=perturb or ())
         return Rollout(x, dx, out.h, out.kp, stop_step, message)
 
     def _rollout(self, x0: np.ndarray, n_steps: int, dx0: np.ndarray | None,

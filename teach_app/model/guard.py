@@ -5,7 +5,8 @@ demonstrations' bounding box (and where the landmarks are now: a task defined by
 landmarks lies around them) grown by a stated margin, optionally cut to the robot's reach by
 the caller. :func:`guard` checks a finished rollout: at the first step that would leave the
 region the hand stops (it holds its last position inside, at rest, for the remaining steps),
-and the rollout says why; a rollout that ends away from its goal says how far. The dynamics
+and the rollout says why. "Leaving" is moving further out: a hand pushed outside (or started
+there) that comes back is let be, and the push itself is no step of the motion's own; a rollout that ends away from its goal says how far. The dynamics
 are causal, so stopping a computed rollout at a step is the same as stopping it while it runs.
 """
 
@@ -81,37 +82,44 @@ class Verdict:
     message: str | None = None
 
 
+def leaving_step(x: np.ndarray, region: Region, pushed: Iterable[int] = ()) -> int | None:
+    """The first step of ``x (n+1, P)`` that lies outside ``region`` and further out than the
+    step before, the steps ``pushed`` (a displacement from outside the motion) left out; None
+    when there is none."""
+    far = region.outside_by(x)
+    out = np.zeros(len(x), dtype=bool)
+    out[1:] = (far[1:] > 0.0) & (far[1:] > far[:-1] + 1e-12)
+    out[[k for k in pushed if 0 < k < len(x)]] = False
+    return int(np.argmax(out)) if out.any() else None
+
+
 def guard(x: np.ndarray, dx: np.ndarray, region: Region | None, goal: np.ndarray | None = None,
-          tolerance: float = GOAL_TOLERANCE, note: str | None = None) -> tuple[np.ndarray, np.ndarray, Verdict]:
+          tolerance: float = GOAL_TOLERANCE, note: str | None = None,
+          pushed: Iterable[int] = ()) -> tuple[np.ndarray, np.ndarray, Verdict]:
     """One rollout ``x``, ``dx (n+1, P)`` checked against ``region`` and ``goal (P,)``.
 
     Returns the positions and velocities as they are after the stop (unchanged when it never
     leaves the region) and the :class:`Verdict`. A goal outside the region stops the hand at
     its start; a rollout ending further than ``tolerance`` from the goal, or not at rest,
     says so without stopping; otherwise ``note`` (e.g. frames that disagree about the goal)
-    is the message."""
+    is the message. ``pushed``: the steps a push displaced the hand at (:func:`leaving_step`)."""
     verdict = Verdict()
     if region is not None and goal is not None and not region.contains(goal):
         x, dx = np.repeat(x[:1], len(x), 0), np.zeros_like(dx)
         return x, dx, Verdict(0, f"the goal lies {_length(region.outside_by(goal))} outside the region the "
                                  f"demonstrations cover (grown by {_length(region.margin)}): not moving; place "
                                  "the landmarks closer to where they were during the demonstrations")
-    if region is not None:
-        out = ~region.contains(x)
-        if out.any():
-            t = int(np.argmax(out))
-            stop = max(t - 1, 0)
-            x, dx = x.copy(), dx.copy()
-            x[stop:] = x[stop]
-            dx[stop:] = 0.0
-            verdict = Verdict(stop, f"stopped at step {stop} ({_length(np.linalg.norm(x[stop] - goal))} from the "
-                                    "goal): the motion would leave the region the demonstrations cover (grown by "
-                                    f"{_length(region.margin)}); the landmarks are too far from where they were "
-                                    "demonstrated" if goal is not None else
-                              f"stopped at step {stop}: the motion would leave the region the demonstrations "
-                              f"cover (grown by {_length(region.margin)}); the landmarks are too far from where "
-                              "they were demonstrated")
-            return x, dx, verdict
+    t = None if region is None else leaving_step(x, region, pushed)
+    if t is not None:
+        stop = max(t - 1, 0)
+        x, dx = x.copy(), dx.copy()
+        x[stop:] = x[stop]
+        dx[stop:] = 0.0
+        where = "" if goal is None else f" ({_length(np.linalg.norm(x[stop] - goal))} from the goal)"
+        return x, dx, Verdict(stop, f"stopped at step {stop}{where}: the motion would leave the region the "
+                                    f"demonstrations cover (grown by {_length(region.margin)}); the landmarks or "
+                                    "the start are too far from where they were demonstrated, or this controller "
+                                    "does not hold the model there")
     if goal is not None:
         miss = float(np.linalg.norm(x[-1] - goal))
         if miss > tolerance:
@@ -124,13 +132,15 @@ def guard(x: np.ndarray, dx: np.ndarray, region: Region | None, goal: np.ndarray
 
 
 def guard_rollout(x: np.ndarray, dx: np.ndarray, region: Region | None, goal: np.ndarray | None = None,
-                  note: str | None = None) -> tuple[np.ndarray, np.ndarray, int | None | list, str | None | list]:
+                  note: str | None = None, pushed: Iterable[int] = ()
+                  ) -> tuple[np.ndarray, np.ndarray, int | None | list, str | None | list]:
     """:func:`guard` of one rollout ``(n+1, P)`` or of each of a batch ``(B, n+1, P)``:
     ``(x, dx, stop_step, message)``, the last two one per start with a batch."""
+    pushed = list(pushed)
     if x.ndim == 2:
-        x, dx, verdict = guard(x, dx, region, goal, note=note)
+        x, dx, verdict = guard(x, dx, region, goal, note=note, pushed=pushed)
         return x, dx, verdict.stop_step, verdict.message
-    checked = [guard(xb, dxb, region, goal, note=note) for xb, dxb in zip(x, dx)]
+    checked = [guard(xb, dxb, region, goal, note=note, pushed=pushed) for xb, dxb in zip(x, dx)]
     return (np.stack([c[0] for c in checked]), np.stack([c[1] for c in checked]),
             [c[2].stop_step for c in checked], [c[2].message for c in checked])
 
