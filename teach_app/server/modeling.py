@@ -142,7 +142,10 @@ class Modeling:
         self.fit(force=False)
 
     def wait(self, timeout: float = 30.0) -> bool:
-        """Wait until the shown models are final for the current data (tests, scripts)."""
+        """Wait until the shown models are final for the current data (tests, scripts). Data
+        not yet handed to the learner (a recording drawn before its notice has reached this
+        component) is handed over first, so the wait never ends on the previous data's model."""
+        self.fit(force=False)
         with self._done:
             ok = self._done.wait_for(lambda: self.final, timeout)
         return ok and self._worker.drain(timeout)
