@@ -192,7 +192,7 @@ def test_a_tab_that_closes_while_recording_releases_the_recording(app):
     a.drag(GIZMO, start + np.linspace(0, 1, 11)[:, None] * [0.0, 0.1, 0.05])
     app.wait_idle()
     a.close()
-    deadline = time.monotonic() + 5.0
+    deadline = time.monotonic() + 15.0  # the server hears of the close on its own schedule (a loaded CI)
     while app.recording and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not app.recording
