@@ -18,8 +18,7 @@ import pytest
 
 from teach_app.resources import STATIC_DIR
 from teach_app.testing import running_app
-from teach_app.testing.browser import CHROMIUM, FLAGS
-from teach_app.testing.browser import project as _project
+from teach_app.testing.browser import CHROMIUM, FLAGS, drag_along
 
 SCREENSHOT = STATIC_DIR / "screenshot_teaching.png"
 UPDATE_SCREENSHOT = os.environ.get("TEACH_APP_UPDATE_SCREENSHOT") == "1"
@@ -79,15 +78,8 @@ def test_page_loads_renders_and_a_mouse_drag_records_a_demonstration(tmp_path):
             origin = np.asarray(gizmo.position)
             recorded = False
             for axis in (1, 2, 0):  # grab an arrow of the gizmo, move along it on screen
-                grab = _project(client.camera, origin + 0.65 * gizmo.scale * R[:, axis], box["width"], box["height"])
-                tip = _project(client.camera, origin + 1.2 * gizmo.scale * R[:, axis], box["width"], box["height"])
-                step = (tip - grab) / max(np.linalg.norm(tip - grab), 1e-6)
-                x0, y0 = box["x"] + grab[0], box["y"] + grab[1]
-                page.mouse.move(x0, y0)
-                page.mouse.down()
-                for k in range(1, 7):  # each move waits for a SwiftShader frame: keep them few
-                    page.mouse.move(x0 + 12.0 * k * step[0], y0 + 12.0 * k * step[1])
-                page.mouse.up()
+                drag_along(page, client.camera, box, origin, gizmo.scale * R[:, axis],
+                           grab=0.65, tip=1.2, pixels=12.0, moves=6)
                 try:
                     _wait(lambda: len(app.session.demonstrations) > n_demos, 5.0, "a recorded demonstration")
                     recorded = True

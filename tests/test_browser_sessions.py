@@ -13,7 +13,8 @@ import pytest
 
 from teach_app.session import load_session
 from teach_app.testing import running_app
-from test_browser import CHROMIUM, FLAGS, _project, _wait, close_toasts
+from teach_app.testing.browser import drag_along
+from test_browser import CHROMIUM, FLAGS, _wait, close_toasts
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt-get install -y chromium)")]
@@ -28,15 +29,7 @@ def _mouse_drag_records(page, app, box, effector: str) -> None:
     R = np.array(app.reached[effector])[:3, :3] if app.rig.effector_specs[effector].mode != "position" else np.eye(3)
     origin = np.asarray(gizmo.position)
     for axis, at in ((1, 0.9), (2, 0.9), (0, 0.9), (1, 0.75)):  # along an arrow, beyond the rings (~0.65)
-        grab = _project(client.camera, origin + at * gizmo.scale * R[:, axis], box["width"], box["height"])
-        tip = _project(client.camera, origin + 1.3 * gizmo.scale * R[:, axis], box["width"], box["height"])
-        step = (tip - grab) / max(np.linalg.norm(tip - grab), 1e-6)
-        x0, y0 = box["x"] + grab[0], box["y"] + grab[1]
-        page.mouse.move(x0, y0)
-        page.mouse.down()
-        for k in range(1, 5):  # each move waits for a SwiftShader frame: keep them few
-            page.mouse.move(x0 + 15.0 * k * step[0], y0 + 15.0 * k * step[1])
-        page.mouse.up()
+        drag_along(page, client.camera, box, origin, gizmo.scale * R[:, axis], grab=at, tip=1.3, pixels=15.0, moves=4)
         try:
             _wait(lambda: len(app.session.demonstrations) > n, 6.0, "a recorded demonstration")
             return

@@ -30,7 +30,7 @@ from teach_app.model import HMM, PAPER, Reproducer, TaskFrame
 from teach_app.session import Session
 from teach_app.learning import reproduction
 from teach_app.learning.fitting import FitResult, fit_frames
-from teach_app.learning.landmark_models import demonstrated_region, tp_model
+from teach_app.learning.landmark_models import demonstrated_region, is_tp
 from teach_app.learning.training_data import FrameData, training_data
 
 #: What is measured: the app's default model and reproduction ("default"); the paper's one HMM
@@ -70,7 +70,7 @@ def app_reproducer(session: Session, fits: dict[str, FitResult], rig) -> Callabl
     def make(poses: dict[str, np.ndarray]) -> Reproducer:
         first = next(iter(fits.values())).settings
         region = demonstrated_region(session, rig, EFFECTOR, first["demonstrations"], poses, 3) \
-            if tp_model(fits) is not None else None
+            if is_tp(fits) else None
         return reproduction.reproducer(fits, frames_of(poses), None, region)
     return make
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
-from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -184,22 +183,25 @@ def tp_model(models: Mapping[str, FitResult]) -> TPHMM | None:
                              np.swapaxes(stack("covs"), 0, 1), frame_names=frames, finals=first.finals, **goal)
 
 
-@lru_cache(maxsize=8)
-def _reach(robot: str, effector: str, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
-    from teach_app.robot import load_rig
+#: :func:`reach_box` per (robot, effector, samples): sampled once per process.
+_REACH: dict[tuple[str, str, int], tuple[np.ndarray, np.ndarray]] = {}
 
-    rig = load_rig(robot)
-    rng = np.random.default_rng(0)
-    lo, hi = (np.array([rig.joint_limits[j][i] for j in rig.joint_names]) for i in (0, 1))
-    points = np.array([rig.fk(rig.q_dict(q))[effector][:3, 3] for q in rng.uniform(lo, hi, (n_samples, len(lo)))])
-    return points.min(0), points.max(0)
+
+def _reach(rig: Rig, effector: str, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    key = (rig.name, effector, n_samples)
+    if key not in _REACH:
+        rng = np.random.default_rng(0)
+        lo, hi = (np.array([rig.joint_limits[j][i] for j in rig.joint_names]) for i in (0, 1))
+        points = np.array([rig.fk(rig.q_dict(q))[effector][:3, 3] for q in rng.uniform(lo, hi, (n_samples, len(lo)))])
+        _REACH[key] = points.min(0), points.max(0)
+    return _REACH[key]
 
 
 def reach_box(rig: Rig, effector: str, n_samples: int = REACH_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
     """``(lo (3,), hi (3,))``: the box of ``effector``'s world positions over ``n_samples`` joint
     configurations drawn uniformly within the limits (seeded; once per robot and process). A
     box, so it holds points the arm cannot reach; the IK check of the reproduction says so."""
-    lo, hi = _reach(rig.name, effector, n_samples)
+    lo, hi = _reach(rig, effector, n_samples)
     return lo.copy(), hi.copy()
 
 

@@ -78,8 +78,7 @@ def folds(demos: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], list[np.n
     groups = motion_groups(demos, max_groups=4)
     members = [list(np.flatnonzero(groups == g)) for g in range(groups.max() + 1)]
     cap = max(MAX_SELECTION_DEMOS // len(members), 2)
-    members = [m if len(m) <= cap else [m[i] for i in np.linspace(0, len(m) - 1, cap).round().astype(int)]
-               for m in members]
+    members = [evenly(m, cap) for m in members]
     n_folds = min(MAX_FOLDS, max(len(m) for m in members))
     fold_of = {}
     turn = 0

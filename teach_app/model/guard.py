@@ -103,7 +103,6 @@ def guard(x: np.ndarray, dx: np.ndarray, region: Region | None, goal: np.ndarray
     its start; a rollout ending further than ``tolerance`` from the goal, or not at rest,
     says so without stopping; otherwise ``note`` (e.g. frames that disagree about the goal)
     is the message. ``pushed``: the steps a push displaced the hand at (:func:`leaving_step`)."""
-    verdict = Verdict()
     if region is not None and goal is not None and not region.contains(goal):
         x, dx = np.repeat(x[:1], len(x), 0), np.zeros_like(dx)
         return x, dx, Verdict(0, f"the goal lies {_length(region.outside_by(goal))} outside the region the "

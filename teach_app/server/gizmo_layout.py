@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from teach_app.server.guards import in_range
+
 if TYPE_CHECKING:
     from teach_app.server.app import TeachingServer
 
@@ -179,11 +181,7 @@ class GizmoLayout:
         return self._apply(handles)
 
     def set_factor(self, factor: float) -> None:
-        lo, hi = FACTOR_RANGE
-        factor = float(factor)
-        if not (np.isfinite(factor) and lo - 1e-9 <= factor <= hi + 1e-9):
-            raise ValueError(f"the gizmo size factor must be {lo} to {hi}, not {factor}")
-        self.factor = factor
+        self.factor = in_range(factor, FACTOR_RANGE, "the gizmo size factor")
         self._apply(self.handles())
 
     def set_visible(self, visible: bool) -> None:

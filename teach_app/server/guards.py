@@ -268,6 +268,17 @@ def value_refusal(props: Any, current: Any, value: Any) -> str | None:
     return None
 
 
+def in_range(value: Any, bounds: tuple[float, float], what: str, unit: str = "") -> float:
+    """``value`` as a float if it is finite and within ``bounds`` (``lo, hi``, with a rounding's
+    worth of slack, as a slider sends them), else a ``ValueError``: "<what> must be lo to
+    hi<unit>, not <value>"."""
+    lo, hi = bounds
+    value = float(value)
+    if not (math.isfinite(value) and lo - 1e-9 <= value <= hi + 1e-9):
+        raise ValueError(f"{what} must be {lo} to {hi}{unit}, not {value}")
+    return value
+
+
 def _finite(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitResult, Learner
+from teach_app.learning.reproduction import stored_models
 from teach_app.model import CANDIDATES
 from teach_app.model.selection import CRITERIA, DEFAULT_CRITERION
 from teach_app.robot.config import load_rig_config
@@ -82,6 +83,7 @@ class Modeling:
         self._learner: Learner | None = None
         self._session_id: int | None = None  # id() of the session whose settings are adopted
         self._key: tuple | None = None
+        self._placed: dict[str, np.ndarray] = {}  # the layout the frame nodes were last placed at
         self._job = 0
         self._listeners: Listeners[ModelEvent] = Listeners()
         self.view = ModelView(app.server)
@@ -240,7 +242,7 @@ class Modeling:
     def _stored(session: Any) -> dict[str, FitResult]:
         """The session's stored models as fit results ({} when one of them cannot be read)."""
         try:
-            return {f: FitResult.from_record(f, rec) for f, rec in session.models.items()}
+            return stored_models(session)
         except (TypeError, ValueError, KeyError, AttributeError):
             return {}
 
@@ -313,9 +315,14 @@ class Modeling:
 
     def _place_frames(self) -> None:
         """Keep each model's frame node on its landmark (after a landmark was moved); a TP-HMM's
-        fused states (the panel's graph and poles) follow the landmarks."""
-        for frame in self.view.frames:
-            self.view.place(frame, self.app.landmark_matrix(frame))
+        fused states (the panel's graph and poles) follow the landmarks. Runs after every app
+        change, so only a layout that differs from the last one placed does anything."""
+        poses = {frame: self.app.landmark_matrix(frame) for frame in self.view.frames}
+        if poses.keys() == self._placed.keys() and all(np.array_equal(p, self._placed[f]) for f, p in poses.items()):
+            return
+        self._placed = poses
+        for frame, pose in poses.items():
+            self.view.place(frame, pose)
         if is_tp(self.models()):
             self._listeners.emit(ModelEvent.LAYOUT)
 

@@ -20,7 +20,6 @@ on the app's drag worker and only store the pushed position.
 
 from __future__ import annotations
 
-import math
 import re
 import threading
 import time
@@ -36,6 +35,7 @@ from teach_app.learning.training_data import frame_effector, session_frames
 from teach_app.robot import Rig, load_rig
 from teach_app.server.drags import GizmoEvent, Phase
 from teach_app.server.events import Listeners, PlaybackEvent
+from teach_app.server.guards import in_range
 from teach_app.server.scene import ReproductionLines, add_start_gizmo
 from teach_app.session import SessionError
 
@@ -117,11 +117,7 @@ class Reproducing:
 
     @speed.setter
     def speed(self, value: float) -> None:
-        lo, hi = SPEED_RANGE
-        value = float(value)
-        if not (math.isfinite(value) and lo - 1e-9 <= value <= hi + 1e-9):
-            raise ValueError(f"the playback speed must be {lo} to {hi} (times real time), not {value}")
-        self._speed = value
+        self._speed = in_range(value, SPEED_RANGE, "the playback speed", " (times real time)")
 
     def request(self, **options: Any) -> Future:
         """Queue :meth:`reproduce` on the reproduction thread (what the button does); the

@@ -34,6 +34,7 @@ from teach_app.session import (
 )
 from teach_app.session.checks import now_iso
 from teach_app.session.h5_read import open_image
+from teach_app.session.h5_write import header_save_id
 
 #: Example sessions shipped per robot (by the experiments) in :data:`SHIPPED_SESSIONS_DIR`, in
 #: this order; the first that loads is opened.
@@ -195,6 +196,9 @@ class SessionStore:
         """Why saving ``session`` to ``path`` needs the person's yes (None: it does not)."""
         if not path.exists():
             return None
+        store = session.store
+        if store is not None and store.path == path.resolve() and header_save_id(path) == store.save_id:
+            return None  # this session wrote the file last (every autosave asks): no need to read it
         stored = stored_session(path)
         return None if same_session(session, stored) else SaveConflict(path, stored)
 

@@ -28,3 +28,20 @@ def project(camera: Any, point: np.ndarray, width: float, height: float) -> np.n
     f = 0.5 * height / np.tan(0.5 * camera.fov)
     z = rel @ forward
     return np.array([0.5 * width + f * (rel @ right) / z, 0.5 * height + f * (rel @ down) / z])
+
+
+def drag_along(page: Any, camera: Any, box: dict, origin: np.ndarray, direction: np.ndarray, *,
+               grab: float, tip: float, pixels: float, moves: int) -> None:
+    """Press the mouse at ``origin + grab * direction`` (world, m: ``direction`` a gizmo arrow
+    scaled to its length) on the canvas ``box`` (playwright's bounding box) and move it
+    ``moves`` times by ``pixels`` towards ``origin + tip * direction`` on screen, then release.
+    Each move waits for a frame in software WebGL: keep them few."""
+    at = project(camera, origin + grab * direction, box["width"], box["height"])
+    to = project(camera, origin + tip * direction, box["width"], box["height"])
+    step = (to - at) / max(float(np.linalg.norm(to - at)), 1e-6)
+    x0, y0 = box["x"] + at[0], box["y"] + at[1]
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    for k in range(1, moves + 1):
+        page.mouse.move(x0 + pixels * k * step[0], y0 + pixels * k * step[1])
+    page.mouse.up()

@@ -92,11 +92,6 @@ class DemonstrationsPanel:
                 return i
         return None
 
-    def select(self, i: int) -> None:
-        """Make demonstration ``i`` the one the controls act on."""
-        self._selected = self._demos()[i].uid
-        self._show()
-
     def _chosen(self, event: viser.GuiEvent) -> None:
         for i, demo in enumerate(self._demos()):
             if option_label(i, demo) == self.choice.value:
@@ -132,12 +127,12 @@ class DemonstrationsPanel:
         signature = tuple((d.uid, d.name, d.enabled) for d in demos)
         if signature == self._signature:
             return
-        new = [d.uid for d in demos if d.uid not in {s[0] for s in self._signature}]
+        known = {uid for uid, _, _ in self._signature}
+        new = [d.uid for d in demos if d.uid not in known]
         self._signature = signature
         self.summary.content = list_html(demos)
-        if new and len(new) < len(demos) or self._index() is None:
-            # a new recording (or an undo) is what the person will look at next
-            self._selected = (new[-1] if new else demos[-1].uid) if demos else None
+        if new or self._index() is None:  # a recording or an undo is what the person looks at next
+            self._selected = new[-1] if new else demos[-1].uid if demos else None
         self._show()
 
     def _show(self) -> None:
