@@ -31,6 +31,19 @@ def test_dtw_matches_the_reference(seed):
     assert dtw_distance(b, a) == pytest.approx(dtw_reference(a, b), rel=1e-12, abs=1e-12)
 
 
+def test_dtw_is_batched_over_leading_axes():
+    rng = np.random.default_rng(7)
+    a = np.cumsum(rng.normal(size=(2, 3, 17, 2)), axis=2)
+    b = np.cumsum(rng.normal(size=(2, 3, 11, 2)), axis=2)
+    out = dtw_distance(a, b)
+    assert out.shape == (2, 3)
+    for i in range(2):
+        for j in range(3):
+            assert out[i, j] == pytest.approx(dtw_reference(a[i, j], b[i, j]), rel=1e-12)
+    with pytest.raises(ValueError, match="same leading shape"):
+        dtw_distance(a, b[:1])
+
+
 def test_dtw_known_values():
     line = np.linspace(0, 1, 50)[:, None] * np.array([[3.0, 4.0]])
     assert dtw_distance(line, line) == 0.0

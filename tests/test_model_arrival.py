@@ -54,3 +54,37 @@ def test_a_push_must_be_followed_by_a_new_rest_and_starts_come_in_batches(reach)
     assert len(batch) == len(demos) and all(a.at_rest for a in batch)
     single = reproduce_until_rest(rep, starts[2], bound)
     np.testing.assert_allclose(batch[2].rollout.x, single.rollout.x, atol=1e-9)
+
+
+def test_a_batch_ends_once_every_reproduction_has_come_to_rest(reach, monkeypatch):
+    from teach_app.model.arrival import rest_steps
+    from teach_app.model.control import STOP_EVERY
+
+    demos, rep = reach
+    starts = np.stack([d[0, :2] for d in demos] + [demos[1][0, :2] + 0.05])
+    bound = 3 * max(len(d) for d in demos)
+    calls = []
+
+    def stop(t, dx, h):
+        calls.append((t, dx.shape, h.shape))
+        return False
+    full = rep.rollout(starts, bound, stop=stop)  # asked, never stopping: the whole rollout
+    assert [c[0] for c in calls] == list(range(STOP_EVERY, bound, STOP_EVERY))
+    assert calls[0][1] == (STOP_EVERY + 1, len(starts), 2) and calls[0][2][:2] == (STOP_EVERY + 1, len(starts))
+    assert full.x.shape == (len(starts), bound + 1, 2)
+    cut = rep.rollout(starts, bound, stop=lambda t, dx, h: t >= 3 * STOP_EVERY)
+    assert cut.x.shape == (len(starts), 3 * STOP_EVERY + 1, 2)
+    np.testing.assert_array_equal(cut.x, full.x[:, :3 * STOP_EVERY + 1])
+    # Until rest: the same arrivals as read off the whole rollout, from a rollout cut short.
+    rolled = []
+    plain = rep.rollout
+    monkeypatch.setattr(rep, "rollout", lambda *a, **kw: rolled.append(plain(*a, **kw)) or rolled[-1])
+    arrivals = reproduce_until_rest(rep, starts, bound)
+    first = rest_steps(full.dx, full.h, rest_speed(rep), end_states(rep), 10)
+    assert all(a.at_rest for a in arrivals) and [a.n_steps for a in arrivals] == first.tolist()
+    steps = rolled[0].x.shape[1] - 1
+    assert first.max() + 10 - 1 <= steps < first.max() + 10 + STOP_EVERY and steps < bound / 2
+    for a, x in zip(arrivals, full.x):
+        np.testing.assert_array_equal(a.rollout.x, x[:a.n_steps + 1])
+    with pytest.raises(ValueError, match="can_stop"):
+        rep.rollout(starts[0], 10, stop=stop)

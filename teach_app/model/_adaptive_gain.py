@@ -57,8 +57,12 @@ def log_likelihood_range(model: HMM, pos: list[int], workspace: tuple[np.ndarray
     corners = lo + (hi - lo) * ((np.arange(2 ** p)[:, None] >> np.arange(p)) & 1)
     inside = lo + (hi - lo) * np.random.default_rng(0).random((n_samples, p))
     pts = np.concatenate([corners, inside])
-    z = np.einsum("nkp,kpq->nkq", pts[:, None, :] - mu[None], prec)
-    like = (log_norm[None] - 0.5 * np.einsum("nkq,nkq->nk", z, z)).max(1)
+    # Whitened per state, (x - mu_k) L_k, for every state in one matmul.
+    k = len(mu)
+    z = pts @ prec.transpose(1, 0, 2).reshape(p, k * p)
+    z -= np.einsum("kp,kpq->kq", mu, prec).reshape(-1)
+    z *= z
+    like = (log_norm - 0.5 * (z @ np.repeat(np.eye(k), p, axis=0))).max(1)  # (sums per state)
     return float(like.min()), float(log_norm.max())
 
 

@@ -24,11 +24,6 @@ MAX_SELECTION_DEMOS = 12
 #: this many extents off; the paths are compared at this many points.
 NOT_AT_REST = 1.0
 PATH_POINTS = 50
-#: Reproductions are rolled out to this many times the median demonstration's length first;
-#: only those not at rest by then go on to the bound of 2x the longest (a rollout step does not
-#: depend on the bound, so the result is the same; a pause or a hold makes a demonstration
-#: longer than its reproduction, which moves without them).
-FIRST_BOUND = 1.25
 
 
 def correlation_time(demos: Sequence[np.ndarray]) -> float:
@@ -112,15 +107,12 @@ def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[
     extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in train]), axis=0))) + 1e-12
     rep = Reproducer(model, pos_dims=pos, vel_dims=prepared.vel_dims, dt=prepared.dt)
     starts = np.stack([d[0, pos] for d in test])
-    bound = int(2 * max(len(d) for d in test))
-    arrivals = reproduce_until_rest(rep, starts, min(int(FIRST_BOUND * np.median([len(d) for d in test])), bound))
-    late = [i for i, a in enumerate(arrivals) if not a.at_rest]
-    if late and arrivals[late[0]].n_steps < bound:
-        for i, a in zip(late, reproduce_until_rest(rep, starts[late], bound)):
-            arrivals[i] = a
-    out = np.empty(len(test))
-    for i, (a, d) in enumerate(zip(arrivals, test)):
-        x = a.rollout.x
-        path = dtw_distance(resample(x, PATH_POINTS), resample(d[:, pos], PATH_POINTS)) / PATH_POINTS
-        out[i] = (path + np.linalg.norm(x[-1] - d[-1, pos])) / extent + (0.0 if a.at_rest else NOT_AT_REST)
-    return out
+    # (Rolled out together, until all have come to rest or the bound.)
+    arrivals = reproduce_until_rest(rep, starts, int(2 * max(len(d) for d in test)))
+    paths = np.stack([resample(a.rollout.x, PATH_POINTS) for a in arrivals])
+    shown = np.stack([resample(d[:, pos], PATH_POINTS) for d in test])
+    path = dtw_distance(paths, shown) / PATH_POINTS
+    end = np.linalg.norm(paths[:, -1] - shown[:, -1], axis=1)
+    rested = np.array([a.at_rest for a in arrivals])
+    return (path + end) / extent + np.where(rested, 0.0, NOT_AT_REST)
+

@@ -6,8 +6,10 @@ the forward variable on the states where the demonstrations ended (``HMM.finals`
 it never does, at a bound, with a message saying so. Resting anywhere else (a stall on the
 way) is not arriving: the rollout goes on, and may still move on.
 
-The rollout is computed to the bound in one call (a step costs microseconds) and cut at the
-first sample of the hold, so the result equals :meth:`Reproducer.rollout` up to that step.
+The rollout is computed in one call and cut at the first sample of the hold, so the result
+equals :meth:`Reproducer.rollout` up to that step. Where the reproducer allows it
+(``Reproducer.can_stop``: start points ``(B, P)``, no region), the rollout ends as soon as every
+one of them has come to rest, instead of running on to the bound.
 """
 
 from __future__ import annotations
@@ -72,6 +74,26 @@ def rest_steps(dx: np.ndarray, h: np.ndarray, speed: float, ends: np.ndarray, ho
     return np.where(rests.any(1), rests.argmax(1), -1)
 
 
+class _RestWatch:
+    """A rollout's ``stop``: True once every rollout has come to rest (:func:`rest_steps`),
+    found on the steps since the last call (and the ``hold - 1`` before them)."""
+
+    def __init__(self, n: int, speed: float, ends: np.ndarray, hold: int, min_steps: int) -> None:
+        self.speed, self.ends, self.hold, self.min_steps = speed, ends, hold, min_steps
+        self.first = np.full(n, -1)
+        self.checked = 0  # steps looked at so far
+
+    def __call__(self, t: int, dx: np.ndarray, h: np.ndarray) -> bool:
+        low = max(self.checked - self.hold + 1, 0)
+        moving = dx[low:t + 1].transpose(1, 0, 2).copy()  # (B, n, P)
+        moving[:, :max(self.min_steps - low, 0)] = np.inf
+        found = rest_steps(moving, h[low:t + 1].transpose(1, 0, 2), self.speed, self.ends, self.hold)
+        new = (self.first < 0) & (found >= 0)
+        self.first[new] = found[new] + low
+        self.checked = t + 1
+        return bool(np.all(self.first >= 0))
+
+
 def reproduce_until_rest(reproducer: Reproducer, x0: np.ndarray, max_steps: int, *,
                          dx0: np.ndarray | None = None, perturb: Mapping[int, np.ndarray] | None = None,
                          min_steps: int = 0, fraction: float = REST_FRACTION,
@@ -83,14 +105,16 @@ def reproduce_until_rest(reproducer: Reproducer, x0: np.ndarray, max_steps: int,
     the motion must rest again). ``dx0``, ``perturb`` as in :meth:`Reproducer.rollout`.
     """
     x0 = np.asarray(x0, dtype=np.float64)
-    out = reproducer.rollout(x0, max_steps, dx0=dx0, perturb=perturb)
     single = x0.ndim == 1
-    dx, h = (out.dx[None], out.h[None]) if single else (out.dx, out.h)
     n_hold = max(int(round(hold / reproducer.dt)), 1)
+    speed, ends = rest_speed(reproducer, fraction), end_states(reproducer)
+    watch = None if single or not reproducer.can_stop else _RestWatch(len(x0), speed, ends, n_hold, min_steps)
+    out = reproducer.rollout(x0, max_steps, dx0=dx0, perturb=perturb, **({} if watch is None else {"stop": watch}))
+    dx, h = (out.dx[None], out.h[None]) if single else (out.dx, out.h)
     # Only rests from min_steps on count: earlier steps are masked as moving.
     dx = dx.copy()
     dx[:, :min(min_steps, dx.shape[1])] = np.inf
-    first = rest_steps(dx, h, rest_speed(reproducer, fraction), end_states(reproducer), n_hold)
+    first = rest_steps(dx, h, speed, ends, n_hold)
     arrivals = []
     for b, f in enumerate(first):
         x, v, hh, kp = (out.x, out.dx, out.h, out.kp) if single else (out.x[b], out.dx[b], out.h[b], out.kp[b])

@@ -9,7 +9,7 @@ when several landmark frames are fused.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +52,10 @@ FORWARD_PULL = True
 #: varying places would pull towards their average (measured: 4 cm off B on one layout of
 #: ``bench fidelity``, against 0.7 cm worst without), and the fusion already stops on B.
 GOAL_ATTRACTOR = True
+
+#: How often a rollout asks its ``stop`` whether it may end (steps): a check reads the steps
+#: since the last one, so it costs about what a step does.
+STOP_EVERY = 16
 
 #: Added to the predicted state distribution so that a start point far from every state's
 #: successors still gets finite, normalisable weights (it then falls back to plain GMR).
@@ -311,7 +315,8 @@ class Reproducer:
 
     # -- rollouts ----------------------------------------------------------------------------
     def rollout(self, x0: np.ndarray, n_steps: int, *, dx0: np.ndarray | None = None,
-                perturb: Mapping[int, np.ndarray] | None = None) -> Rollout:
+                perturb: Mapping[int, np.ndarray] | None = None,
+                stop: Callable[[int, np.ndarray, np.ndarray], bool] | None = None) -> Rollout:
         """Reproduce from ``x0 (P,)`` (or ``(B, P)`` start points at once) for ``n_steps`` steps.
 
         ``dx0`` defaults to zero. ``perturb`` maps a step index to a displacement ``(P,)`` or
@@ -319,16 +324,31 @@ class Reproducer:
         ``region`` (or a TPHMM's goal) the rollout is checked by
         :func:`~teach_app.model.guard.guard`: the hand stops where it would leave the region
         (moving further out; a push outside that comes back is let be).
+
+        ``stop(t, dx, h)``, for ``(B, P)`` start points with the paper's or the basic controller
+        and no region (:attr:`can_stop`), is called every :data:`STOP_EVERY` steps with the
+        velocities ``dx (t + 1, B, P)`` and forward variables ``h (t + 1, B, K)`` so far (time
+        first; views, valid during the call); when it returns True the rollout ends at step
+        ``t``. The steps before are those of the whole rollout.
         """
-        out = self._rollout(x0, n_steps, dx0, perturb)
+        if stop is not None and not (self.can_stop and np.ndim(x0) == 2):
+            raise ValueError("stop= needs (B, P) start points and a reproducer without a region, a TPHMM's "
+                             "goal or the LQR tracker (Reproducer.can_stop)")
+        out = self._rollout(x0, n_steps, dx0, perturb, stop)
         if self.region is None and self.fused is None:
             return out
         goal, note = (None, None) if self.fused is None else (self.fused.goal_position, self.fused.note)
         x, dx, stop_step, message = guard_rollout(out.x, out.dx, self.region, goal, note, pushed=perturb or ())
         return Rollout(x, dx, out.h, out.kp, stop_step, message)
 
+    @property
+    def can_stop(self) -> bool:
+        """Whether :meth:`rollout` takes ``stop`` (the step-by-step controllers, no guard)."""
+        return self._tracker is None and self.region is None and self.fused is None
+
     def _rollout(self, x0: np.ndarray, n_steps: int, dx0: np.ndarray | None,
-                 perturb: Mapping[int, np.ndarray] | None) -> Rollout:
+                 perturb: Mapping[int, np.ndarray] | None,
+                 stop: Callable[[int, np.ndarray, np.ndarray], bool] | None = None) -> Rollout:
         single = np.ndim(x0) == 1
         x, dx, n_steps, perturb = rollout_inputs(x0, n_steps, dx0, perturb, len(self.pos_dims))
         b, p = x.shape
@@ -355,6 +375,10 @@ class Reproducer:
                 dx = vel
             xs[t], dxs[t], hs_out[t] = x, dx, hs[0]
             if t == n_steps:
+                break
+            if stop is not None and t and t % STOP_EVERY == 0 and stop(t, dxs[:t + 1], hs_out[:t + 1]):
+                n_steps = t
+                xs, dxs, hs_out, kps = xs[:t + 1], dxs[:t + 1], hs_out[:t + 1], kps[:t + 1]
                 break
             if extended:
                 kp = kp_max * fraction

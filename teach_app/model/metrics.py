@@ -88,10 +88,11 @@ def final_error(repro: np.ndarray, target_end: np.ndarray) -> float | np.ndarray
     return float(out) if out.ndim == 0 else out
 
 
-def dtw_distance(a: np.ndarray, b: np.ndarray) -> float:
+def dtw_distance(a: np.ndarray, b: np.ndarray) -> float | np.ndarray:
     """Dynamic time warping distance: the sum of Euclidean distances between matched samples
     along the optimal monotone warping path from ``(0, 0)`` to ``(T_a - 1, T_b - 1)`` (steps
-    (1, 0), (0, 1), (1, 1)); ``a (T_a, P)``, ``b (T_b, P)``.
+    (1, 0), (0, 1), (1, 1)); ``a (..., T_a, P)``, ``b (..., T_b, P)`` with the same leading
+    shape, batched over it (a float for ``(T, P)`` inputs).
 
     Sampling assumption: the value is a *sum* over the path, so it grows with the number of
     samples; it compares timing-free shape only between trajectories sampled alike. Compare
@@ -104,17 +105,20 @@ def dtw_distance(a: np.ndarray, b: np.ndarray) -> float:
     with ``C`` the row's cumulative cost, so each row is a cumulative minimum, not a loop.
     """
     a, b = _traj(a, "a"), _traj(b, "b")
-    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
-        raise ValueError(f"a {a.shape} and b {b.shape} must be (T, P) with the same P")
-    cost = cdist(a, b)
-    row = np.cumsum(cost[0])
-    for c in cost[1:]:
+    if a.shape[:-2] != b.shape[:-2] or a.shape[-1] != b.shape[-1]:
+        raise ValueError(f"a {a.shape} and b {b.shape} must be (..., T, P) with the same leading shape and the same P")
+    if a.ndim == 2:
+        cost = cdist(a, b)[None]
+    else:
+        cost = np.linalg.norm(a[..., :, None, :] - b[..., None, :, :], axis=-1).reshape(-1, a.shape[-2], b.shape[-2])
+    row = np.cumsum(cost[:, 0], axis=1)
+    for c in np.moveaxis(cost, 1, 0)[1:]:
         t = c.copy()
-        t[0] += row[0]
-        t[1:] += np.minimum(row[:-1], row[1:])
-        cum = np.cumsum(c)
-        row = cum + np.minimum.accumulate(t - cum)
-    return float(row[-1])
+        t[:, 0] += row[:, 0]
+        t[:, 1:] += np.minimum(row[:, :-1], row[:, 1:])
+        cum = np.cumsum(c, axis=1)
+        row = cum + np.minimum.accumulate(t - cum, axis=1)
+    return float(row[0, -1]) if a.ndim == 2 else row[:, -1].reshape(a.shape[:-2])
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
