@@ -377,6 +377,37 @@ def test_the_reproduction_criterion_scores_a_model_fitted_before_and_stops_at_th
     assert again is first and k not in done and scores2 == pytest.approx(scores)  # scored, not fitted again
 
 
+def test_the_reproduction_search_stops_once_more_states_no_longer_change_its_choice():
+    from teach_app.model.selection import SETTLED, SETTLED_WITHIN, enough
+
+    ks = list(range(1, 13))
+    scores = {1: 0.9, 2: 0.3, 3: 0.05, 4: 0.027, 5: 0.026, 6: 0.025}
+    worst = {k: v * 1.5 for k, v in scores.items()}
+    # K = 4 is chosen (within 10 % + 0.005 of the best); 5, 6 and 7 must be scored too.
+    assert not enough("reproduction", ks, scores, scores, worst=worst)
+    more = {**scores, 7: 0.0255}
+    assert enough("reproduction", ks, more, more, worst={**worst, 7: 0.03})
+    assert SETTLED == 3 and not enough("bic", ks, more, more, worst={**worst, 7: 0.03})
+    # A choice that reproduces badly (two variants' chains of one state each) never stops it.
+    far = {k: 0.2 for k in more}
+    assert not enough("reproduction", ks, more, far, worst={k: 2 * SETTLED_WITHIN for k in more})
+    # Nor does a choice with smaller candidates still to come (a preview's K scored first).
+    assert not enough("reproduction", ks, {4, 5, 6, 7}, {k: more[k] for k in (4, 5, 6, 7)}, worst=worst)
+    # A K that reproduces every demonstration within PASS stops it once those below are done.
+    assert enough("reproduction", ks, {1, 2, 3}, {1: 0.9, 2: 0.3, 3: 0.01}, passed=[3], worst=worst)
+
+
+def test_hurried_drags_are_searched_to_three_states_past_the_choice():
+    from teach_app.bench.fidelity import person_sets
+    from teach_app.model.selection import SETTLED
+
+    case = next(c for c in person_sets(0) if c["family"] == "strokes" and c["n"] == 5)
+    best, scores = select_n_states(case["demos"], range(1, 13), dt=case["dt"])
+    k = best.n_states
+    # (A K that passed would have ended the search at itself.)
+    assert k + SETTLED <= 12 and sorted(scores) == list(range(1, k + SETTLED + 1)), (k, sorted(scores))
+
+
 def test_the_reproduction_criterion_refits_a_stalling_candidate_with_more_regularisation():
     # Two unlabelled variants dragged as a person would: some candidates' reproductions stall on
     # the way; each scored model is a plain fit at REG or, where that one stalled, at STALL_REG.

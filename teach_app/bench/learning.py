@@ -6,11 +6,12 @@ fitted by the background :class:`teach_app.learning.Learner`: K by the default c
 fixed; position only (P = 3) and with orientation (P = 6). Time from ``submit`` to
 ``on_result`` (median and min of the repeats), with the worker already started.
 
-"Demonstration end -> final model": as the page teaches. 8 person-like drags of about 2 s
+"Demonstration end -> final model": as the page teaches. 7 person-like drags of about 2 s
 (:mod:`teach_app.bench._person`: strokes to the ball, every kind of drag, replayed through the
-real recorder, so they end at rest) are fitted; then a ninth demonstration is added and the
+real recorder, so they end at rest) are fitted; then the eighth demonstration is added and the
 session submitted as the page does when a demonstration ends (K by the default criterion, the
-shown model's K as the preview), and the time to the final result is measured. The sweep in
+shown model's K as the preview), and the time to the final result is measured (``--demos``
+sets the number of demonstrations after the last one). The sweep in
 the worker alone and with its helper process (:data:`teach_app.learning.worker.SWEEP_PROCESSES`)
 are measured in turns in one run (two learners), so that the machine's load hits both alike.
 """
@@ -54,7 +55,7 @@ def swings(n_demos: int = 8, duration: float = 2.0, dt: float = 0.01, jitter: fl
     return session
 
 
-def dragged(n_demos: int = 9, seed: int = 0) -> Session:
+def dragged(n_demos: int = 8, seed: int = 0) -> Session:
     """A WAM session of ``n_demos`` person-like drags of a stroke to the ball, about 2 s each
     with the rest the recorder keeps (every kind of drag in turn), recorded by the app's
     recorder (metres)."""
@@ -79,10 +80,11 @@ def _prefix(session: Session, n: int) -> Session:
 
 
 def demonstration_end_rows(repeat: int, n_demos: int = 8, processes: tuple[int, ...] = (1, 2)) -> list[dict]:
-    """Per number of sweep processes: the times from submitting the session with one more
-    demonstration (the shown model's K as the preview) to the final result, measured in turns."""
-    full = dragged(n_demos + 1)
-    before, after = _prefix(full, n_demos), full
+    """Per number of sweep processes: the times from submitting the session whose last
+    demonstration (of ``n_demos``) has just ended (the shown model's K, that of the others, as
+    the preview) to the final result, measured in turns."""
+    full = dragged(n_demos)
+    before, after = _prefix(full, n_demos - 1), full
     times: dict[int, list[float]] = {p: [] for p in processes}
     previews: dict[int, list[float]] = {p: [] for p in processes}
     chosen: dict[int, tuple] = {}
@@ -133,7 +135,7 @@ def demonstration_end_rows(repeat: int, n_demos: int = 8, processes: tuple[int, 
     rows = []
     for p in processes:
         shown, k, scored = chosen[p]
-        rows.append({"fit": f"demonstration end -> final model, {n_demos} + 1 drags of ~2 s, {DEFAULT_CRITERION}, "
+        rows.append({"fit": f"demonstration end -> final model, drag {n_demos} of {n_demos} (~2 s each), {DEFAULT_CRITERION}, "
                             f"{p} sweep process{'es' if p > 1 else ''}",
                      "K": k, "K before": shown, "K scored": scored,
                      "first model s (median)": statistics.median(previews[p]) if previews[p] else None,
@@ -147,11 +149,13 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="teach-app bench learning")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--json", default=None)
+    parser.add_argument("--demos", type=int, default=8,
+                        help="demonstration end: the number of demonstrations once the last has ended")
     parser.add_argument("--only", choices=("all", "demonstration-end"), default="all",
                         help="demonstration-end: only the demonstration end -> final model rows")
     args = parser.parse_args(argv)
     if args.only == "demonstration-end":
-        rows = demonstration_end_rows(args.repeat)
+        rows = demonstration_end_rows(args.repeat, args.demos)
         report("learning: demonstration end -> final model", rows, json_path=args.json)
         return 0
     session = swings()
@@ -166,7 +170,7 @@ def main(argv: list[str]) -> int:
         delivered[job] = (time.perf_counter(), results)
         done.set()
 
-    rows = demonstration_end_rows(args.repeat)
+    rows = demonstration_end_rows(args.repeat, args.demos)
     start = time.perf_counter()
     with Learner(on_result=on_result) as learner:
         learner.ping()

@@ -140,7 +140,7 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
     while the search runs.
 
     ``map`` runs the sweep's candidates (:func:`select_n_states`'s hook: the learner's worker
-    passes one that fits every other candidate in a helper process).
+    passes one that shares the candidates with a helper process).
 
     ``progress(info)`` gets small dicts: ``phase`` ("bic" or "em"), ``frame``, ``K``,
     ``iteration``, ``log_likelihood``, ``fraction`` (0..1 over the whole job); when a K is
@@ -172,17 +172,22 @@ def fit_frames(source: Session | FrameData | Sequence[FrameData], *, n_states: i
         frames = [replace(f, notes=[*f.notes, f"not one task-parameterized model: {why}"]) for f in frames]
         items = [next((f for f in frames if f.frame == it.frame), it) if isinstance(it, FrameData) else it
                  for it in items]
-    first = [preview] if preview is not None else []
+    # One frame: the preview is fitted inside its search, while the search's other processes
+    # start on the other candidates; several: every frame's preview first, then the searches.
+    first = [preview] if preview is not None and len(frames) > 1 else []
     job = _Job(criterion if n_states is None else None, hmm_options, progress, cancel, map)
     if len(frames) > 1 and frames[0].frame != WORLD:  # landmark frames: say how they are fused
         job.extra = {"fusion": PER_FRAME}
     for f in frames:
         job.plan(f, first)
     for f in frames:
-        job.plan(f, [k for k in ks if k != preview])
+        job.plan(f, [k for k in ks if k not in first])
     if first:
         on_preview({f.frame: job.select(f, first, provisional=True) for f in frames})
-    fitted = {f.frame: job.select(f, ks) for f in frames}
+    inside = preview if preview is not None and len(frames) == 1 else None
+    fitted = {f.frame: job.select(f, ks, preview=inside, on_preview=None if inside is None else
+                                  lambda model, f=f: on_preview({f.frame: job.provisional(f, model)}))
+              for f in frames}
     return {it.frame: it if isinstance(it, FitResult) else fitted[it.frame] for it in items}
 
 
@@ -256,6 +261,7 @@ class _Job:
         self.max_iter = max(int(hmm_options.get("max_iter", 100)), 1)
         self.start: dict[tuple[str, int], float] = {}  # (frame, K) -> weight of the fits before
         self.total = 0.0
+        self.fraction = 0.0  # the largest share of the job reported done
         self.outcomes: dict[tuple[str, int], tuple[HMM | str, float]] = {}  # (frame, K) -> (model or error, BIC)
         self.seconds: dict[str, float] = {}
         self.extra: dict[str, Any] = {}  # settings every record of this job holds
@@ -268,17 +274,20 @@ class _Job:
     def _report(self, data: FrameData, k: int, iteration: int, **info: Any) -> None:
         if self.progress is not None:
             done = self.start[(data.frame, k)] + k * min(iteration / self.max_iter, 1.0)
+            # Never backwards: a search's processes fit candidates out of order.
+            self.fraction = max(self.fraction, min(done / self.total, 1.0))
             self.progress(dict(phase=self.phase, frame=data.frame, K=k, iteration=iteration,
-                               fraction=min(done / self.total, 1.0), **info))
+                               fraction=self.fraction, **info))
 
     def _check_cancel(self) -> None:
         if self.cancel is not None and self.cancel():
             raise FitCancelled
 
-    def select(self, data: FrameData, ks: list[int], provisional: bool = False) -> FitResult:
+    def select(self, data: FrameData, ks: list[int], provisional: bool = False, preview: int | None = None,
+               on_preview: Callable[[HMM], None] | None = None) -> FitResult:
         """The fit of ``data`` with the K of ``ks`` the criterion picks (a preview or a fixed K:
-        the paper's BIC of its one fit), by :func:`select_n_states`; a K fitted to all
-        demonstrations before (the preview's) is not fitted again."""
+        the paper's BIC of its one fit), by :func:`select_n_states` (``preview``, ``on_preview``:
+        its preview); a K fitted to all demonstrations before (a preview's) is not fitted again."""
         criterion = self.criterion if self.criterion is not None and not provisional else "bic"
 
         def fitted(k: int, model: HMM | str | None, score: float) -> None:
@@ -295,7 +304,8 @@ class _Job:
             best, bic = select_n_states(
                 data.demos, ks, criterion=criterion, dt=data.dt,
                 on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
-                on_fit=fitted, cancel=self._check_cancel, map=self.map, **self.hmm_options,
+                on_fit=fitted, cancel=self._check_cancel, map=self.map, preview=preview, on_preview=on_preview,
+                **self.hmm_options,
                 fitted={k: self.outcomes[(data.frame, k)] for k in ks if (data.frame, k) in self.outcomes})
         except ValueError as exc:  # no K could be fitted, or the demonstrations were refused before any
             for k in ks:
@@ -304,6 +314,10 @@ class _Job:
             best, bic = None, {}
         self.seconds[data.frame] = self.seconds.get(data.frame, 0.0) + time.perf_counter() - start
         return self.result(data, ks, best, bic, provisional)
+
+    def provisional(self, data: FrameData, model: HMM) -> FitResult:
+        """A preview's result: ``model`` with its BIC, as a fixed K's fit would give it."""
+        return self.result(data, [model.n_states], model, {model.n_states: float(model.bic(data.demos))}, True)
 
     def result(self, data: FrameData, ks: list[int], best: HMM | None, bic: dict[int, float],
                provisional: bool) -> FitResult:

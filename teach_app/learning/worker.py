@@ -2,8 +2,8 @@
 
 :class:`Learner` runs :func:`teach_app.learning.fitting.fit_frames` (the pure fit: K by BIC or fixed,
 progress, cancellation, failures turned into error results) in one ``spawn`` worker process
-so that the server's GIL stays free; the worker fits every other candidate K of a sweep in a
-helper process of its own (:class:`_PairMap`), so that a sweep uses both cores of a 2-core
+so that the server's GIL stays free; the worker shares a sweep's candidates K with a helper
+process of its own (:class:`_SweepMap`), so that a sweep uses both cores of a 2-core
 machine (at a lower priority than the server, so that a drag stays responsive)::
 
     with Learner(on_progress=show_progress, on_result=draw_models) as learner:
@@ -17,6 +17,7 @@ Frame data go to the worker as plain dicts of arrays; results come back as :clas
 
 from __future__ import annotations
 
+import collections
 import functools
 import logging
 import multiprocessing
@@ -26,7 +27,7 @@ import queue as queue_module
 import threading
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
@@ -65,18 +66,21 @@ def _init_worker(messages: Any, latest: Any, sweep_processes: int = SWEEP_PROCES
     _worker["messages"], _worker["latest"] = messages, latest
     _worker["map"] = map
     if sweep_processes > 1:
-        helpers = ProcessPoolExecutor(max_workers=sweep_processes - 1, mp_context=multiprocessing.get_context("spawn"),
-                                      initializer=_init_helper, initargs=(os.getpid(), latest))
+        context = multiprocessing.get_context("spawn")
+        # The sweep under way (_Sweep.number): a candidate of a search that has stopped stops too.
+        _worker["sweep"] = sweep = context.Value("q", 0)
+        helpers = ProcessPoolExecutor(max_workers=sweep_processes - 1, mp_context=context,
+                                      initializer=_init_helper, initargs=(os.getpid(), latest, sweep))
         helpers.submit(_worker_pid)  # start it now: spawn and imports take about a second
         # A worker joins its children when it ends, before its executors' exit hooks run, and
         # its queues close at exit priority 10: stop the helpers before both, or the worker
         # (and the learner's shutdown) waits forever.
         multiprocessing.util.Finalize(helpers, helpers.shutdown, kwargs={"wait": True, "cancel_futures": True},
                                       exitpriority=100)
-        _worker["map"] = _PairMap(helpers, sweep_processes)
+        _worker["map"] = _SweepMap(helpers, sweep_processes - 1, sweep)
 
 
-def _init_helper(parent: int, latest: Any) -> None:
+def _init_helper(parent: int, latest: Any, sweep: Any) -> None:
     """A sweep helper ends itself with its worker, runs below its priority, sees the latest
     job number (to stop a superseded job's fit), and has the model imported before its first
     candidate."""
@@ -87,51 +91,115 @@ def _init_helper(parent: int, latest: Any) -> None:
         os.nice(HELPER_NICENESS)
     except OSError:  # not allowed here: same priority then
         pass
-    _worker["latest"] = latest
+    _worker["latest"], _worker["sweep"] = latest, sweep
     import teach_app.model.selection  # noqa: F401
 
 
-def _helper_step(job: int, iteration: int, log_likelihood: float) -> None:
-    """A helper's EM-iteration hook: a superseded job's fit stops here."""
-    if _worker["latest"].value != job:
+def _helper_step(job: int, sweep: int, iteration: int, log_likelihood: float) -> None:
+    """A helper's EM-iteration hook: the fit of a superseded job, or of a search that has
+    stopped, stops here."""
+    if _worker["latest"].value != job or _worker["sweep"].value != sweep:
         raise FitCancelled
 
 
-class _PairMap:
-    """A ``map`` for :func:`teach_app.model.select_n_states` that fits all but every ``n``-th
-    candidate, from the first, here (with their progress and cancel hooks: the larger K,
-    the worker not being niced) and the others queued in the helper processes at once (their
-    progress is reported when they are done; they stop at their next EM iteration once
-    ``job`` is superseded). Results come lazily in the candidates' order; closing it (a search
-    that stopped) drops the queued ones."""
+class _SweepMap:
+    """A ``map`` for :func:`teach_app.model.select_n_states` that shares a sweep's candidates
+    between this process and the helper processes as each becomes free: the next candidate in
+    increasing K goes to whichever is free first (a helper is handed its next one the moment
+    it returns a result). This process fits its candidates with their progress and cancel
+    hooks; a helper's progress is reported when it is done, and it stops at its next EM
+    iteration once ``job`` is superseded. Results come lazily in the candidates' order;
+    closing it (a search that stopped) drops the candidates nobody has started.
 
-    def __init__(self, helpers: ProcessPoolExecutor, n: int) -> None:
-        self.helpers, self.n = helpers, n
+    (A fixed share, every other candidate to the helper, left this process waiting for the
+    helper's first result before it began, and one of the two idle for the last ~0.2 s of a
+    sweep of 8 demonstrations: 0.71 s against 0.6 s from a demonstration's end to the final
+    model, ``teach-app bench learning --only demonstration-end``.)"""
+
+    def __init__(self, helpers: ProcessPoolExecutor, n_helpers: int, counter: Any) -> None:
+        self.helpers, self.n_helpers = helpers, n_helpers
+        self.counter = counter  # shared with the helpers: the number of the sweep under way
         self.job = 0          # the job whose candidates are fitted now (set by _run_job)
         self.broken = False   # a helper died: every candidate is fitted here from then on
 
-    def __call__(self, fn: Callable, items: Any) -> Any:
-        items = list(items)
-        remote: dict[int, Future] = {}
-        if not self.broken:
+    def __call__(self, fn: Callable, items: Any) -> _Sweep:
+        with self.counter.get_lock():
+            self.counter.value += 1
+            number = self.counter.value
+        sweep = _Sweep(self, fn, list(items), number)
+        for _ in range(self.n_helpers):
+            sweep.hand_out()  # at once, not at the first result: the caller may fit a preview meanwhile
+        return sweep
+
+
+class _Sweep:
+    """One call of :class:`_SweepMap`: an iterator over ``fn(item)`` in the items' order
+    (items ``(prepared, K, ...)`` of :func:`teach_app.model.selection.fit_candidate`)."""
+
+    def __init__(self, owner: _SweepMap, fn: Callable, items: list, number: int) -> None:
+        self.owner, self.fn, self.items, self.number = owner, fn, items, number
+        self.step = functools.partial(_helper_step, owner.job, number)
+        self.horizon = float("inf")  # the largest K the search may still need (hold_beyond)
+        self.lock = threading.Lock()
+        self.free = collections.deque(range(len(items)))  # not taken by anyone yet, in order
+        self.remote: dict[int, Future] = {}
+        self.local: dict[int, Any] = {}
+        self.next = 0
+        self.closed = False
+
+    def hand_out(self, _: Future | None = None) -> None:
+        """Give a helper the next free item (also as a helper's result arrives, in the executor's thread)."""
+        with self.lock:
+            if self.closed or self.owner.broken or not self.free:
+                return
+            i = self.free.popleft()
             try:
-                step = functools.partial(_helper_step, self.job)
-                remote = {i: self.helpers.submit(fn, (*item[:3], step)) for i, item in enumerate(items)
-                          if i % self.n == 0 and len(items) > 1}
+                future = self.owner.helpers.submit(self.fn, (*self.items[i][:3], self.step))
             except RuntimeError:  # BrokenProcessPool, or shut down
-                self.broken = True
-        try:
-            for i, item in enumerate(items):
-                if i in remote:
-                    try:
-                        yield remote[i].result()
-                        continue
-                    except BrokenProcessPool:
-                        self.broken = True
-                yield fn(item)
-        finally:
-            for future in remote.values():
-                future.cancel()
+                self.owner.broken = True
+                self.free.appendleft(i)
+                return
+            self.remote[i] = future
+        future.add_done_callback(self.hand_out)
+
+    def __iter__(self) -> _Sweep:
+        return self
+
+    def __next__(self) -> Any:
+        i = self.next
+        if i >= len(self.items):
+            raise StopIteration
+        while i not in self.local:
+            with self.lock:
+                future = self.remote.get(i)
+                # While a helper has i: the next free one, if the search may still need it.
+                wanted = self.free and (self.free[0] == i or self.items[self.free[0]][1] <= self.horizon)
+                mine = self.free.popleft() if wanted and (future is None or not future.done()) else None
+            if mine is not None:  # (i itself, or a later one while a helper has i)
+                self.local[mine] = self.fn(self.items[mine])
+                continue
+            try:
+                self.local[i] = future.result()
+            except BrokenProcessPool:
+                self.owner.broken = True
+                self.local[i] = self.fn(self.items[i])
+        self.next += 1
+        return self.local.pop(i)
+
+    def hold_beyond(self, k: float) -> None:
+        """The search needs no candidate above ``k`` unless its choice changes: this process
+        starts none of those while it waits for a helper (the helpers may)."""
+        self.horizon = k
+
+    def close(self) -> None:
+        """Drop what nobody has started, and stop what a helper runs (a search that stopped)."""
+        with self.lock:
+            self.closed = True
+        for future in self.remote.values():
+            future.cancel()
+        with self.owner.counter.get_lock():
+            if self.owner.counter.value == self.number:
+                self.owner.counter.value += 1
 
 
 def _worker_pid() -> int:
@@ -144,7 +212,7 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
     stops at its next EM iteration and puts nothing."""
     messages, latest = _worker["messages"], _worker["latest"]
     sweep = _worker.get("map", map)
-    if isinstance(sweep, _PairMap):
+    if isinstance(sweep, _SweepMap):
         sweep.job = job
     last = [0.0]
 

@@ -27,7 +27,8 @@ BIC keeps adding states until the top of the range. The criteria here (``criteri
   the refit kept if more of its reproductions come to rest. The search goes up from K = 1
   and stops at the first K that reproduces every demonstration within :data:`PASS`; if none
   does, K is, among those whose reproductions came to rest most often, the smallest within
-  :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best.
+  :data:`REL_TOL` (plus :data:`ABS_TOL`) of the best, and the search stops once
+  :data:`SETTLED` more states did not change that choice (:func:`enough`).
 
 Every fit here uses the regularisation :data:`REG` unless ``reg`` is given. Every score is
 "lower is better"; the chosen model is always fitted to all demonstrations.
@@ -69,6 +70,11 @@ ABS_TOL = 0.005
 #: "reproduction": a K reproduces the demonstrations when each one's error is at most this
 #: (a share of the extent: 1.5 cm of path and end together on a 50 cm motion).
 PASS = 0.03
+#: "reproduction": the search stops once the chosen K stayed the choice over this many more
+#: candidates ...
+SETTLED = 3
+#: ... and each of its reproductions is within this share of the extent (:func:`enough`).
+SETTLED_WITHIN = 0.06
 #: The regularisation of the fits made here (``reg`` of :class:`HMM`: this share of each
 #: coordinate's variance is added to every covariance) unless the caller gives one: three
 #: times HMM's default. Measured on person-like drags: with 1e-3 (HMM's default) six of 48
@@ -131,6 +137,7 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
         chosen = demos if len(demos) <= MAX_SELECTION_DEMOS else per_group(demos, MAX_SELECTION_DEMOS)
         fits = [(chosen, chosen)]
         subset = len(chosen) < len(demos)
+
     else:
         stride = max(int(round(HELDOUT_STEP / dt)), 1)
         fits = folds([d[::stride] for d in demos])
@@ -150,24 +157,25 @@ class Scored:
     passed: bool = False
     unrested: int = 0
     reg: float | None = None      # the regularisation of the scored fit, when not the given one
+    worst: float = np.inf         # "reproduction": the largest error of one reproduction
 
 
 def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
                     callback: Callable[[int, float], None] | None = None) -> Scored:
     """The criterion's score of K states (see :class:`Scored`), summed over its fits. Raises
     ``ValueError`` when K does not suit the data."""
-    total, model, passed, unrested, reg = 0.0, None, False, 0, None
+    total, model, passed, unrested, reg, worst = 0.0, None, False, 0, None, np.inf
     for train, test in prepared.fits:
         m = HMM(k, **hmm_kwargs).fit(train, callback=callback)
         part = _score_model(prepared, m, train, test)
         part = _unstalled(prepared, k, hmm_kwargs, part, train, test, callback)
         total += part.score
-        passed, unrested, reg = part.passed, part.unrested, part.reg
+        passed, unrested, reg, worst = part.passed, part.unrested, part.reg, part.worst
         if part.model is not None and not prepared.subset:
             model = part.model
     if not np.isfinite(total):
         raise ValueError("non-finite score")
-    return Scored(float(total), model, passed, unrested, reg=reg)
+    return Scored(float(total), model, passed, unrested, reg=reg, worst=worst)
 
 
 def _unstalled(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], scored: Scored, train: list[np.ndarray],
@@ -202,7 +210,8 @@ def _score_model(prepared: Prepared, m: HMM, train: list[np.ndarray], test: list
     errors = reproduction_errors(m, train, test, prepared)
     if c == "heldout-reproduction":
         return Scored(float(np.sum(errors)))
-    return Scored(float(np.mean(errors)), m, bool(np.all(errors <= PASS)), int(np.sum(errors >= NOT_AT_REST)))
+    return Scored(float(np.mean(errors)), m, bool(np.all(errors <= PASS)), int(np.sum(errors >= NOT_AT_REST)),
+                  worst=float(np.max(errors)))
 
 
 def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
@@ -226,15 +235,45 @@ def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
     return min(k for k, v in pool.items() if v <= limit)
 
 
-def enough(k: int, criterion: str, passed: Iterable[int] = ()) -> bool:
-    """Whether a search up from small K can stop after scoring ``k`` (every smaller candidate
-    scored): "reproduction" stops at the first K that ``passed``; the other criteria never stop
-    early. (Stops when more states bring nothing better were tried: after three more states,
-    the score is not monotone in K, e.g. two variants' chains of one state each rest early and
-    far, so it stopped at 2; after one more state with every reproduction within 8 % of the
-    extent, LASA's median DTW rose from 1.08x to 1.41x the demonstrations' floor, and within
-    4 % to 1.10x, for a tenth of the candidates saved.)"""
-    return criterion == "reproduction" and k in passed
+def enough(criterion: str, candidates: Sequence[int], done: Iterable[int], scores: Mapping[int, float],
+           passed: Iterable[int] = (), unrested: Mapping[int, int] | None = None,
+           worst: Mapping[int, float] | None = None) -> bool:
+    """Whether a search up from small K can stop, the ``done`` candidates scored (``scores``,
+    ``passed``, ``unrested`` as in :func:`choose`; ``worst {K: the largest error of one of its
+    reproductions}``). The other criteria never stop early; "reproduction" stops
+
+    - at a K that ``passed`` once every smaller candidate is done, or
+    - once the K it would choose now (:func:`choose`) reproduces every demonstration within
+      :data:`SETTLED_WITHIN` and every candidate below it and the :data:`SETTLED` above it
+      are done: more states did not change the choice.
+
+    (Measured: the second rule scores 8 of 12 candidates where 5 states are chosen, chooses the
+    same K on 43 of the person suite's 48 sets (all 288 reproductions still arrive) and on 21
+    of LASA's 26 shapes, and leaves LASA's median DTW at 1.08x the demonstrations' floor.
+    Without the bound on the chosen K's errors, two variants' chains of one state each, resting
+    early and far, stopped the search at K = 2;
+    stopping after one more state with every reproduction within 8 % of the extent raised
+    LASA's median DTW to 1.41x, and after two more states within 6 % to 1.34x.)"""
+    limit = horizon(criterion, candidates, scores, passed, unrested, worst)
+    done = set(done)
+    return limit < np.inf and all(j in done for j in candidates if j <= limit)
+
+
+def horizon(criterion: str, candidates: Sequence[int], scores: Mapping[int, float], passed: Iterable[int] = (),
+            unrested: Mapping[int, int] | None = None, worst: Mapping[int, float] | None = None) -> float:
+    """The largest K that :func:`enough` may still need scored unless the choice changes: below
+    the smallest K that passed, or the :data:`SETTLED` candidates above the choice (inf when
+    neither rule can stop the search yet)."""
+    passed = list(passed)
+    if criterion != "reproduction" or not scores:
+        return np.inf
+    if passed:
+        return min(passed)
+    chosen = choose(dict(scores), criterion, passed, unrested)
+    if (worst or {}).get(chosen, np.inf) > SETTLED_WITHIN:
+        return np.inf
+    above = [j for j in sorted(candidates) if j > chosen][:SETTLED]
+    return float(above[-1]) if above else float(chosen)
 
 
 def _score(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any], model: HMM | None = None,
@@ -269,7 +308,8 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
                     on_iteration: Callable[[int, int, float], None] | None = None,
                     on_fit: Callable[[int, HMM | str | None, float], None] | None = None,
                     cancel: Callable[[], None] | None = None, fitted: Mapping[int, Outcome] | None = None,
-                    map: Callable[..., Iterator] = map, **hmm_kwargs) -> tuple[HMM, dict[int, float]]:
+                    map: Callable[..., Iterator] = map, preview: int | None = None,
+                    on_preview: Callable[[HMM], None] | None = None, **hmm_kwargs) -> tuple[HMM, dict[int, float]]:
     """Fit one HMM per candidate K, score it by ``criterion`` (:data:`CRITERIA`; "bic" is the
     paper's), keep the one the criterion picks (:func:`choose`).
 
@@ -278,8 +318,8 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
 
     Returns the chosen K's model fitted to all demonstrations and ``{K: score}`` for every
     candidate that could be fitted and was scored, in increasing K ("reproduction" stops at
-    the first K that reproduces every demonstration, :func:`enough`; the UI draws this curve;
-    lower is better). Fits use ``reg`` = :data:`REG` unless ``hmm_kwargs`` give it. A K that
+    the first K that reproduces every demonstration, or once more states no longer change
+    its choice, :func:`enough`; the UI draws this curve; lower is better). Fits use ``reg`` = :data:`REG` unless ``hmm_kwargs`` give it. A K that
     the data cannot support (more states than distinct samples, a degenerate covariance) is
     left out.
 
@@ -287,6 +327,9 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     log_likelihood)`` after every EM iteration; ``on_fit(K, model of all demonstrations (None:
     the criterion fitted none) or error message, score)`` when a candidate is done;
     ``cancel()`` before every fit and every iteration, which stops the search by raising.
+    ``preview``, a candidate K, is fitted first, to all demonstrations, in this process (while a
+    ``map`` that starts at once fits the others), and ``on_preview(model)`` gets that model
+    before it is scored: a quick model to show while the search runs.
     ``fitted`` holds models of all demonstrations fitted before, ``{K: (model or error message,
     bic)}``: they are not fitted again (nor reported); a criterion that scores that model
     ("bic" by the given BIC, "bic-effective", "reproduction") scores it, the others use it as
@@ -308,14 +351,18 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     errors: list[str] = []
     passed: list[int] = []
     unrested: dict[int, int] = {}
+    worst: dict[int, float] = {}
+    done: set[int] = set()  # candidates scored, or that could not be fitted
 
     def take(k: int, scored: Scored | str, report: bool) -> None:
+        done.add(k)
         if isinstance(scored, str):
             errors.append(f"K={k}: {scored}")
             if report and on_fit is not None:
                 on_fit(k, scored, float("nan"))
             return
         scores[k], models[k], unrested[k] = scored.score, scored.model, scored.unrested
+        worst[k] = scored.worst
         if scored.reg is not None:
             regs[k] = scored.reg
         if scored.passed:
@@ -337,13 +384,19 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
             except ValueError as exc:
                 take(k, str(exc), report=False)
     limit = min(passed, default=np.inf) if prepared.criterion == "reproduction" else np.inf
-    results = map(fit_candidate, _jobs(prepared, [k for k in ks if k not in fitted and k < limit], hmm_kwargs,
-                                       on_iteration, cancel))
+    fresh = [k for k in ks if k not in fitted and k < limit]
+    early = preview if preview in fresh else None
+    results = map(fit_candidate, _jobs(prepared, [k for k in fresh if k != early], hmm_kwargs, on_iteration, cancel))
     try:
+        if early is not None:  # fitted here while ``map`` may have started on the others
+            _preview(prepared, demos, early, hmm_kwargs, on_iteration, cancel, on_preview, take)
+        hold = getattr(results, "hold_beyond", None)
         for k, scored in results:
             take(k, scored, report=True)
-            if enough(k, prepared.criterion, passed):
+            if enough(prepared.criterion, ks, done, scores, passed, unrested, worst):
                 break
+            if hold is not None:
+                hold(horizon(prepared.criterion, ks, scores, passed, unrested, worst))
     finally:
         close = getattr(results, "close", None)  # a generator's pending work is dropped
         if close is not None:
@@ -356,6 +409,25 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
         known = fitted.get(best, ("", 0.0))[0]
         model = known if isinstance(known, HMM) else HMM(best, **{**hmm_kwargs, "reg": regs.get(best, hmm_kwargs["reg"])}).fit(demos)
     return model, {k: scores[k] for k in sorted(scores)}
+
+
+def _preview(prepared: Prepared, demos: list[np.ndarray], k: int, hmm_kwargs: dict[str, Any],
+             on_iteration: Callable[[int, int, float], None] | None, cancel: Callable[[], None] | None,
+             on_preview: Callable[[HMM], None] | None, take: Callable[[int, Scored | str, bool], None]) -> None:
+    """Fit K states to all demonstrations, hand the model to ``on_preview``, then score it."""
+    if cancel is not None:
+        cancel()
+    try:
+        model = HMM(k, **hmm_kwargs).fit(demos, callback=functools.partial(_step, k, on_iteration, cancel))
+    except ValueError as exc:
+        take(k, str(exc), True)
+        return
+    if on_preview is not None:
+        on_preview(model)
+    try:
+        take(k, _score(prepared, k, hmm_kwargs, model), True)
+    except ValueError as exc:
+        take(k, str(exc), True)
 
 
 def _jobs(prepared: Prepared, ks: list[int], hmm_kwargs: dict[str, Any],
