@@ -183,8 +183,10 @@ def person_rows(seeds: list[int], criteria: list[str]) -> tuple[list[dict], dict
                 seconds = time.process_time() - start
                 err, rest = arrivals(model, case["demos"], case["ends"], case["dt"])
                 entry = per.setdefault((case["family"], criterion), {"K": [], "LL": [], "rep": [], "err": [], "ok": [],
-                                                                     "seconds": [], "top": 0, "unsupported": 0})
+                                                                     "seconds": [], "top": 0, "unsupported": 0,
+                                                                     "scored": []})
                 entry["K"].append(model.n_states)
+                entry["scored"].append(len(scores))
                 entry["err"] += err.tolist()
                 entry["ok"] += ((err < ARRIVED) & rest).tolist()
                 entry["seconds"].append(seconds)
@@ -200,6 +202,7 @@ def person_rows(seeds: list[int], criteria: list[str]) -> tuple[list[dict], dict
     for (family, criterion), e in per.items():
         err, ok = np.array(e["err"]), np.array(e["ok"])
         rows.append({"family": family, "criterion": criterion, "K chosen": " ".join(map(str, e["K"])),
+                     "K scored": " ".join(map(str, e["scored"])),
                      "held-out LL prefers": " ".join(map(str, e["LL"])),
                      "held-out repro. prefers": " ".join(map(str, e["rep"])),
                      f"K = {top} (without held-out support)": f"{e['top']} ({e['unsupported']})",
@@ -207,7 +210,7 @@ def person_rows(seeds: list[int], criteria: list[str]) -> tuple[list[dict], dict
                      "at rest within 2 cm": f"{int(ok.sum())}/{len(ok)}", "share": float(ok.mean()),
                      "select CPU s median / max": f"{np.median(e['seconds']):.2f} / {max(e['seconds']):.2f}"})
         t = totals.setdefault(criterion, {"ok": 0, "n": 0, "worst family": 1.0, "top": 0, "top_unsupported": 0,
-                                          "median K": [], "select CPU s": []})
+                                          "median K": [], "select CPU s": [], "K scored": 0})
         t["ok"] += int(ok.sum())
         t["n"] += len(ok)
         t["worst family"] = min(t["worst family"], float(ok.mean()))
@@ -215,6 +218,7 @@ def person_rows(seeds: list[int], criteria: list[str]) -> tuple[list[dict], dict
         t["top_unsupported"] += e["unsupported"]
         t["median K"] += e["K"]
         t["select CPU s"] += e["seconds"]
+        t["K scored"] += sum(e["scored"])
     for t in totals.values():
         t["median K"] = float(np.median(t["median K"]))
         t["select CPU s"] = float(np.median(t["select CPU s"]))

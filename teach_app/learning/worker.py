@@ -113,7 +113,7 @@ class _SweepMap:
 
     (A fixed share, every other candidate to the helper, left this process waiting for the
     helper's first result before it began, and one of the two idle for the last ~0.2 s of a
-    sweep of 8 demonstrations: 0.71 s against 0.6 s from a demonstration's end to the final
+    sweep of 8 demonstrations: 0.71 s against 0.57 s from a demonstration's end to the final
     model, ``teach-app bench learning --only demonstration-end``.)"""
 
     def __init__(self, helpers: ProcessPoolExecutor, n_helpers: int, counter: Any) -> None:
