@@ -137,7 +137,6 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
         chosen = demos if len(demos) <= MAX_SELECTION_DEMOS else per_group(demos, MAX_SELECTION_DEMOS)
         fits = [(chosen, chosen)]
         subset = len(chosen) < len(demos)
-
     else:
         stride = max(int(round(HELDOUT_STEP / dt)), 1)
         fits = folds([d[::stride] for d in demos])
@@ -251,9 +250,9 @@ def enough(criterion: str, candidates: Sequence[int], done: Iterable[int], score
     same K on 43 of the person suite's 48 sets (all 288 reproductions still arrive) and on 21
     of LASA's 26 shapes, and leaves LASA's median DTW at 1.08x the demonstrations' floor.
     Without the bound on the chosen K's errors, two variants' chains of one state each, resting
-    early and far, stopped the search at K = 2;
-    stopping after one more state with every reproduction within 8 % of the extent raised
-    LASA's median DTW to 1.41x, and after two more states within 6 % to 1.34x.)"""
+    early and far, stopped the search at K = 2; stopping after one more state with every
+    reproduction within 8 % of the extent raised LASA's median DTW to 1.41x, and after two more
+    states within 6 % to 1.34x.)"""
     limit = horizon(criterion, candidates, scores, passed, unrested, worst)
     done = set(done)
     return limit < np.inf and all(j in done for j in candidates if j <= limit)
@@ -319,9 +318,9 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     Returns the chosen K's model fitted to all demonstrations and ``{K: score}`` for every
     candidate that could be fitted and was scored, in increasing K ("reproduction" stops at
     the first K that reproduces every demonstration, or once more states no longer change
-    its choice, :func:`enough`; the UI draws this curve; lower is better). Fits use ``reg`` = :data:`REG` unless ``hmm_kwargs`` give it. A K that
-    the data cannot support (more states than distinct samples, a degenerate covariance) is
-    left out.
+    its choice, :func:`enough`; the UI draws this curve; lower is better). Fits use ``reg`` =
+    :data:`REG` unless ``hmm_kwargs`` give it. A K that the data cannot support (more states
+    than distinct samples, a degenerate covariance) is left out.
 
     Hooks (the app's progress bar and its cancel button): ``on_iteration(K, iteration,
     log_likelihood)`` after every EM iteration; ``on_fit(K, model of all demonstrations (None:
@@ -386,17 +385,20 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     limit = min(passed, default=np.inf) if prepared.criterion == "reproduction" else np.inf
     fresh = [k for k in ks if k not in fitted and k < limit]
     early = preview if preview in fresh else None
-    results = map(fit_candidate, _jobs(prepared, [k for k in fresh if k != early], hmm_kwargs, on_iteration, cancel))
+    results = iter(map(fit_candidate, _jobs(prepared, [k for k in fresh if k != early], hmm_kwargs, on_iteration,
+                                            cancel)))
     try:
         if early is not None:  # fitted here while ``map`` may have started on the others
             _preview(prepared, demos, early, hmm_kwargs, on_iteration, cancel, on_preview, take)
-        hold = getattr(results, "hold_beyond", None)
-        for k, scored in results:
-            take(k, scored, report=True)
-            if enough(prepared.criterion, ks, done, scores, passed, unrested, worst):
-                break
+        hold = getattr(results, "hold_beyond", None)  # (a map that may run ahead is told how far)
+        while not enough(prepared.criterion, ks, done, scores, passed, unrested, worst):
             if hold is not None:
                 hold(horizon(prepared.criterion, ks, scores, passed, unrested, worst))
+            try:
+                k, scored = next(results)
+            except StopIteration:
+                break
+            take(k, scored, report=True)
     finally:
         close = getattr(results, "close", None)  # a generator's pending work is dropped
         if close is not None:
