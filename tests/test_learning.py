@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from teach_app.kinematics import load_rig
 from teach_app.learning.fitting import store_results
 from teach_app.learning import FitCancelled, FitResult, Learner, fit_frames
-from teach_app.model.selection import DEFAULT_CRITERION, PASS, REG, STALL_REG
+from teach_app.model.selection import DEFAULT_CRITERION, PASS, REG, SETTLED, STALL_REG
 from teach_app.poses import quat_to_matrix
 from teach_app.recording import estimate_velocity
 from teach_app.session import Session
@@ -287,8 +287,8 @@ def test_the_default_criterion_chooses_the_smallest_k_that_reproduces_the_demons
     assert all(np.isfinite(list(result.bic.values()))) and k < 12
     if max(result.bic) == k:
         assert sorted(result.bic) == list(range(1, k + 1)) and result.bic[k] <= PASS
-    else:
-        assert sorted(result.bic) == list(range(1, 13))
+    else:  # or once SETTLED more states did not change its choice (else it scores them all)
+        assert sorted(result.bic) in (list(range(1, min(k + SETTLED, 12) + 1)), list(range(1, 13)))
         assert result.bic[k] <= 1.1 * min(result.bic.values()) + 0.005
     assert result.settings["reg"] in (REG, STALL_REG)  # the selection's, or its refit of a stalling K
     _check_model(result, k, 6)

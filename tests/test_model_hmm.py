@@ -412,15 +412,17 @@ def test_the_reproduction_criterion_refits_a_stalling_candidate_with_more_regula
     # Two unlabelled variants dragged as a person would: some candidates' reproductions stall on
     # the way; each scored model is a plain fit at REG or, where that one stalled, at STALL_REG.
     from teach_app.bench.fidelity import person_sets
-    from teach_app.model.selection import STALL_REG
+    from teach_app.model.selection import SEARCH_MAX_ITER, STALL_REG
 
     case = next(c for c in person_sets(0) if c["family"] == "two variants" and c["n"] == 5)
     seen = {}
     best, scores = select_n_states(case["demos"], range(1, 9), dt=case["dt"],
                                    on_fit=lambda k, model, score: seen.update({k: model}))
     assert {m.reg for m in seen.values()} <= {REG, STALL_REG} and STALL_REG in {m.reg for m in seen.values()}
-    for k, m in seen.items():
-        np.testing.assert_allclose(m.means, HMM(k, reg=m.reg).fit(case["demos"]).means, rtol=1e-9, atol=1e-12)
+    for k, m in seen.items():  # (the search's fits stop early: the model scored is the one returned)
+        assert m.n_iter_ <= SEARCH_MAX_ITER
+        again = HMM(k, reg=m.reg, max_iter=SEARCH_MAX_ITER).fit(case["demos"])
+        np.testing.assert_allclose(m.means, again.means, rtol=1e-9, atol=1e-12)
     assert best is seen[best.n_states]
     # Given the larger regularisation, nothing is refitted.
     given = {}

@@ -11,7 +11,8 @@ fixed; position only (P = 3) and with orientation (P = 6). Time from ``submit`` 
 real recorder, so they end at rest) are fitted; then the eighth demonstration is added and the
 session submitted as the page does when a demonstration ends (K by the default criterion, the
 shown model's K as the preview), and the time to the final result is measured (``--demos``
-sets the number of demonstrations after the last one). The sweep in
+sets the number of demonstrations after the last one), position only and with the hand's
+orientation (the WAM page's default). The sweep in
 the worker alone and with its helper process (:data:`teach_app.learning.worker.SWEEP_PROCESSES`)
 are measured in turns in one run (two learners), so that the machine's load hits both alike.
 """
@@ -80,14 +81,16 @@ def _prefix(session: Session, n: int) -> Session:
 
 
 def demonstration_end_rows(repeat: int, n_demos: int = 8, processes: tuple[int, ...] = (1, 2)) -> list[dict]:
-    """Per number of sweep processes: the times from submitting the session whose last
-    demonstration (of ``n_demos``) has just ended (the shown model's K, that of the others, as
-    the preview) to the final result, measured in turns."""
+    """Per number of sweep processes, position only and with the hand's orientation (the WAM
+    page's default): the times from submitting the session whose last demonstration (of
+    ``n_demos``) has just ended (the shown model's K, that of the others, as the preview) to the
+    final result, measured in turns."""
     full = dragged(n_demos)
     before, after = _prefix(full, n_demos - 1), full
-    times: dict[int, list[float]] = {p: [] for p in processes}
-    previews: dict[int, list[float]] = {p: [] for p in processes}
-    chosen: dict[int, tuple] = {}
+    cases = [(p, turned) for turned in (False, True) for p in processes]
+    times: dict[tuple, list[float]] = {c: [] for c in cases}
+    previews: dict[tuple, list[float]] = {c: [] for c in cases}
+    chosen: dict[tuple, tuple] = {}
     learners: dict[int, Learner] = {}
     events: dict[int, dict] = {}
 
@@ -120,28 +123,29 @@ def demonstration_end_rows(repeat: int, n_demos: int = 8, processes: tuple[int, 
             learners[p].ping()
         time.sleep(2.0)  # the helpers warm up (spawn, imports)
         for _ in range(repeat):
-            for p in processes:
-                _, _, results = fit(p, before, {})
+            for p, turned in cases:
+                _, _, results = fit(p, before, {"orientation": turned})
                 shown = results["ball"].n_states
-                seconds, preview, results = fit(p, after, {"preview_states": shown})
-                times[p].append(seconds)
+                seconds, preview, results = fit(p, after, {"preview_states": shown, "orientation": turned})
+                times[(p, turned)].append(seconds)
                 if preview is not None:
-                    previews[p].append(preview)
+                    previews[(p, turned)].append(preview)
                 r = results["ball"]
-                chosen[p] = (shown, r.n_states, len(r.bic))
+                chosen[(p, turned)] = (shown, r.n_states, len(r.bic))
     finally:
         for learner in learners.values():
             learner.shutdown()
     rows = []
-    for p in processes:
-        shown, k, scored = chosen[p]
-        rows.append({"fit": f"demonstration end -> final model, drag {n_demos} of {n_demos} (~2 s each), {DEFAULT_CRITERION}, "
+    for p, turned in cases:
+        shown, k, scored = chosen[(p, turned)]
+        what = "with the hand's orientation (P = 6)" if turned else "position (P = 3)"
+        rows.append({"fit": f"demonstration end -> final model, drag {n_demos} of {n_demos} (~2 s each), {what}, "
                             f"{p} sweep process{'es' if p > 1 else ''}",
                      "K": k, "K before": shown, "K scored": scored,
-                     "first model s (median)": statistics.median(previews[p]) if previews[p] else None,
-                     "final s (median)": statistics.median(times[p]), "final s (min)": min(times[p]),
-                     "final s (max)": max(times[p]), "target s": 0.5,
-                     "final in time": statistics.median(times[p]) <= 0.5})
+                     "first model s (median)": statistics.median(previews[(p, turned)]) if previews[(p, turned)] else None,
+                     "final s (median)": statistics.median(times[(p, turned)]), "final s (min)": min(times[(p, turned)]),
+                     "final s (max)": max(times[(p, turned)]), "target s": 0.5,
+                     "final in time": statistics.median(times[(p, turned)]) <= 0.5})
     return rows
 
 

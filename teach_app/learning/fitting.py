@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from teach_app.model import CANDIDATES, HMM, select_n_states
-from teach_app.model.selection import DEFAULT_CRITERION, check_criterion
+from teach_app.model.selection import DEFAULT_CRITERION, SEARCH_MAX_ITER, check_criterion
 from teach_app.session import ModelRecord, Session
 from teach_app.learning.training_data import WORLD, FrameData, frame_data, session_frames
 from teach_app.learning.landmark_models import DEFAULT_FUSION, PER_FRAME, TP_HMM, check_fusion_name, fit_tp, tp_frames
@@ -289,6 +289,9 @@ class _Job:
         the paper's BIC of its one fit), by :func:`select_n_states` (``preview``, ``on_preview``:
         its preview); a K fitted to all demonstrations before (a preview's) is not fitted again."""
         criterion = self.criterion if self.criterion is not None and not provisional else "bic"
+        options = dict(self.hmm_options)
+        if provisional and self.criterion == "reproduction":  # fitted as the search would (it reuses it)
+            options.setdefault("max_iter", SEARCH_MAX_ITER)
 
         def fitted(k: int, model: HMM | str | None, score: float) -> None:
             if isinstance(model, str):
@@ -305,7 +308,7 @@ class _Job:
                 data.demos, ks, criterion=criterion, dt=data.dt,
                 on_iteration=lambda k, i, ll: self._report(data, k, i, log_likelihood=ll),
                 on_fit=fitted, cancel=self._check_cancel, map=self.map, preview=preview, on_preview=on_preview,
-                **self.hmm_options,
+                **options,
                 fitted={k: self.outcomes[(data.frame, k)] for k in ks if (data.frame, k) in self.outcomes})
         except ValueError as exc:  # no K could be fitted, or the demonstrations were refused before any
             for k in ks:

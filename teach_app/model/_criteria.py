@@ -116,3 +116,23 @@ def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[
     rested = np.array([a.at_rest for a in arrivals])
     return (path + end) / extent + np.where(rested, 0.0, NOT_AT_REST)
 
+
+
+def neighbour_errors(demos: Sequence[np.ndarray], pos: list[int]) -> np.ndarray:
+    """``(M,)``: each demonstration's distance to its nearest other one, in the units of
+    :func:`reproduction_errors` (the mean distance of the matched points of the two paths, DTW
+    of :data:`PATH_POINTS` points each, plus the distance of their ends, in units of the
+    demonstrations' extent): what a reproduction from its start cannot be expected to beat,
+    where the demonstrations themselves differ (e.g. the hand's turn at the end). Zeros for a
+    single demonstration."""
+    from teach_app.model.metrics import dtw_distance, resample
+
+    if len(demos) < 2:
+        return np.zeros(len(demos))
+    extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in demos]), axis=0))) + 1e-12
+    paths = np.stack([resample(d[:, pos], PATH_POINTS) for d in demos])
+    i, j = np.triu_indices(len(demos), 1)
+    apart = dtw_distance(paths[i], paths[j]) / PATH_POINTS + np.linalg.norm(paths[i, -1] - paths[j, -1], axis=1)
+    table = np.full((len(demos), len(demos)), np.inf)
+    table[i, j] = table[j, i] = apart / extent
+    return table.min(1)

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from teach_app.model._criteria import (MAX_SELECTION_DEMOS, NOT_AT_REST, correlation_time, folds,
-                                       per_group, reproduction_errors)
+                                       neighbour_errors, per_group, reproduction_errors)
 from teach_app.model._demos import check_demos
 from teach_app.model.hmm import HMM
 
@@ -73,8 +73,18 @@ PASS = 0.03
 #: "reproduction": the search stops once the chosen K stayed the choice over this many more
 #: candidates ...
 SETTLED = 3
-#: ... and each of its reproductions is within this share of the extent (:func:`enough`).
+#: ... and each of its reproductions is within this share of the extent beyond its
+#: demonstration's own distance to the nearest other one (:func:`enough`; where demonstrations
+#: differ, e.g. in the hand's turn at the end, no reproduction from one's start can beat that).
 SETTLED_WITHIN = 0.06
+#: "reproduction": each candidate's Baum-Welch stops after this many iterations, unless the
+#: caller gives ``max_iter``; the model scored is the model returned (early stopping: the
+#: criterion judges the model's reproductions, not its likelihood). Measured on the person suite:
+#: every reproduction still arrives (288/288) and K = 12 is never chosen, LASA 1.07x the floor
+#: (1.08x converged), and from the end of the eighth of 8 drags with the hand's orientation to the
+#: final model 0.43 s against 0.67 s. Fitting the chosen K to convergence afterwards instead lost
+#: 22 of 288 arrivals: the converged model is not the one that was scored.
+SEARCH_MAX_ITER = 30
 #: The regularisation of the fits made here (``reg`` of :class:`HMM`: this share of each
 #: coordinate's variance is added to every covariance) unless the caller gives one: three
 #: times HMM's default. Measured on person-like drags: with 1e-3 (HMM's default) six of 48
@@ -111,6 +121,7 @@ class Prepared:
     dt: float = 0.01
     note: str = ""
     subset: bool = False  # the fits are of a share of the demonstrations, not of all
+    spread: np.ndarray | None = None  # "reproduction": each one's distance to its nearest other one
 
 
 def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) -> Prepared:
@@ -137,6 +148,7 @@ def prepare(demos: Sequence[np.ndarray], criterion: str, *, dt: float = 0.01) ->
         chosen = demos if len(demos) <= MAX_SELECTION_DEMOS else per_group(demos, MAX_SELECTION_DEMOS)
         fits = [(chosen, chosen)]
         subset = len(chosen) < len(demos)
+        base["spread"] = neighbour_errors(chosen, base["pos_dims"])
     else:
         stride = max(int(round(HELDOUT_STEP / dt)), 1)
         fits = folds([d[::stride] for d in demos])
@@ -156,7 +168,8 @@ class Scored:
     passed: bool = False
     unrested: int = 0
     reg: float | None = None      # the regularisation of the scored fit, when not the given one
-    worst: float = np.inf         # "reproduction": the largest error of one reproduction
+    worst: float = np.inf         # "reproduction": the largest error of one reproduction beyond its
+    #                               demonstration's distance to the nearest other one
 
 
 def score_candidate(prepared: Prepared, k: int, hmm_kwargs: dict[str, Any],
@@ -209,8 +222,9 @@ def _score_model(prepared: Prepared, m: HMM, train: list[np.ndarray], test: list
     errors = reproduction_errors(m, train, test, prepared)
     if c == "heldout-reproduction":
         return Scored(float(np.sum(errors)))
+    beyond = errors if prepared.spread is None else errors - prepared.spread
     return Scored(float(np.mean(errors)), m, bool(np.all(errors <= PASS)), int(np.sum(errors >= NOT_AT_REST)),
-                  worst=float(np.max(errors)))
+                  worst=float(np.max(beyond)))
 
 
 def choose(scores: dict[int, float], criterion: str, passed: Iterable[int] = (),
@@ -243,12 +257,17 @@ def enough(criterion: str, candidates: Sequence[int], done: Iterable[int], score
 
     - at a K that ``passed`` once every smaller candidate is done, or
     - once the K it would choose now (:func:`choose`) reproduces every demonstration within
-      :data:`SETTLED_WITHIN` and every candidate below it and the :data:`SETTLED` above it
-      are done: more states did not change the choice.
+      :data:`SETTLED_WITHIN` (beyond that demonstration's distance to its nearest neighbour)
+      and every candidate below it and the :data:`SETTLED` above it are done: more states did
+      not change the choice.
 
-    (Measured: the second rule scores 8 of 12 candidates where 5 states are chosen, chooses the
-    same K on 43 of the person suite's 48 sets (all 288 reproductions still arrive) and on 21
-    of LASA's 26 shapes, and leaves LASA's median DTW at 1.08x the demonstrations' floor.
+    (Measured: the second rule scores 8 of 12 candidates where 5 states are chosen, 415 of 576
+    on the person suite, where all 288 reproductions still arrive; with the search's early EM
+    stop it chooses the same K as scoring every converged candidate on 18 of LASA's 26 shapes
+    and 38 of the person suite's 48 sets, LASA's median DTW at 1.07x the demonstrations' floor
+    against 1.08x. With 6 %
+    of the extent alone, the orientation's ends, which differ by 0.1 rad between demonstrations,
+    kept every search to 12.
     Without the bound on the chosen K's errors, two variants' chains of one state each, resting
     early and far, stopped the search at K = 2; stopping after one more state with every
     reproduction within 8 % of the extent raised LASA's median DTW to 1.41x, and after two more
@@ -319,7 +338,8 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     candidate that could be fitted and was scored, in increasing K ("reproduction" stops at
     the first K that reproduces every demonstration, or once more states no longer change
     its choice, :func:`enough`; the UI draws this curve; lower is better). Fits use ``reg`` =
-    :data:`REG` unless ``hmm_kwargs`` give it. A K that the data cannot support (more states
+    :data:`REG` (and with "reproduction" ``max_iter`` = :data:`SEARCH_MAX_ITER`) unless
+    ``hmm_kwargs`` give it. A K that the data cannot support (more states
     than distinct samples, a degenerate covariance) is left out.
 
     Hooks (the app's progress bar and its cancel button): ``on_iteration(K, iteration,
@@ -338,7 +358,7 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     first that passes, closing it if it is a generator).
     """
     demos = check_demos(demos)
-    hmm_kwargs = {"reg": REG, **hmm_kwargs}
+    hmm_kwargs = {"reg": REG, **({"max_iter": SEARCH_MAX_ITER} if criterion == "reproduction" else {}), **hmm_kwargs}
     ks = sorted({int(k) for k in candidates})
     if not ks:
         raise ValueError("no candidate numbers of states given: pass e.g. candidates=teach_app.model.CANDIDATES (1 to 12)")
