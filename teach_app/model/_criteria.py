@@ -117,7 +117,6 @@ def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[
     return (path + end) / extent + np.where(rested, 0.0, NOT_AT_REST)
 
 
-
 def neighbour_errors(demos: Sequence[np.ndarray], pos: list[int]) -> np.ndarray:
     """``(M,)``: each demonstration's distance to its nearest other one, in the units of
     :func:`reproduction_errors` (the mean distance of the matched points of the two paths, DTW
