@@ -10,6 +10,7 @@ import numpy as np
 
 from teach_app.model._demos import motion_groups
 from teach_app.model.hmm import HMM
+from teach_app.model.metrics import dtw_distance, resample
 
 if TYPE_CHECKING:
     from teach_app.model.selection import Prepared
@@ -94,44 +95,46 @@ def folds(demos: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], list[np.n
 def reproduction_errors(model: HMM, train: Sequence[np.ndarray], test: Sequence[np.ndarray],
                         prepared: Prepared) -> np.ndarray:
     """``(len(test),)``: how far the reproduction from each ``test`` demonstration's start
-    (default controller, until rest, at most 2x the demonstration's length) is from it, in
-    units of the ``train`` demonstrations' extent (the diagonal of their positions' box): the
-    mean distance of the matched points of the two paths (DTW of :data:`PATH_POINTS` points
-    each), plus the distance of its end to the demonstration's, plus :data:`NOT_AT_REST` if it
-    never came to rest at the learned end."""
+    (default controller, until rest, at most 2x the demonstration's length) is from it
+    (:func:`_apart`, in units of the ``train`` demonstrations' extent), plus
+    :data:`NOT_AT_REST` if it never came to rest at the learned end."""
     from teach_app.model.arrival import reproduce_until_rest
     from teach_app.model.control import Reproducer
-    from teach_app.model.metrics import dtw_distance, resample
 
     pos = prepared.pos_dims
-    extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in train]), axis=0))) + 1e-12
     rep = Reproducer(model, pos_dims=pos, vel_dims=prepared.vel_dims, dt=prepared.dt)
     starts = np.stack([d[0, pos] for d in test])
     # (Rolled out together, until all have come to rest or the bound.)
     arrivals = reproduce_until_rest(rep, starts, int(2 * max(len(d) for d in test)))
-    paths = np.stack([resample(a.rollout.x, PATH_POINTS) for a in arrivals])
-    shown = np.stack([resample(d[:, pos], PATH_POINTS) for d in test])
-    path = dtw_distance(paths, shown) / PATH_POINTS
-    end = np.linalg.norm(paths[:, -1] - shown[:, -1], axis=1)
-    rested = np.array([a.at_rest for a in arrivals])
-    return (path + end) / extent + np.where(rested, 0.0, NOT_AT_REST)
+    apart = _apart(_paths([a.rollout.x for a in arrivals]), _paths([d[:, pos] for d in test]), _extent(train, pos))
+    return apart + np.where([a.at_rest for a in arrivals], 0.0, NOT_AT_REST)
 
 
 def neighbour_errors(demos: Sequence[np.ndarray], pos: list[int]) -> np.ndarray:
     """``(M,)``: each demonstration's distance to its nearest other one, in the units of
-    :func:`reproduction_errors` (the mean distance of the matched points of the two paths, DTW
-    of :data:`PATH_POINTS` points each, plus the distance of their ends, in units of the
-    demonstrations' extent): what a reproduction from its start cannot be expected to beat,
+    :func:`reproduction_errors`: what a reproduction from its start cannot be expected to beat,
     where the demonstrations themselves differ (e.g. the hand's turn at the end). Zeros for a
     single demonstration."""
-    from teach_app.model.metrics import dtw_distance, resample
-
     if len(demos) < 2:
         return np.zeros(len(demos))
-    extent = float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in demos]), axis=0))) + 1e-12
-    paths = np.stack([resample(d[:, pos], PATH_POINTS) for d in demos])
+    paths = _paths([d[:, pos] for d in demos])
     i, j = np.triu_indices(len(demos), 1)
-    apart = dtw_distance(paths[i], paths[j]) / PATH_POINTS + np.linalg.norm(paths[i, -1] - paths[j, -1], axis=1)
     table = np.full((len(demos), len(demos)), np.inf)
-    table[i, j] = table[j, i] = apart / extent
+    table[i, j] = table[j, i] = _apart(paths[i], paths[j], _extent(demos, pos))
     return table.min(1)
+
+
+def _extent(demos: Sequence[np.ndarray], pos: list[int]) -> float:
+    """The diagonal of the demonstrations' positions' box."""
+    return float(np.linalg.norm(np.ptp(np.concatenate([d[:, pos] for d in demos]), axis=0))) + 1e-12
+
+
+def _paths(trajectories: Sequence[np.ndarray]) -> np.ndarray:
+    """``(B, PATH_POINTS, P)``: each trajectory resampled evenly in time."""
+    return np.stack([resample(x, PATH_POINTS) for x in trajectories])
+
+
+def _apart(a: np.ndarray, b: np.ndarray, extent: float) -> np.ndarray:
+    """``(B,)``: how far paths ``a`` and ``b`` (:func:`_paths`) are apart, in units of
+    ``extent``: the mean distance of their matched points (DTW) plus the distance of their ends."""
+    return (dtw_distance(a, b) / PATH_POINTS + np.linalg.norm(a[:, -1] - b[:, -1], axis=1)) / extent

@@ -75,8 +75,10 @@ def rest_steps(dx: np.ndarray, h: np.ndarray, speed: float, ends: np.ndarray, ho
 
 
 class _RestWatch:
-    """A rollout's ``stop``: True once every rollout has come to rest (:func:`rest_steps`),
-    found on the steps since the last call (and the ``hold - 1`` before them)."""
+    """Where each rollout first came to rest (``first``, -1: not yet), found a part at a time:
+    each call looks at the steps since the last one (and the ``hold - 1`` before them), and
+    says whether every rollout has come to rest (a rollout's ``stop``). Rests that begin
+    before ``min_steps`` do not count."""
 
     def __init__(self, n: int, speed: float, ends: np.ndarray, hold: int, min_steps: int) -> None:
         self.speed, self.ends, self.hold, self.min_steps = speed, ends, hold, min_steps
@@ -108,13 +110,13 @@ def reproduce_until_rest(reproducer: Reproducer, x0: np.ndarray, max_steps: int,
     single = x0.ndim == 1
     n_hold = max(int(round(hold / reproducer.dt)), 1)
     speed, ends = rest_speed(reproducer, fraction), end_states(reproducer)
-    watch = None if single or not reproducer.can_stop else _RestWatch(len(x0), speed, ends, n_hold, min_steps)
-    out = reproducer.rollout(x0, max_steps, dx0=dx0, perturb=perturb, **({} if watch is None else {"stop": watch}))
+    # Only rests from min_steps on count (the watch masks earlier steps as moving).
+    watch = _RestWatch(1 if single else len(x0), speed, ends, n_hold, min_steps)
+    early = {} if single or not reproducer.can_stop else {"stop": watch}
+    out = reproducer.rollout(x0, max_steps, dx0=dx0, perturb=perturb, **early)
     dx, h = (out.dx[None], out.h[None]) if single else (out.dx, out.h)
-    # Only rests from min_steps on count: earlier steps are masked as moving.
-    dx = dx.copy()
-    dx[:, :min(min_steps, dx.shape[1])] = np.inf
-    first = rest_steps(dx, h, speed, ends, n_hold)
+    watch(dx.shape[1] - 1, dx.transpose(1, 0, 2), h.transpose(1, 0, 2))  # the steps it has not seen
+    first = watch.first
     arrivals = []
     for b, f in enumerate(first):
         x, v, hh, kp = (out.x, out.dx, out.h, out.kp) if single else (out.x[b], out.dx[b], out.h[b], out.kp[b])

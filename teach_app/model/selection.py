@@ -354,8 +354,9 @@ def select_n_states(demos: Sequence[np.ndarray], candidates: Iterable[int] = CAN
     ("bic" by the given BIC, "bic-effective", "reproduction") scores it, the others use it as
     the final model if K is chosen. ``map`` runs the candidates (e.g. ``executor.map`` of a
     process pool to use every core, then without ``on_iteration`` and ``cancel``; the builtin
-    runs them in turn; "reproduction" consumes its results in increasing K and stops at the
-    first that passes, closing it if it is a generator).
+    runs them in turn; "reproduction" consumes its results in increasing K and stops as
+    :func:`enough` says, closing it if it has ``close``; a result with ``hold_beyond(K)`` is told,
+    before each one is read, the largest K the search may still need, :func:`horizon`).
     """
     demos = check_demos(demos)
     hmm_kwargs = {"reg": REG, **({"max_iter": SEARCH_MAX_ITER} if criterion == "reproduction" else {}), **hmm_kwargs}

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from teach_app.model.control import Reproducer
-from teach_app.model.gaussian import log_density, normalise_log, regression
+from teach_app.model.gaussian import log_density_prec, normalise_log, precision_cholesky, regression
 from teach_app.model.hmm import HMM
 
 #: The regression is followed this many standard deviations of a state's given coordinates
@@ -67,13 +67,12 @@ def expected_start(reproducer: Reproducer, given: np.ndarray) -> np.ndarray:
     in_dims, out_dims = pos[:g], pos[g:]
     priors = np.asarray(model.priors, dtype=np.float64)
     log_prior = np.log(np.maximum(priors, _MIN_PRIOR * priors.max()))
-    in_covs = model.covs[:, in_dims][:, :, in_dims]
-    weights, _ = normalise_log(log_prior[None] + log_density(x, model.means[:, in_dims], in_covs))  # (B, K)
-    a, b, _ = regression(model.means, model.covs, in_dims, out_dims)
     mu = model.means[:, in_dims]
+    prec, log_det = precision_cholesky(model.covs[:, in_dims][:, :, in_dims])  # (one factorisation for both)
+    weights, _ = normalise_log(log_prior[None] + log_density_prec(x, mu, prec, log_det))  # (B, K)
+    a, b, _ = regression(model.means, model.covs, in_dims, out_dims)
     d = x[:, None, :] - mu[None]  # (B, K, G)
-    chol = np.linalg.cholesky(in_covs)
-    m = np.linalg.norm(np.linalg.solve(chol[None], d[..., None])[..., 0], axis=-1)  # (B, K) Mahalanobis
+    m = np.linalg.norm(np.einsum("nkg,kgh->nkh", d, prec), axis=-1)  # (B, K) Mahalanobis
     near = mu[None] + d * np.minimum(1.0, MAX_SIGMAS / np.maximum(m, 1e-300))[..., None]
     rest = np.einsum("nk,nko->no", weights, np.einsum("koi,nki->nko", a, near) + b[None])
     out = np.hstack([x, rest])
