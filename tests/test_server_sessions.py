@@ -85,7 +85,8 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         c.click("Save session")
         c.wait_for(lambda c: _modal(c, "Replace mine.h5?"), 10.0)
         _click(c, "Replace mine.h5")
-        c.wait_for(lambda c: _notified(c, "Saved mine.h5") and app.store.file_of(app.session) == mine, 10.0)
+        # (30 s: it once took longer than 10 s on a clean-clone run, under the suite's load.)
+        c.wait_for(lambda c: _notified(c, "Saved mine.h5") and app.store.file_of(app.session) == mine, 30.0)
         assert load_session(mine).robot == "hoap3"
         assert load_session(tmp_path / "mine.h5.bak").robot == "wam"
         # The same session saved again, to its own file or to the one it came from, asks nothing.
