@@ -34,12 +34,6 @@ def _question(client: HeadlessClient) -> str:
     return next(str(g["_markdown"]) for g in client.gui.values() if "holds another session:" in str(g.get("_markdown", "")))
 
 
-def _click(client: HeadlessClient, label: str) -> None:
-    """Click ``label`` once it has arrived (a modal's buttons follow its title)."""
-    client.wait_for(lambda c: c.find_gui(label) is not None, 5.0)
-    client.click(label)
-
-
 def _state(client: HeadlessClient) -> str:
     """The Session panel's line (robot, name, file, unsaved state)."""
     return next(str(g["_markdown"]) for g in client.gui.values() if " session **" in str(g.get("_markdown", "")))
@@ -65,7 +59,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         question = _question(c)
         assert "a wam session with 1 demonstration" in question
         assert load_session(mine).robot == "wam"
-        _click(c, "Cancel")
+        c.click("Cancel")
         c.wait_for(lambda c: not _modal(c, "Replace mine.h5?"), 5.0)
         assert load_session(mine).robot == "wam"
         c.set("Session name", "spoon")
@@ -84,7 +78,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         c.set("Session name", "mine")
         c.click("Save session")
         c.wait_for(lambda c: _modal(c, "Replace mine.h5?"), 10.0)
-        _click(c, "Replace mine.h5")
+        c.click("Replace mine.h5")
         # (30 s: it once took longer than 10 s on a clean-clone run, under the suite's load.)
         c.wait_for(lambda c: _notified(c, "Saved mine.h5") and app.store.file_of(app.session) == mine, 30.0)
         assert load_session(mine).robot == "hoap3"
@@ -129,7 +123,7 @@ def test_the_unsaved_state_is_one_truth(tmp_path):
         question = next(str(g["_markdown"]) for g in c.gui.values()
                         if "has **unsaved changes**" in str(g.get("_markdown", "")))
         assert "wam session" in question and app.robot == "wam" and app.unsaved
-        _click(c, "Cancel")
+        c.click("Cancel")
         c.click("Save session")
         c.wait_for(lambda c: "nothing unsaved" in _state(c), 10.0)
         c.set("Robot", "hoap3")  # nothing unsaved: no question

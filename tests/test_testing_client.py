@@ -114,3 +114,20 @@ def test_a_second_client_sees_what_the_first_one_changed(server):
         a.set("Record drags", False)
         b.wait_for(lambda c: c.gui_value("Record drags") is False, 5.0)
     assert check.value is False
+
+
+def test_click_waits_for_a_button_that_follows_its_dialog(server):
+    clicked = threading.Event()
+
+    def open_dialog() -> None:
+        time.sleep(0.3)  # the button arrives after the client has been told to click it
+        server.gui.add_button("Discard changes and switch").on_click(lambda _: clicked.set())
+
+    with HeadlessClient(_url(server)) as client:
+        threading.Thread(target=open_dialog, daemon=True).start()
+        client.click("Discard changes and switch", timeout=5.0)
+        assert clicked.wait(5.0)
+        started = time.monotonic()
+        with pytest.raises(LookupError, match="0 GUI elements labelled 'Never shown'"):
+            client.click("Never shown", timeout=0.3)
+        assert time.monotonic() - started < 3.0

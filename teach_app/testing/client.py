@@ -236,8 +236,25 @@ class HeadlessClient:
         self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
 
     def _enabled(self, label: str, within: str | None, timeout: float) -> dict[str, Any]:
-        """The element labelled ``label`` once it is enabled, as a person waits for a greyed-out
-        input (the server refuses values for disabled inputs). Raises TimeoutError."""
+        """The element labelled ``label`` once it has arrived and is enabled, as a person waits
+        for a dialog's buttons to appear (they follow its title) or for a greyed-out input (the
+        server refuses values for disabled inputs).
+
+        Raises:
+            LookupError: at once if several elements match; after ``timeout`` s if none does.
+            TimeoutError: if the element stayed disabled for ``timeout`` s.
+        """
+        def count() -> int:
+            return sum(1 for g in self._gui.values()
+                       if g.get("label") == label and (within is None or self._inside(g, within)))
+
+        with self._cond:
+            if count() > 1:
+                self.find_gui(label, within=within)  # raises, naming the labels present
+        try:
+            self.wait_for(lambda c: count() > 0, timeout)
+        except TimeoutError:
+            self.find_gui(label, within=within)  # raises LookupError, naming the labels present
         element = self.find_gui(label, within=within)
         if element.get("disabled"):
             try:
@@ -248,13 +265,14 @@ class HeadlessClient:
         return element
 
     def click(self, label: str, *, within: str | None = None, timeout: float = 10.0) -> None:
-        """Click the button labelled ``label`` (waiting up to ``timeout`` s while it is disabled)."""
+        """Click the button labelled ``label``, waiting up to ``timeout`` s for it to arrive and be
+        enabled."""
         element = self._enabled(label, within, timeout)
         self.send({"type": "GuiUpdateMessage", "uuid": element["uuid"], "updates": {"value": True}})
 
     def set(self, label: str, value: Any, *, within: str | None = None, timeout: float = 10.0) -> None:
         """Set the value of the input labelled ``label`` (checkbox, slider, dropdown, text),
-        waiting up to ``timeout`` s while it is disabled."""
+        waiting up to ``timeout`` s for it to arrive and be enabled."""
         element = self._enabled(label, within, timeout)
         if isinstance(value, np.generic):
             value = value.item()
