@@ -170,7 +170,8 @@ def test_demonstrations_panel_rename_disable_delete_replay(app):
         assert list(client.find_gui("Demonstration")["options"]) == [option_label(0, first), option_label(1, second)]
         client.set("Name", "backhand")
         client.wait_for(lambda c: "2. backhand · " in _demo_list(c), 5.0)
-        assert second.name == "backhand" and client.gui_value("Demonstration") == "2. backhand"
+        client.wait_for(lambda c: c.gui_value("Demonstration") == "2. backhand", 5.0)
+        assert second.name == "backhand"
         client.set("Demonstration", option_label(0, first))
         client.wait_for(lambda c: c.gui_value("Name") == first.name, 5.0)
         client.set("Enabled", False)

@@ -27,16 +27,16 @@ def _modal(client: HeadlessClient, title: str) -> bool:
     return any(g["type"] == "GuiModalMessage" and g["label"] == title for g in client.gui.values())
 
 
-def _question(client: HeadlessClient) -> str:
-    """The save question's text, once it has arrived (it follows the modal's title)."""
-    asking = lambda c: any("holds another session:" in str(g.get("_markdown", "")) for g in c.gui.values())
-    client.wait_for(asking, 5.0)
-    return next(str(g["_markdown"]) for g in client.gui.values() if "holds another session:" in str(g.get("_markdown", "")))
+def _text(client: HeadlessClient, part: str) -> str:
+    """The markdown holding ``part``, once it has arrived (a modal's text follows its title)."""
+    holding = lambda c: any(part in str(g.get("_markdown", "")) for g in c.gui.values())
+    client.wait_for(holding, 5.0)
+    return next(str(g["_markdown"]) for g in client.gui.values() if part in str(g.get("_markdown", "")))
 
 
 def _state(client: HeadlessClient) -> str:
     """The Session panel's line (robot, name, file, unsaved state)."""
-    return next(str(g["_markdown"]) for g in client.gui.values() if " session **" in str(g.get("_markdown", "")))
+    return next((str(g["_markdown"]) for g in client.gui.values() if " session **" in str(g.get("_markdown", ""))), "")
 
 
 def test_a_save_never_replaces_another_session_without_asking(tmp_path):
@@ -56,7 +56,7 @@ def test_a_save_never_replaces_another_session_without_asking(tmp_path):
         c.set("Session name", "mine")
         c.click("Save session")
         c.wait_for(lambda c: _modal(c, "Replace mine.h5?"), 10.0)
-        question = _question(c)
+        question = _text(c, "holds another session:")
         assert "a wam session with 1 demonstration" in question
         assert load_session(mine).robot == "wam"
         c.click("Cancel")
@@ -120,8 +120,7 @@ def test_the_unsaved_state_is_one_truth(tmp_path):
         c.wait_for(lambda c: "**unsaved changes**" in _state(c), 5.0)
         c.set("Robot", "hoap3")
         c.wait_for(lambda c: _modal(c, "Switch to hoap3?"), 10.0)
-        question = next(str(g["_markdown"]) for g in c.gui.values()
-                        if "has **unsaved changes**" in str(g.get("_markdown", "")))
+        question = _text(c, "has **unsaved changes**")
         assert "wam session" in question and app.robot == "wam" and app.unsaved
         c.click("Cancel")
         c.click("Save session")
@@ -146,8 +145,9 @@ def test_a_switch_leaves_nothing_of_the_previous_robot(tmp_path):
         names = [r.name for r in app.session.reproductions]
         assert [item.name for item in rep.items] == names and rep.current is None
         assert {n for n in c.nodes if n.startswith("/reproductions/")} == {f"/reproductions/{k}" for k in range(len(names))}
-        assert tuple(c.find_gui("Reproductions")["options"]) == (tuple(names) or ("-",))
-        assert "Reproduction" not in str(c.find_gui("Reproductions")["value"]) or c.find_gui("Reproductions")["value"] in names
+        c.wait_for(lambda c: tuple(c.find_gui("Reproductions")["options"]) == (tuple(names) or ("-",)), 5.0)
+        shown = c.find_gui("Reproductions")["value"]
+        assert "Reproduction" not in str(shown) or shown in names
         # The WAM's player stopped: the robot shows HOAP-3's joints only, nothing failed.
         assert set(app.q) == set(app.rig.joint_names) and rep.error is None
         # And back: the WAM's scene again.
