@@ -6,6 +6,7 @@ paid once, plus one that gets killed).
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import threading
@@ -426,6 +427,24 @@ def test_a_killed_worker_gives_an_error_and_a_fresh_worker():
     learner.shutdown()  # idempotent
     with pytest.raises(RuntimeError, match="shut down"):
         learner.submit(wam_session(2))
+
+
+def test_shutdown_ends_a_worker_that_does_not_answer():
+    events = Collector()
+    learner = Learner(on_progress=events.on_progress, on_result=events.on_result)
+    assert events.result(learner.submit(wam_session(3), {"candidates": [1, 2, 3]}))["ball"].ok
+    pid = learner.ping()
+    os.kill(pid, signal.SIGSTOP)  # stuck (or still importing on a busy machine)
+    # (A shutdown that waits for it fails here rather than hangs: it goes on after 8 s.)
+    threading.Timer(8.0, lambda: pid in _children() and os.kill(pid, signal.SIGCONT)).start()
+    started = time.monotonic()
+    learner.shutdown()
+    assert time.monotonic() - started < 4.0  # (SHUTDOWN_GRACE, then a kill)
+    assert pid not in _children()
+
+
+def _children() -> set[int]:
+    return {p.pid for p in multiprocessing.active_children()}
 
 
 def test_a_sweep_split_between_the_worker_and_its_helper_gives_the_in_process_fit(learner_and_events):

@@ -1,17 +1,20 @@
 """The learner's search map: the worker and a helper process share a search's candidates
-(teach_app.learning.worker._SweepMap), in a real spawn helper."""
+(teach_app.learning.worker._SweepMap), in a real spawn helper; a helper that gets no CPU holds
+up no search."""
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
 from teach_app.learning.fitting import FitCancelled
-from teach_app.learning.worker import _init_helper, _SweepMap
+from teach_app.learning.worker import STEAL_AFTER_MIN, _init_helper, _SweepMap
 
 
 def _where(args: tuple) -> tuple[int, int]:
@@ -34,6 +37,13 @@ def _spin(args: tuple) -> int:
     return k
 
 
+def _continue(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGCONT)
+    except ProcessLookupError:
+        pass
+
+
 @pytest.fixture(scope="module")
 def helper():
     context = multiprocessing.get_context("spawn")
@@ -41,13 +51,13 @@ def helper():
     pool = ProcessPoolExecutor(max_workers=1, mp_context=context, initializer=_init_helper,
                                initargs=(os.getpid(), latest, counter))
     pool.submit(os.getpid).result(timeout=60)
-    yield pool, counter
+    yield pool, counter, latest
     pool.shutdown(wait=True, cancel_futures=True)
 
 
 def test_both_processes_take_candidates_and_results_come_in_order(helper):
-    pool, counter = helper
-    sweep = _SweepMap(pool, 1, counter)
+    pool, counter, latest = helper
+    sweep = _SweepMap(pool, 1, counter, latest)
     out = list(sweep(_where, [(None, k, {}) for k in range(1, 9)]))
     assert [k for k, _ in out] == list(range(1, 9))
     pids = {pid for _, pid in out}
@@ -55,8 +65,8 @@ def test_both_processes_take_candidates_and_results_come_in_order(helper):
 
 
 def test_the_worker_starts_nothing_beyond_what_the_search_may_need(helper):
-    pool, counter = helper
-    sweep = _SweepMap(pool, 1, counter)(_where, [(None, k, {}) for k in range(1, 9)])
+    pool, counter, latest = helper
+    sweep = _SweepMap(pool, 1, counter, latest)(_where, [(None, k, {}) for k in range(1, 9)])
     sweep.hold_beyond(2)
     first = [next(sweep) for _ in range(2)]
     sweep.close()
@@ -68,8 +78,8 @@ def test_the_worker_starts_nothing_beyond_what_the_search_may_need(helper):
 
 
 def test_a_stopped_search_stops_the_helpers_fit(helper):
-    pool, counter = helper
-    sweep = _SweepMap(pool, 1, counter)(_spin, [(None, k, {}) for k in (1, 2)])
+    pool, counter, latest = helper
+    sweep = _SweepMap(pool, 1, counter, latest)(_spin, [(None, k, {}) for k in (1, 2)])
     time.sleep(1.0)
     running = sweep.remote[0]
     assert running.running()
@@ -79,3 +89,39 @@ def test_a_stopped_search_stops_the_helpers_fit(helper):
         running.result(timeout=10)
     assert time.monotonic() - started < 5.0
     assert pool.submit(os.getpid).result(timeout=5)  # and the helper is free again
+
+
+def test_a_starved_helpers_candidate_is_fitted_here(helper):
+    pool, counter, latest = helper
+    pid = pool.submit(os.getpid).result(timeout=10)
+    os.kill(pid, signal.SIGSTOP)  # a helper that gets no CPU (a busy machine, below its niceness)
+    threading.Timer(5.0, _continue, (pid,)).start()  # (a waiting map fails, not hangs)
+    try:
+        started = time.monotonic()
+        out = list(_SweepMap(pool, 1, counter, latest)(_where, [(None, k, {}) for k in range(1, 5)]))
+        took = time.monotonic() - started
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    # K = 1 went to the helper at once; after STEAL_AFTER_MIN it was fitted here.
+    assert out == [(k, os.getpid()) for k in range(1, 5)]
+    assert took < 5.0
+
+
+def test_a_superseded_job_stops_waiting_for_its_helper(helper):
+    pool, counter, latest = helper
+    pid = pool.submit(os.getpid).result(timeout=10)
+    sweep_map = _SweepMap(pool, 1, counter, latest)
+    sweep_map.job = latest.value
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        sweep = sweep_map(_where, [(None, 1, {})])  # the helper has the only candidate
+        threading.Timer(0.3, lambda: setattr(latest, "value", latest.value + 1)).start()  # a newer job
+        started = time.monotonic()
+        with pytest.raises(FitCancelled):
+            next(sweep)
+        assert time.monotonic() - started < STEAL_AFTER_MIN  # it stopped, it did not steal
+    finally:
+        sweep.close()
+        latest.value = sweep_map.job
+        os.kill(pid, signal.SIGCONT)
+

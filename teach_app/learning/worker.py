@@ -24,6 +24,7 @@ import multiprocessing
 import multiprocessing.util
 import os
 import queue as queue_module
+import signal
 import threading
 import time
 import traceback
@@ -57,6 +58,14 @@ SWEEP_PROCESSES = 2
 #: The helpers' niceness above the worker's: the server's drag and IK come first (at 5 the
 #: drag's round trip during a fit was 1.35-1.85x idle in ``bench server``, at 19 1.04-1.15x).
 HELPER_NICENESS = 19
+#: A helper's candidate that has run this many times this process's slowest fit of the sweep,
+#: and at least STEAL_AFTER_MIN s, is fitted here as well: the helper is starved by other work
+#: on the machine. (The floor keeps a candidate of larger K, slower than this process's small
+#: ones, from being fitted twice on an idle machine.)
+STEAL_AFTER = 3.0
+STEAL_AFTER_MIN = 1.0
+#: How often the worker, waiting for a helper's result, checks that its job still stands (s).
+WAIT_POLL = 0.05
 
 
 def _init_worker(messages: Any, latest: Any, sweep_processes: int = SWEEP_PROCESSES) -> None:
@@ -75,9 +84,29 @@ def _init_worker(messages: Any, latest: Any, sweep_processes: int = SWEEP_PROCES
         # A worker joins its children when it ends, before its executors' exit hooks run, and
         # its queues close at exit priority 10: stop the helpers before both, or the worker
         # (and the learner's shutdown) waits forever.
-        multiprocessing.util.Finalize(helpers, helpers.shutdown, kwargs={"wait": True, "cancel_futures": True},
-                                      exitpriority=100)
-        _worker["map"] = _SweepMap(helpers, sweep_processes - 1, sweep)
+        multiprocessing.util.Finalize(helpers, _stop_helpers, args=(helpers,), exitpriority=100)
+        signal.signal(signal.SIGTERM, _end_on_terminate)
+        _worker["map"] = _SweepMap(helpers, sweep_processes - 1, sweep, latest)
+
+
+def _stop_helpers(helpers: ProcessPoolExecutor) -> None:
+    """End the helpers without waiting for what they run: a helper holds nothing worth keeping,
+    and one starved below its niceness (a busy machine) can take a minute to finish even its
+    imports, which the worker's exit, and so the server's, would wait for."""
+    helpers.shutdown(wait=False, cancel_futures=True)
+    for process in multiprocessing.active_children():  # the worker's only children
+        process.terminate()
+    for process in multiprocessing.active_children():
+        process.join(1.0)
+
+
+def _end_on_terminate(signum: int, frame: Any) -> None:
+    """A worker terminated by its learner's shutdown (:func:`_end_pool`) takes its helpers with
+    it: one still starting would otherwise fail on the worker's vanished semaphores, with a
+    traceback on the server's terminal."""
+    for process in multiprocessing.active_children():
+        process.terminate()
+    os._exit(0)
 
 
 def _init_helper(parent: int, latest: Any, sweep: Any) -> None:
@@ -116,9 +145,10 @@ class _SweepMap:
     sweep of 8 demonstrations: 0.71 s against 0.57 s from a demonstration's end to the final
     model, ``teach-app bench learning --only demonstration-end``.)"""
 
-    def __init__(self, helpers: ProcessPoolExecutor, n_helpers: int, counter: Any) -> None:
+    def __init__(self, helpers: ProcessPoolExecutor, n_helpers: int, counter: Any, latest: Any) -> None:
         self.helpers, self.n_helpers = helpers, n_helpers
         self.counter = counter  # shared with the helpers: the number of the sweep under way
+        self.latest = latest    # the newest job's number (a superseded job stops waiting)
         self.job = 0          # the job whose candidates are fitted now (set by _run_job)
         self.broken = False   # a helper died: every candidate is fitted here from then on
 
@@ -146,6 +176,8 @@ class _Sweep:
         self.local: dict[int, Any] = {}
         self.next = 0
         self.closed = False
+        self.handed: dict[int, float] = {}  # when each item went to a helper (monotonic s)
+        self.pace = 0.0  # this process's slowest fit of the sweep so far (s)
 
     def hand_out(self, _: Future | None = None) -> None:
         """Give a helper the next free item (also as a helper's result arrives, in the executor's thread)."""
@@ -160,6 +192,7 @@ class _Sweep:
                 self.free.appendleft(i)
                 return
             self.remote[i] = future
+            self.handed[i] = time.monotonic()
         future.add_done_callback(self.hand_out)
 
     def __iter__(self) -> _Sweep:
@@ -176,15 +209,37 @@ class _Sweep:
                 wanted = self.free and (self.free[0] == i or self.items[self.free[0]][1] <= self.horizon)
                 mine = self.free.popleft() if wanted and (future is None or not future.done()) else None
             if mine is not None:  # (i itself, or a later one while a helper has i)
-                self.local[mine] = self.fn(self.items[mine])
+                self._fit_here(mine)
                 continue
             try:
-                self.local[i] = future.result()
+                self.local[i] = self._helper_result(i, future)
             except BrokenProcessPool:
                 self.owner.broken = True
-                self.local[i] = self.fn(self.items[i])
+                self._fit_here(i)
+            except TimeoutError:  # the helper is starved (a busy machine): i is fitted here too
+                self._fit_here(i)
         self.next += 1
         return self.local.pop(i)
+
+    def _fit_here(self, i: int) -> None:
+        started = time.monotonic()
+        self.local[i] = self.fn(self.items[i])
+        self.pace = max(self.pace, time.monotonic() - started)
+
+    def _helper_result(self, i: int, future: Future) -> Any:
+        """The helper's result for ``i``. Raises ``FitCancelled`` once the job is superseded (a
+        new submission, or the learner's shutdown), and ``TimeoutError`` when the helper has
+        taken more than :data:`STEAL_AFTER` times this process's slowest fit of the sweep and
+        at least :data:`STEAL_AFTER_MIN` s."""
+        limit = max(STEAL_AFTER * self.pace, STEAL_AFTER_MIN)
+        while True:
+            try:
+                return future.result(WAIT_POLL)
+            except TimeoutError:
+                if self.owner.latest.value != self.owner.job:
+                    raise FitCancelled from None
+                if time.monotonic() - self.handed[i] > limit:
+                    raise
 
     def hold_beyond(self, k: float) -> None:
         """The search needs no candidate above ``k`` unless its choice changes: this process
@@ -246,6 +301,32 @@ def _run_job(job: int, frames: list[dict[str, Any]], settings: dict[str, Any]) -
 
 ProgressCallback = Callable[[int, dict], None]
 ResultCallback = Callable[[int, dict[str, FitResult]], None]
+
+#: Seconds a shut-down worker has to end by itself (its job stops at the next EM iteration and
+#: it stops its helpers) before it is terminated: a worker still importing on a busy machine, or
+#: in a long reproduction, would hold the server's exit for seconds.
+SHUTDOWN_GRACE = 0.5
+
+
+def _end_pool(executor: ProcessPoolExecutor, grace: float) -> None:
+    """Shut ``executor`` down, terminating its processes that have not ended within ``grace``
+    s. Nothing of a worker is worth waiting for after a shutdown: its results are dropped, and
+    its helpers end themselves with it (:func:`teach_app._parent_watch.watch_parent`)."""
+    processes = getattr(executor, "_processes", None)  # pid -> Process, in CPython's pool
+    if processes is None:  # not that pool: wait, as the standard library does
+        executor.shutdown(wait=True, cancel_futures=True)
+        return
+    processes = list(processes.values())  # (shutdown forgets them)
+    executor.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + grace
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+        if process.is_alive():
+            process.terminate()  # (the worker ends its helpers: _end_on_terminate)
+            process.join(0.5)
+        if process.is_alive():  # (a stopped process, or one that ignores the request)
+            process.kill()
+            process.join(1.0)
 
 
 class Learner:
@@ -370,19 +451,18 @@ class Learner:
         return executor.submit(_worker_pid).result(timeout)
 
     def shutdown(self) -> None:
-        """Stop the running job and the worker process; idempotent."""
+        """Stop the running job and the worker process (ended after :data:`SHUTDOWN_GRACE` s if it
+        has not ended by itself); idempotent."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             self._job += 1
             self._latest.value = self._job
-        self._executor.shutdown(wait=True, cancel_futures=True)
-        self._messages.put(("stop", 0, None))
+        _end_pool(self._executor, SHUTDOWN_GRACE)
         if threading.current_thread() is not self._drainer:  # shut down from a callback
             self._drainer.join(timeout=10)
-        self._messages.close()
-        self._messages.join_thread()
+        self._messages.close()  # (nothing was put here: no feeder thread to join)
 
     def __enter__(self) -> Learner:
         return self
@@ -415,14 +495,14 @@ class Learner:
             try:
                 kind, job, body = messages.get(timeout=0.2)
             except queue_module.Empty:
+                if self._closed:
+                    return
                 continue
             except Exception:  # a queue left broken by a killed worker is replaced on restart
                 if self._closed:
                     return
                 time.sleep(0.05)
                 continue
-            if kind == "stop":
-                return
             try:
                 if kind in ("result", "preview"):
                     self._deliver_result(job, body, final=kind == "result")
