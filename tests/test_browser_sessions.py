@@ -98,10 +98,13 @@ def test_record_delete_undo_save_switch_and_open_with_the_mouse(tmp_path):
             # Saving it as "strokes" asks first; Cancel keeps the WAM session in the file.
             name_box.fill("strokes")
             _wait(lambda: _value(app, "Session name") == "strokes", 10.0, "the name")
+            saved = (tmp_path / "strokes.h5").read_bytes()
             page.get_by_role("button", name="Save session").click()
             page.get_by_text("Replace strokes.h5?").first.wait_for(timeout=20_000)
             page.get_by_role("button", name="Cancel").click()
-            time.sleep(1.0)
+            page.get_by_text("Replace strokes.h5?").first.wait_for(state="hidden", timeout=20_000)
+            app.wait_idle()
+            assert (tmp_path / "strokes.h5").read_bytes() == saved
             assert load_session(tmp_path / "strokes.h5").robot == "wam"
 
             # Open the WAM session from the list: the WAM, its demonstration and its name.
