@@ -434,17 +434,36 @@ def test_shutdown_ends_a_worker_that_does_not_answer():
     learner = Learner(on_progress=events.on_progress, on_result=events.on_result)
     assert events.result(learner.submit(wam_session(3), {"candidates": [1, 2, 3]}))["ball"].ok
     pid = learner.ping()
+    deadline = time.monotonic() + 30.0  # (a helper still starting would fail noisily once orphaned)
+    while not _helper_started(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
     os.kill(pid, signal.SIGSTOP)  # stuck (or still importing on a busy machine)
     # (A shutdown that waits for it fails here rather than hangs: it goes on after 8 s.)
     threading.Timer(8.0, lambda: pid in _children() and os.kill(pid, signal.SIGCONT)).start()
     started = time.monotonic()
     learner.shutdown()
     assert time.monotonic() - started < 4.0  # (SHUTDOWN_GRACE, then a kill)
-    assert pid not in _children()
+    with pytest.raises(ProcessLookupError):  # ended and reaped (the pool's own thread may reap it)
+        os.kill(pid, 0)
 
 
 def _children() -> set[int]:
     return {p.pid for p in multiprocessing.active_children()}
+
+
+def _helper_started(worker: int) -> bool:
+    """The worker's helper has run its initializer: its parent watch is a second thread (Linux)."""
+    try:
+        with open(f"/proc/{worker}/task/{worker}/children") as f:
+            helpers = f.read().split()
+        return bool(helpers) and all(_threads(int(h)) > 1 for h in helpers)
+    except (OSError, ValueError):
+        return True  # cannot tell here: go on
+
+
+def _threads(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        return int(next(line for line in f if line.startswith("Threads:")).split()[1])
 
 
 def test_a_sweep_split_between_the_worker_and_its_helper_gives_the_in_process_fit(learner_and_events):
