@@ -110,6 +110,8 @@ def test_short_still_and_unrecorded_drags(app):
         client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.05, 0.0], n=3))
         client.wait_for(lambda c: _notified(c, "lasted"), 10.0)
         client.set("Record drags", False)
+        # viser runs each callback in its thread pool: the drag's may overtake the checkbox's.
+        client.wait_for(lambda c: not app.record_drags, 5.0)
         client.drag(GIZMO, _path(client, GIZMO, [0.0, 0.1, 0.0], n=11))
         app.wait_idle()
         assert not app.session.demonstrations and not app.record_drags
