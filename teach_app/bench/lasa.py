@@ -18,6 +18,7 @@ import numpy as np
 from teach_app.bench import _lasa, report
 from teach_app.model import (HMM, PAPER, Reproducer, direction_error, dtw_distance, gmr, resample, rmse,
                              select_n_states, swept_error_area)
+from teach_app.model.selection import DEFAULT_CRITERION
 
 #: Controller variants compared (name -> Reproducer keyword arguments).
 VARIANTS: dict[str, dict] = {
@@ -99,6 +100,7 @@ def main(argv: list[str]) -> int:
                         "median final error": float(np.median([r["final error"] for r in rows])),
                         "median area": float(np.median([r["area"] for r in rows]))})
     report(f"teach-app bench lasa: per shape ({first})", per_variant[first])
-    report("teach-app bench lasa: variants", summary, extra={"shapes": len(shapes), "states": args.states or "BIC"},
+    report("teach-app bench lasa: variants", summary, extra={"shapes": len(shapes),
+                                                           "states": args.states or f"chosen over 2..12 by {DEFAULT_CRITERION!r}"},
            json_path=args.json)
     return 0
