@@ -124,4 +124,3 @@ def test_a_superseded_job_stops_waiting_for_its_helper(helper):
         sweep.close()
         latest.value = sweep_map.job
         os.kill(pid, signal.SIGCONT)
-

@@ -94,9 +94,7 @@ def _stop_helpers(helpers: ProcessPoolExecutor) -> None:
     and one starved below its niceness (a busy machine) can take a minute to finish even its
     imports, which the worker's exit, and so the server's, would wait for."""
     helpers.shutdown(wait=False, cancel_futures=True)
-    for process in multiprocessing.active_children():  # the worker's only children
-        process.terminate()
-    for process in multiprocessing.active_children():
+    for process in _terminate_children():
         process.join(1.0)
 
 
@@ -104,9 +102,16 @@ def _end_on_terminate(signum: int, frame: Any) -> None:
     """A worker terminated by its learner's shutdown (:func:`_end_pool`) takes its helpers with
     it: one still starting would otherwise fail on the worker's vanished semaphores, with a
     traceback on the server's terminal."""
-    for process in multiprocessing.active_children():
-        process.terminate()
+    _terminate_children()
     os._exit(0)
+
+
+def _terminate_children() -> list[multiprocessing.process.BaseProcess]:
+    """Terminate this worker's children (its helpers, its only ones) and return them."""
+    children = multiprocessing.active_children()
+    for process in children:
+        process.terminate()
+    return children
 
 
 def _init_helper(parent: int, latest: Any, sweep: Any) -> None:

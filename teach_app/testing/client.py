@@ -149,8 +149,7 @@ class HeadlessClient:
     def find_gui(self, label: str, *, within: str | None = None) -> dict[str, Any]:
         """The GUI element labelled ``label`` (inside the folder/modal labelled ``within``)."""
         with self._cond:
-            matches = [g for g in self._gui.values()
-                       if g.get("label") == label and (within is None or self._inside(g, within))]
+            matches = self._labelled(label, within)
             if len(matches) != 1:
                 labels = sorted({str(g.get("label")) for g in self._gui.values()})
                 raise LookupError(
@@ -159,6 +158,11 @@ class HeadlessClient:
                     + f"; pass within= to choose one. Labels present: {labels}"
                 )
             return dict(matches[0])
+
+    def _labelled(self, label: str, within: str | None) -> list[dict[str, Any]]:
+        """The GUI elements labelled ``label`` (inside ``within``); call with ``_cond`` held."""
+        return [g for g in self._gui.values()
+                if g.get("label") == label and (within is None or self._inside(g, within))]
 
     def gui_value(self, label: str, *, within: str | None = None) -> Any:
         """Current value of the GUI element labelled ``label`` (markdown: its text)."""
@@ -244,18 +248,11 @@ class HeadlessClient:
             LookupError: at once if several elements match; after ``timeout`` s if none does.
             TimeoutError: if the element stayed disabled for ``timeout`` s.
         """
-        def count() -> int:
-            return sum(1 for g in self._gui.values()
-                       if g.get("label") == label and (within is None or self._inside(g, within)))
-
-        with self._cond:
-            if count() > 1:
-                self.find_gui(label, within=within)  # raises, naming the labels present
         try:
-            self.wait_for(lambda c: count() > 0, timeout)
+            self.wait_for(lambda c: bool(c._labelled(label, within)), timeout)
         except TimeoutError:
-            self.find_gui(label, within=within)  # raises LookupError, naming the labels present
-        element = self.find_gui(label, within=within)
+            pass  # find_gui raises the LookupError, naming the labels present
+        element = self.find_gui(label, within=within)  # (several: a LookupError at once)
         if element.get("disabled"):
             try:
                 self.wait_for(lambda c: not c.find_gui(label, within=within).get("disabled"), timeout)
